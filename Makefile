@@ -1,0 +1,42 @@
+# Two commands for a newcomer: `make run` and `make test`. Both set up first (idempotent).
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.scanfuse-installed
+OUT    ?= out
+
+.PHONY: setup run test lint typecheck unit figures bench clean
+
+setup: $(STAMP)
+	@scripts/ensure-system-deps.sh
+
+# Re-install only when the dependency list changes.
+$(STAMP): pyproject.toml
+	@PYTHON=$(PYTHON) scripts/ensure-system-deps.sh
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	@touch $(STAMP)
+
+## the main job on the embedded default (no hardware): the paper's figures
+run: setup
+	$(BIN)/scanfuse figures --out $(OUT)/figures
+
+## lint, type-check, then the whole suite; pytest's "no tests collected" (exit 5) is a failure
+test: setup lint typecheck unit
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: setup
+	$(BIN)/mypy
+
+unit: setup
+	@$(BIN)/python -m pytest; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
+
+bench: setup
+	$(BIN)/python benchmarks/bench_core.py
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,25 @@
+"""scanfuse.fusion: the numerical core (numpy + scipy only).
+
+Pauly, Mitra & Guibas 2004, "Uncertainty and Variability in Point Cloud Surface Data":
+local fits (Eqs. 3, 7, 8, 11), the likelihood map (Eqs. 2, 4, 5, 9, 10), the confidence map (Eq. 6) and
+the scale-space of Section 5.
+"""
+
+from fusion.grids import SampledMaps, grid_points, maps_on_grid, maps_on_plane, plane_points
+from fusion.local_fits import LocalFits, analyze, estimate_spacing, scale_space
+from fusion.maps import confidence_map, evaluate_maps, likelihood_map
+
+__all__ = [
+    "LocalFits",
+    "SampledMaps",
+    "analyze",
+    "confidence_map",
+    "estimate_spacing",
+    "evaluate_maps",
+    "grid_points",
+    "likelihood_map",
+    "maps_on_grid",
+    "maps_on_plane",
+    "plane_points",
+    "scale_space",
+]

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# System libraries the Python packages need but pip cannot install.
+# open3d links libusb-1.0 (Debian/Ubuntu package libusb-1.0-0). Installs it with apt-get when run as
+# root; otherwise says exactly what to run. Python >= 3.11 with venv is checked too.
+set -euo pipefail
+
+python=${PYTHON:-python3}
+if ! command -v "$python" >/dev/null 2>&1; then
+  echo "scanfuse set-up: $python not found. Install Python >= 3.11: sudo apt-get install python3 python3-venv" >&2
+  exit 1
+fi
+if ! "$python" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)'; then
+  echo "scanfuse set-up: $("$python" --version 2>&1) is too old; scanfuse needs Python >= 3.11 (set PYTHON=python3.11 or newer)." >&2
+  exit 1
+fi
+if ! "$python" -c 'import venv, ensurepip' >/dev/null 2>&1; then
+  pkg="python3-venv"
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "scanfuse set-up: installing $pkg with apt-get"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$pkg" >/dev/null
+  else
+    echo "scanfuse set-up: Python's venv module is missing. Run: sudo apt-get install $pkg" >&2
+    exit 1
+  fi
+fi
+
+have_libusb() { ldconfig -p 2>/dev/null | grep -q 'libusb-1\.0\.so\.0'; }
+if ! have_libusb; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "scanfuse set-up: installing libusb-1.0-0 (needed by open3d) with apt-get"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+  else
+    echo "scanfuse set-up: open3d needs the system library libusb-1.0." >&2
+    echo "  Run: sudo apt-get install libusb-1.0-0" >&2
+    exit 1
+  fi
+  have_libusb || { echo "scanfuse set-up: libusb-1.0 still not found after installing libusb-1.0-0" >&2; exit 1; }
+fi
