@@ -98,7 +98,16 @@ def evaluate_maps(
     c_out = np.zeros(m)
     if m == 0:
         return f_out, c_out
-    terms = _SampleTerms(fits)
+    # Only samples whose kernel can reach the queries' bounding box take part (a cheap upper bound on the
+    # noise reach: sqrt(tr Omega) >= the largest noise standard deviation).
+    reach = fits.cutoff * fits.sigma
+    if fits.covariances is not None:
+        reach = reach + 3.0 * np.sqrt(np.trace(fits.covariances, axis1=1, axis2=2))
+    lower, upper = queries.min(axis=0), queries.max(axis=0)
+    near = (fits.sigma > 0) & np.all(
+        (fits.points >= lower - reach[:, None]) & (fits.points <= upper + reach[:, None]), axis=1
+    )
+    terms = _SampleTerms(fits, np.flatnonzero(near))
     for start in range(0, m, _QUERY_CHUNK):
         chunk = slice(start, min(start + _QUERY_CHUNK, m))
         q = queries[chunk]
@@ -111,29 +120,31 @@ def evaluate_maps(
 
 
 class _SampleTerms:
-    """Per-sample constants of the map terms, precomputed once per evaluation."""
+    """Per-sample constants of the map terms for the samples ``rows``, indexed 0..len(rows)-1."""
 
-    def __init__(self, fits: LocalFits) -> None:
+    def __init__(self, fits: LocalFits, rows: NDArray[np.intp]) -> None:
         d = fits.dim
-        self.points = fits.points
+        self.points = fits.points[rows]
         self.dim = d
         sphere = 2.0 * math.pi ** (d / 2) / math.gamma(d / 2)  # |S^{d-1}|
-        trace = np.trace(fits.C, axis1=1, axis2=2)
+        cov = fits.C[rows]
+        trace = np.trace(cov, axis1=1, axis2=2)
         norm = (sphere / d) * trace
         # Samples with tr(C_i) = 0 (no neighbour in the kernel) get F_i = 0.
         inv_norm = np.where(norm > 0, 1.0 / np.where(norm > 0, norm, 1.0), 0.0)
-        self.c_normalised = fits.C * inv_norm[:, None, None]
+        self.c_normalised = cov * inv_norm[:, None, None]
         self.mean_quad = trace / d * inv_norm
-        self.sigma2 = fits.sigma**2
-        self.variation = fits.variation
-        self.active = fits.sigma > 0
-        self.noise = fits.covariances
+        sigma = fits.sigma[rows]
+        self.sigma2 = sigma**2
+        self.variation = fits.variation[rows]
+        self.active = sigma > 0
+        self.noise = None if fits.covariances is None else fits.covariances[rows]
         if self.noise is None:
-            self.radius = fits.cutoff * fits.sigma
+            self.radius = fits.cutoff * sigma
             return
         omega, axes = np.linalg.eigh(self.noise)
         omega = np.clip(omega, 0.0, None)
-        self.radius = fits.cutoff * fits.sigma + 3.0 * np.sqrt(omega[:, -1])
+        self.radius = fits.cutoff * sigma + 3.0 * np.sqrt(omega[:, -1])
         # Gauss-Hermite offsets xi = V diag(sqrt(omega)) z for the tensor grid z, and their weights.
         nodes, weights = hermegauss(NOISE_NODES_PER_AXIS.get(d, _DEFAULT_NOISE_NODES))
         weights = weights / weights.sum()

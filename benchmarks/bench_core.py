@@ -1,0 +1,130 @@
+"""Benchmark of the uncertainty core against Open3D, side by side in one run, on real 7-Scenes frames.
+
+    .venv/bin/python benchmarks/bench_core.py [--repeats 5] [--shared ../shared/data]
+
+Times fusion.analyze against Open3D's PointCloud.estimate_covariances (kNN 30) on the same points,
+the literal O(N^2) reference at small N, and both maps on a 256x256 plane slice of a 1M-point cloud.
+Prints a Markdown report (medians of the repeats) for docs/BENCHMARKS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image
+
+import fusion
+from fusion.reference import reference_covariances
+
+FloatArray = NDArray[np.float64]
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = "7scenes-redkitchen-subset"
+
+
+def load_frame_points(folder: Path, index: int) -> FloatArray:
+    """World-frame points of one 7-Scenes frame (depth in mm, 585 px focal length, 4x4 camera-to-world)."""
+    depth = np.asarray(Image.open(folder / f"frame-{index:06d}.depth.png"), dtype=np.float64) / 1000.0
+    k = np.loadtxt(folder / "camera-intrinsics.txt")
+    pose = np.loadtxt(folder / f"frame-{index:06d}.pose.txt")
+    v, u = np.nonzero((depth > 0) & (depth < 65.535))
+    z = depth[v, u]
+    cam = np.stack([(u - k[0, 2]) * z / k[0, 0], (v - k[1, 2]) * z / k[1, 1], z], axis=1)
+    return np.asarray(cam @ pose[:3, :3].T + pose[:3, 3])
+
+
+def median_time(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def open3d_covariances(points: FloatArray) -> None:
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(30))
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
+    args = parser.parse_args()
+    folder = args.shared / SCENE
+    if not folder.is_dir():
+        raise SystemExit(f"bench_core: needs the real 7-Scenes frames at {folder} (../shared/data)")
+    import open3d as o3d
+
+    frames = sorted(int(p.name[6:12]) for p in folder.glob("frame-*.depth.png"))
+    pool = np.vstack([load_frame_points(folder, i) for i in frames[::10][:5]])
+    rng = np.random.default_rng(0)
+    rows = []
+    per_point = {}
+    for n in (10_000, 100_000, 256_000, 1_000_000):
+        pts = pool[np.sort(rng.choice(len(pool), n, replace=False))] if n < len(pool) else pool[:n]
+        reps = args.repeats if n <= 256_000 else max(3, args.repeats // 2)
+        ours = median_time(lambda pts=pts: fusion.analyze(pts), reps)
+        theirs = median_time(lambda pts=pts: open3d_covariances(pts), reps)
+        per_point[n] = ours / n
+        rows.append(f"| {n:,} | {ours:.3f} | {theirs:.3f} | {ours / theirs:.2f} | {1e6 * ours / n:.2f} |")
+    small = pool[rng.choice(len(pool), 2000, replace=False)]
+    literal = median_time(lambda: reference_covariances(small, scale=1.0, k=8), 3)
+    fast_small = median_time(lambda: fusion.analyze(small), args.repeats)
+
+    cloud = pool[:1_000_000]
+    fits = fusion.analyze(cloud)
+    centre = np.median(cloud, axis=0)
+    slice_kw = {"origin": centre, "normal": [1.0, 0.0, 0.0], "extent": 2.0, "resolution": 256}
+    maps_time = median_time(lambda: fusion.maps_on_plane(fits, **slice_kw), args.repeats)  # type: ignore[arg-type]
+    sample = fusion.maps_on_plane(fits, **slice_kw)  # type: ignore[arg-type]
+    lik_only = median_time(lambda: fusion.likelihood_map(fits, sample.points.reshape(-1, 3)), args.repeats)
+    bytes_per_point = fits.nbytes / fits.count
+    omega = np.broadcast_to(np.eye(3) * 1e-6, (fits.count, 3, 3))
+    noisy_bytes = fusion.analyze(cloud[:100_000], covariances=omega[:100_000]).nbytes / 100_000
+
+    growth = per_point[1_000_000] / per_point[100_000]
+    print(f"## Uncertainty core (issue 2) — {datetime.date.today().isoformat()}\n")
+    print(f"Machine: {machine()}; Open3D {o3d.__version__}. Medians of {args.repeats} runs (3 at 1M).")
+    print(f"Data: real 7-Scenes RedKitchen frames {frames[::10][:5]} back-projected to world frame, random subsets.\n")
+    print("| points | fusion.analyze (s) | Open3D estimate_covariances kNN30 (s) | ratio ours/Open3D | us per point |")
+    print("| --- | --- | --- | --- | --- |")
+    print("\n".join(rows))
+    print(
+        f"\nLiteral O(N^2) reference on 2,000 points: {literal:.3f} s vs fast path {fast_small:.4f} s "
+        f"({literal / fast_small:.0f}x)."
+    )
+    print(
+        f"Both maps on a 256x256 slice of the 1M-point cloud: {1000 * maps_time:.0f} ms "
+        f"(likelihood alone {1000 * lik_only:.0f} ms); slice non-zero pixels: "
+        f"{int((sample.likelihood > 0).sum())}."
+    )
+    print(f"Time per point, 1e6 vs 1e5 points: x{growth:.2f}.")
+    print(f"LocalFits memory: {bytes_per_point:.0f} bytes/point (noise-free), {noisy_bytes:.0f} with covariances.")
+
+
+if __name__ == "__main__":
+    main()
