@@ -110,9 +110,7 @@ def analyze(
         On NaN/inf, wrong shapes, d < 2, fewer than k + 1 points, non-positive scale, k or cutoff, or
         covariances that are not symmetric positive semi-definite.
     """
-    k = as_positive_int(k, name="k")
-    pts = as_points(points, min_count=k + 1)
-    return scale_space(pts, [scale], k=k, covariances=covariances, cutoff=cutoff)[0]
+    return scale_space(points, [scale], k=k, covariances=covariances, cutoff=cutoff)[0]
 
 
 def scale_space(

@@ -17,8 +17,6 @@ def test_noise_free_plane_in_3d_has_zero_variation(rng: np.random.Generator) -> 
     fits = fusion.analyze(pts, scale=1.5)
     assert fits.variation.max() < 1e-9
     assert fits.confidence.min() > 1 - 1e-8
-    normal = random_rotation(np.random.default_rng(20041), 3)[:, 2]  # not used: compare to the fitted plane
-    del normal
     # every normal is orthogonal to the plane's in-plane directions
     in_plane = pts[1:] - pts[:1]
     assert np.abs(in_plane @ fits.normals[0]).max() < 1e-9
