@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -113,3 +114,22 @@ def test_grid_and_plane_helpers_sample_the_maps(rng: np.random.Generator) -> Non
     assert np.allclose(sl.points[:, :, 0], 0.0)
     peak_row = int(np.argmax(sl.likelihood.mean(axis=1)))
     assert abs(sl.points[peak_row, 0, 2]) < 0.4 / 33
+
+
+def test_each_estimate_integrates_to_one_over_the_sphere_of_directions(rng: np.random.Generator) -> None:
+    """c_i is the exact sphere integral of q^T C_i q (Eq. 4): the mean of F_i over directions is 1/|S^{d-1}|."""
+    from dataclasses import replace
+
+    for dim, sphere in ((2, 2 * np.pi), (3, 4 * np.pi)):
+        pts = rng.normal(size=(200, dim)) * np.linspace(1.0, 0.2, dim)
+        fits = fusion.analyze(pts, scale=2.0)
+        i = 0
+        one = replace(fits, points=fits.points[i : i + 1], spacing=fits.spacing[i : i + 1],
+                      sigma=fits.sigma[i : i + 1], C=fits.C[i : i + 1], variation=fits.variation[i : i + 1],
+                      normals=fits.normals[i : i + 1], confidence=fits.confidence[i : i + 1],
+                      degenerate=fits.degenerate[i : i + 1])  # fmt: skip
+        directions = rng.normal(size=(20000, dim))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        r = 0.1 * float(fits.sigma[i])
+        values = fusion.likelihood_map(one, pts[i] + r * directions) / np.exp(-((r / fits.sigma[i]) ** 2))
+        assert values.mean() * sphere == pytest.approx(1.0, rel=0.02)
