@@ -5,10 +5,15 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.scanfuse-installed
 OUT    ?= out
 
-.PHONY: setup run test lint typecheck unit figures bench clean
+.PHONY: setup setup-test run test lint typecheck unit figures bench clean
 
 setup: $(STAMP)
 	@scripts/ensure-system-deps.sh
+	@$(BIN)/python -m service.web.vendor
+
+# make test also needs a browser for the live page's tests
+setup-test: setup
+	@scripts/ensure-system-deps.sh --browser
 
 # Re-install only when the dependency list changes.
 $(STAMP): pyproject.toml
@@ -18,15 +23,15 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 ## the main job on the embedded default (no hardware): fuse the shipped real recording, write the paper's figures,
-## then serve a live session replaying that recording at http://127.0.0.1:8000 (Ctrl-C stops it)
+## then serve a live session replaying that recording: the page at http://127.0.0.1:8000/ (Ctrl-C stops it)
 run: setup
 	$(BIN)/scanfuse replay --out $(OUT)/replay
 	$(BIN)/scanfuse figures --out $(OUT)/figures
-	@echo "scanfuse serve: http://127.0.0.1:8000/docs (API), /sessions (the live replay session); Ctrl-C to stop"
+	@echo "scanfuse serve: http://127.0.0.1:8000/ (the live page), /docs (the API); Ctrl-C to stop"
 	$(BIN)/scanfuse serve
 
 ## lint, type-check, then the whole suite; pytest's "no tests collected" (exit 5) is a failure
-test: setup lint typecheck unit
+test: setup-test lint typecheck unit
 
 lint: setup
 	$(BIN)/ruff check .
@@ -36,7 +41,7 @@ lint: setup
 typecheck: setup
 	$(BIN)/mypy
 
-unit: setup
+unit: setup-test
 	@$(BIN)/python -m pytest; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
 

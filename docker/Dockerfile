@@ -21,7 +21,10 @@ COPY pyproject.toml README.md ./
 COPY fusion/ fusion/
 COPY ingest/ ingest/
 COPY service/ service/
-RUN /opt/venv/bin/pip install --no-cache-dir .
+# The live page's JavaScript (three.js, pinned and integrity-checked) from the npm registry: the page then
+# needs no internet. Standard library only, so it runs before the install that packages it.
+RUN python -m service.web.vendor \
+    && /opt/venv/bin/pip install --no-cache-dir .
 
 # --- runtime: the base image, the system libraries the wheels link against, the virtual environment
 FROM ${PYTHON_IMAGE}

@@ -54,3 +54,21 @@ if [ ${#missing[@]} -gt 0 ]; then
     exit 1
   fi
 fi
+
+# The browser tests (`make test`) drive Debian's chromium headless with Playwright; Playwright's own browser
+# download does not work without internet. Only with --browser (make test), not for make run.
+if [ "${1:-}" = "--browser" ]; then
+  if [ -n "${SCANFUSE_CHROMIUM:-}" ]; then
+    [ -x "$SCANFUSE_CHROMIUM" ] || { echo "scanfuse set-up: SCANFUSE_CHROMIUM=$SCANFUSE_CHROMIUM is not executable" >&2; exit 1; }
+  elif ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+      echo "scanfuse set-up: installing chromium (for the browser tests) with apt-get"
+      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null
+    else
+      echo "scanfuse set-up: the browser tests need Chromium." >&2
+      echo "  Debian: sudo apt-get install chromium" >&2
+      echo "  elsewhere (e.g. Ubuntu, where chromium is a snap): set SCANFUSE_CHROMIUM to a Chromium or Chrome binary" >&2
+      exit 1
+    fi
+  fi
+fi

@@ -8,21 +8,28 @@ is the station ``local`` (``scanfuse serve`` then refuses to bind beyond loopbac
 /health: session ids are private to their station). ``WS /sessions/{id}/live``: frame, statistics and region
 updates of a session as JSON messages; the token goes in the ``Authorization`` header or, for browsers, in a
 ``token`` query parameter (see ``service.live`` for the messages and close codes).
+
+``GET /`` (and ``/view/{id}`` for one session): the operator's live page (``service/web``): the fused cloud
+coloured by confidence, the low-confidence regions with their next views, a movable map slice, live counters.
+It is static and needs no token itself; it asks for one when the API answers 401.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
+import logging
 import math
 import secrets
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response, WebSocket
-from fastapi.responses import JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
@@ -44,9 +51,12 @@ from service.live import (
 from service.outputs import region_to_dict
 from service.sessions import Session, SessionBusy, SessionClosed, SessionManager, SessionNotFound
 from service.settings import Settings, points_options, station_tokens
+from service.web.vendor import THREE_VERSION, is_vendored
 
 LOCAL_STATION = "local"
 PROTOBUF = "application/x-protobuf"
+WEB_STATIC = Path(__file__).with_name("web") / "static"
+logger = logging.getLogger("scanfuse.app")
 
 
 class SourceSpec(BaseModel):
@@ -174,6 +184,37 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         response: Response = await call_next(request)
         return response
+
+    if not is_vendored():
+        logger.warning(
+            "the live page's JavaScript (three.js %s) is not vendored: / answers 503 until `make setup` or "
+            "`python -m service.web.vendor` is run",
+            THREE_VERSION,
+        )
+    app.mount("/static", StaticFiles(directory=WEB_STATIC), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def live_page() -> HTMLResponse:
+        """The operator's live page; it picks a session (the first running one by default)."""
+        return _page()
+
+    @app.get("/view/{session_id}", include_in_schema=False)
+    def live_page_of(session_id: str) -> HTMLResponse:
+        """The live page opened on one session (the page checks that it exists)."""
+        return _page()
+
+    @app.get("/sources")
+    def list_sources(who: Station) -> list[dict[str, Any]]:
+        """Sources a session can be started from without sending frames: the shipped recording (replayed once),
+        an OAK camera, synthetic scenes. Each is a ``source`` body for ``POST /sessions``."""
+        recording = str(settings.server.default_recording())
+        return [
+            {"label": "shipped recording (replay)", "source": {"kind": "recording", "path": recording}},
+            {"label": "OAK camera", "source": {"kind": "oak"}},
+            {"label": "synthetic sphere", "source": {"kind": "synthetic", "scene": "sphere", "frames": 60}},
+            {"label": "synthetic box", "source": {"kind": "synthetic", "scene": "box", "frames": 60}},
+            {"label": "frames pushed by the station", "source": {"kind": "push"}},
+        ]
 
     @app.get("/health")
     def health() -> dict[str, str]:
@@ -310,12 +351,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get("/sessions/{session_id}/cloud")
     def read_cloud(
         session: SessionDep,
-        format: Literal["json", "ply"] = "json",
+        format: Literal["json", "ply", "bin"] = "json",
         max_points: Annotated[int, Query(ge=1, le=5_000_000)] = 200_000,
     ) -> Response:
-        """The fused cloud: positions, normals, confidence, count (every n-th cell beyond max_points)."""
+        """The fused cloud: positions, normals, confidence, count (every n-th cell beyond max_points).
+
+        ``format=bin`` (what the live page draws): little-endian float32 rows ``x, y, z, confidence`` (16 bytes a
+        cell), with the headers ``X-Cells`` (cells in the cloud), ``X-Step`` (every n-th was kept) and
+        ``X-Voxel-Size`` (metres)."""
         snapshot = session.snapshot()
         step = max(1, math.ceil(len(snapshot) / max_points))
+        if format == "bin":
+            rows = np.empty((len(snapshot.positions[::step]), 4), dtype="<f4")
+            rows[:, :3] = snapshot.positions[::step]
+            rows[:, 3] = snapshot.confidence[::step]
+            headers = {"X-Cells": str(len(snapshot)), "X-Step": str(step), "X-Voxel-Size": f"{snapshot.voxel_size:g}"}
+            return Response(rows.tobytes(), media_type="application/octet-stream", headers=headers)
         if format == "ply":
             from ingest.ply import write_cloud_ply
 
@@ -351,7 +402,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         format: Literal["json", "npy", "png"] = "json",
     ) -> Response:
         """A plane slice of a map, normal along ``axis`` or ``normal``; confidence map: LARGER means LESS
-        confident. png: jet colours (red high, blue low), scaled to the slice's maximum."""
+        confident. png: jet colours (red high, blue low), scaled to the slice's maximum. Rows run along v (top
+        row +v), columns along u (see fusion.plane_points); the headers ``X-Slice-U``, ``X-Slice-V`` (x,y,z)
+        and ``X-Slice-Max`` (the value drawn red) place and scale it."""
         centre = _parse_vector(origin, 3, "origin")
         direction = {"x": [1.0, 0, 0], "y": [0, 1.0, 0], "z": [0, 0, 1.0]}[axis]
         if normal is not None:
@@ -361,13 +414,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         snapshot = session.snapshot()
         maps = cloud_maps_on_plane(snapshot, origin=centre, normal=direction, extent=extent, resolution=resolution)
         values = maps.likelihood if kind == "likelihood" else maps.confidence
+        headers = _slice_headers(maps.points, values)
         if format == "npy":
             buffer = io.BytesIO()
             np.save(buffer, values)
-            return Response(buffer.getvalue(), media_type="application/octet-stream")
+            return Response(buffer.getvalue(), media_type="application/octet-stream", headers=headers)
         if format == "png":
-            return Response(_png_of(values), media_type="image/png")
-        return JSONResponse({"kind": kind, "shape": list(values.shape), "values": values.tolist()})
+            return Response(_png_of(values), media_type="image/png", headers=headers)
+        return JSONResponse({"kind": kind, "shape": list(values.shape), "values": values.tolist()}, headers=headers)
 
     @app.post("/sessions/{session_id}/maps/{kind}/query")
     def query_map(session: SessionDep, kind: Literal["likelihood", "confidence"], body: QueryPoints) -> dict[str, Any]:
@@ -419,6 +473,18 @@ def _imgframe_to_frame(
     )
 
 
+def _page() -> HTMLResponse:
+    if not is_vendored():
+        return HTMLResponse(
+            "<!doctype html><title>scanfuse: set-up incomplete</title><h1>scanfuse: the page cannot load</h1>"
+            f"<p>Its JavaScript (three.js {THREE_VERSION}) is not vendored into the package. Run <code>make setup"
+            "</code> or <code>python -m service.web.vendor</code> (it fetches the pinned npm tarball once), then "
+            "reload.</p>",
+            status_code=503,
+        )
+    return HTMLResponse((WEB_STATIC / "index.html").read_text(encoding="utf-8"))
+
+
 def _png_of(values: np.ndarray) -> bytes:
     """(H, W) values as a jet-coloured PNG, first row at the top."""
     from matplotlib import colormaps
@@ -430,6 +496,18 @@ def _png_of(values: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(rgb).save(buffer, format="PNG")
     return buffer.getvalue()
+
+
+def _slice_headers(points: np.ndarray, values: np.ndarray) -> dict[str, str]:
+    """X-Slice-U/V: the unit axes of an (H, W, 3) slice's columns and rows (top row +v); X-Slice-Max."""
+    u = points[0, -1] - points[0, 0]
+    v = points[0, 0] - points[-1, 0]
+    u, v = u / (np.linalg.norm(u) or 1.0), v / (np.linalg.norm(v) or 1.0)
+    return {
+        "X-Slice-U": ",".join(f"{c:.6f}" for c in u),
+        "X-Slice-V": ",".join(f"{c:.6f}" for c in v),
+        "X-Slice-Max": f"{float(values.max()) if values.size else 0.0:.6g}",
+    }
 
 
 def _parse_vector(text: str, count: int, name: str) -> list[float]:

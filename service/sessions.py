@@ -206,6 +206,7 @@ class Session:
             "frames_rejected": rejected,
             "points": points,
             "cells": len(snapshot),
+            "voxel_size_m": snapshot.voxel_size,
             "mean_confidence": float(confidence.mean()) if len(snapshot) else None,
             "queue_depth": self.queue_depth,
         }

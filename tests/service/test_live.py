@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -21,43 +17,21 @@ from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.live import LiveHubs, LiveOptions, stream
 from service.sessions import SessionManager
-from tests.service.test_server import ALPHA, BETA, call, frame_query, free_port, png16
+from tests.service.test_server import ALPHA, BETA, call, frame_query, png16, running_server
 
 pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    port = free_port()
     folder = tmp_path_factory.mktemp("live")
-    log_path = folder / "serve.log"
-    script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
-    assert script is not None
     env = {
-        **os.environ,
         "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
         "SCANFUSE_SERVER__QUEUE_SIZE": "32",
         "SCANFUSE_DATA_DIR": str(folder / "data"),
     }
-    with log_path.open("w") as log:
-        process = subprocess.Popen(
-            [script, "serve", "--port", str(port), "--no-default-session"], env=env, stdout=log, stderr=log
-        )
-        base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if call("GET", f"{base}/health")[0] == 200:
-                    break
-            except OSError:
-                pass
-            if process.poll() is not None or time.monotonic() > deadline:
-                process.kill()
-                raise RuntimeError(f"scanfuse serve did not come up: {log_path.read_text()}")
-            time.sleep(0.2)
+    with running_server(folder / "serve.log", env, "--no-default-session") as base:
         yield base
-        process.terminate()
-        process.wait(timeout=20)
 
 
 @pytest.fixture(scope="module")

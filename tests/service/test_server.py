@@ -14,6 +14,8 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,42 +35,44 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+@contextmanager
+def running_server(log_path: Path, env: dict[str, str], *args: str) -> Iterator[str]:
+    """A real `scanfuse serve --port <free port> *args` with ``env`` added to the environment, from when /health
+    answers until the block ends; yields its base URL. Its output goes to ``log_path``."""
     port = free_port()
-    log_path = tmp_path_factory.mktemp("server") / "serve.log"
-    log = log_path.open("w")
     script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
     assert script is not None
+    with log_path.open("w") as log:
+        command = [script, "serve", "--port", str(port), *args]
+        process = subprocess.Popen(command, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT)
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if call("GET", f"{base}/health")[0] == 200:
+                    break
+            except OSError:
+                pass
+            if process.poll() is not None or time.monotonic() > deadline:
+                process.kill()
+                raise RuntimeError(f"scanfuse serve did not come up: {log_path.read_text()}")
+            time.sleep(0.2)
+        try:
+            yield base
+        finally:
+            process.terminate()
+            process.wait(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     env = {
-        **os.environ,
         "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
         "SCANFUSE_SERVER__MAX_FRAME_BYTES": "2000000",
         "SCANFUSE_DATA_DIR": str(tmp_path_factory.mktemp("data")),
     }
-    process = subprocess.Popen(
-        [script, "serve", "--port", str(port), "--no-default-session"],
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if call("GET", f"{base}/health")[0] == 200:
-                break
-        except OSError:
-            pass
-        if process.poll() is not None or time.monotonic() > deadline:
-            process.kill()
-            log.close()
-            raise RuntimeError(f"scanfuse serve did not come up: {log_path.read_text()}")
-        time.sleep(0.2)
-    yield base
-    process.terminate()
-    process.wait(timeout=20)
-    log.close()
+    with running_server(tmp_path_factory.mktemp("server") / "serve.log", env, "--no-default-session") as base:
+        yield base
 
 
 def call(
@@ -339,3 +343,54 @@ def test_oversize_json_bodies_are_refused_before_they_are_read(server: str) -> N
     big = {"points": [[0.0, 0.0, 0.0]] * 120_000}  # ~2.4 MB of JSON, over this server's 2 MB limit
     status, answer = call("POST", f"{server}/sessions/anything/maps/likelihood/query", token=ALPHA, body=big)
     assert status == 413 and "exceeds the limit" in json.dumps(answer)
+
+
+def test_what_the_live_page_reads_binary_cloud_slice_axes_sources(server: str, pushed: tuple[str, list[Any]]) -> None:
+    session, _ = pushed
+    status, cloud = call("GET", f"{server}/sessions/{session}/cloud?max_points=4000", token=ALPHA)
+    request = urllib.request.Request(
+        f"{server}/sessions/{session}/cloud?max_points=4000&format=bin", headers={"Authorization": f"Bearer {ALPHA}"}
+    )
+    with urllib.request.urlopen(request, timeout=60) as response:
+        rows = np.frombuffer(response.read(), dtype="<f4").reshape(-1, 4)
+        headers = response.headers
+    assert int(headers["X-Cells"]) == cloud["cells"] and int(headers["X-Step"]) == cloud["step"]
+    assert float(headers["X-Voxel-Size"]) == call("GET", f"{server}/sessions/{session}", token=ALPHA)[1]["voxel_size_m"]
+    np.testing.assert_allclose(rows[:, :3], cloud["positions"], atol=1e-5)
+    np.testing.assert_allclose(rows[:, 3], cloud["confidence"], atol=1e-4)
+
+    centre = ",".join(f"{v:.4f}" for v in rows[len(rows) // 2, :3])
+    request = urllib.request.Request(
+        f"{server}/sessions/{session}/maps/likelihood?origin={centre}&normal=1,1,0&extent=0.4&resolution=16&format=npy",
+        headers={"Authorization": f"Bearer {ALPHA}"},
+    )
+    with urllib.request.urlopen(request, timeout=60) as response:
+        values = np.load(io.BytesIO(response.read()))
+        u = np.array(response.headers["X-Slice-U"].split(","), dtype=float)
+        v = np.array(response.headers["X-Slice-V"].split(","), dtype=float)
+        top = float(response.headers["X-Slice-Max"])
+    from fusion import plane_points
+
+    points = plane_points([float(c) for c in centre.split(",")], [1, 1, 0], extent=0.4, resolution=16)
+    assert np.allclose(points[0, 1] - points[0, 0], u * 0.4 / 16, atol=1e-6)  # columns run along u
+    assert np.allclose(points[0, 0] - points[1, 0], v * 0.4 / 16, atol=1e-6)  # rows run down from +v
+    assert np.allclose(np.cross(u, v), np.array([1, 1, 0]) / np.sqrt(2), atol=1e-5)  # u x v = the normal
+    assert top == pytest.approx(float(values.max()), rel=1e-5) and top > 0
+
+    status, sources = call("GET", f"{server}/sources", token=ALPHA)
+    assert status == 200 and {s["source"]["kind"] for s in sources} >= {"recording", "oak", "synthetic", "push"}
+    assert call("GET", f"{server}/sources")[0] == 401
+    recording = next(s["source"] for s in sources if s["source"]["kind"] == "recording")
+    assert os.path.isdir(recording["path"])
+
+
+def test_the_live_page_and_its_vendored_javascript_are_served_without_a_cdn(server: str) -> None:
+    status, page = call("GET", f"{server}/")
+    assert status == 200 and b"/static/app.js" in page and b"importmap" in page
+    assert b"http://" not in page and b"https://" not in page  # nothing from the internet
+    assert call("GET", f"{server}/view/some-session")[1] == page
+    for path in ("app.js", "style.css", "vendor/three.module.min.js", "vendor/three.core.min.js"):
+        status, body = call("GET", f"{server}/static/{path}")
+        assert status == 200 and len(body) > 1000, path
+    status, script = call("GET", f"{server}/static/app.js")
+    assert b"https://" not in script and b"from 'three'" in script

@@ -1,0 +1,214 @@
+"""The operator's live page in headless Chromium (Debian's, driven by Playwright) against a real `scanfuse serve`
+replaying the shipped recording. A screenshot is left in out/test-artifacts/live-page.png."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from playwright.sync_api import Browser, ConsoleMessage, Page, sync_playwright
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+from tests.service.test_server import ALPHA, call, running_server
+
+pytestmark = pytest.mark.timeout(300)
+ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
+# Debian's chromium has no GPU here: WebGL runs on SwiftShader, which Chromium wants enabled explicitly.
+CHROMIUM_ARGS = ["--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--disable-dev-shm-usage"]
+
+
+def chromium_path() -> str:
+    path = os.environ.get("SCANFUSE_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        pytest.fail(
+            "no chromium for the browser tests: `make test` installs Debian's with apt-get when root; "
+            "otherwise run `sudo apt-get install chromium` (or set SCANFUSE_CHROMIUM to a Chromium binary)"
+        )
+    return path
+
+
+@pytest.fixture(scope="module")
+def replaying_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """`scanfuse serve` with its default session: the shipped recording replayed in a loop (station alpha)."""
+    env = {"SCANFUSE_TOKENS": f"alpha={ALPHA}", "SCANFUSE_DATA_DIR": str(tmp_path_factory.mktemp("data"))}
+    with running_server(tmp_path_factory.mktemp("page-server") / "serve.log", env) as base:
+        yield base
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with sync_playwright() as playwright:
+        launched = playwright.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+        yield launched
+        launched.close()
+
+
+class ConsoleLog:
+    """Console errors and uncaught exceptions of a page."""
+
+    def __init__(self, page: Page) -> None:
+        self.errors: list[str] = []
+        page.on("console", self._console)
+        page.on("pageerror", lambda error: self.errors.append(f"uncaught: {error}"))
+
+    def _console(self, message: ConsoleMessage) -> None:
+        if message.type in ("error", "warning") and "GPU stall due to ReadPixels" not in message.text:
+            self.errors.append(f"{message.type}: {message.text}")
+
+
+@pytest.fixture(scope="module")
+def live(browser: Browser, replaying_server: str) -> Iterator[tuple[Page, ConsoleLog]]:
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    log = ConsoleLog(page)
+    page.goto(f"{replaying_server}/?token={ALPHA}")
+    yield page, log
+    page.close()
+
+
+def counter(page: Page, name: str) -> float:
+    text = page.inner_text(f"#count-{name}").replace(",", "").replace("\N{EN DASH}", "nan")
+    return float(text)
+
+
+def wait_for(page: Page, expression: str, timeout_s: float = 120) -> Any:
+    """Wait until ``expression`` holds in the page; on a timeout, fail with what the page's state was."""
+    try:
+        return page.wait_for_function(expression, timeout=timeout_s * 1000).json_value()
+    except PlaywrightTimeout:
+        seen = page.evaluate(
+            "() => window.scanfuse && JSON.stringify({debug: window.scanfuse.debug, session: window.scanfuse.state"
+            ".sessionId, state: window.scanfuse.state.sessionState, counters: window.scanfuse.state.counters, "
+            "banner: document.getElementById('banner').textContent})"
+        )
+        pytest.fail(f"timed out after {timeout_s} s waiting for {expression}; the page: {seen}")
+
+
+def test_the_page_loads_and_the_point_count_shown_rises(live: tuple[Page, ConsoleLog]) -> None:
+    page, log = live
+    assert page.title() == "scanfuse: live scan"
+    wait_for(page, "() => Number(document.getElementById('count-points').textContent.replace(/,/g, '')) > 0")
+    first = counter(page, "points")
+    wait_for(page, f"() => Number(document.getElementById('count-points').textContent.replace(/,/g, '')) > {first}")
+    assert counter(page, "points") > first and counter(page, "frames") >= 1
+    wait_for(page, "() => window.scanfuse.debug.cloudPointsDrawn > 1000")
+    assert 0 < counter(page, "confidence") <= 1
+    assert page.inner_text("#session-state") == "running"
+    assert log.errors == []
+
+
+def test_updates_are_coalesced_and_a_screenshot_is_saved(live: tuple[Page, ConsoleLog]) -> None:
+    page, log = live
+    wait_for(page, "() => window.scanfuse.debug.sliceRenders > 0 && window.scanfuse.state.regions.size > 0")
+    start = page.evaluate("() => ({...window.scanfuse.debug, t: performance.now()})")
+    page.wait_for_timeout(4000)
+    end = page.evaluate("() => ({...window.scanfuse.debug, t: performance.now()})")
+    seconds = (end["t"] - start["t"]) / 1000
+    frames = end["frameMessages"] - start["frameMessages"]
+    fetches = end["cloudFetches"] - start["cloudFetches"]
+    assert frames > 0, "the replay should keep sending frame messages"
+    assert fetches <= seconds / 0.7 + 1  # the cloud is re-fetched at most every 700 ms, whatever the frame rate
+    # one ack per delivered update (+1: the ack of a message that came just before the start)
+    assert end["acks"] - start["acks"] <= end["messages"] - start["messages"] + 1
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    shot = ARTIFACTS / "live-page.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000
+    drawn = page.evaluate("() => window.scanfuse.litFraction()")
+    assert drawn > 0.02  # the cloud is on the canvas, not a blank background
+    assert log.errors == []
+
+
+def test_regions_are_listed_by_rank_and_a_click_moves_the_camera_to_the_next_view(
+    live: tuple[Page, ConsoleLog],
+) -> None:
+    page, log = live
+    wait_for(page, "() => document.querySelectorAll('#region-list li').length > 0")
+    regions = page.evaluate("() => window.scanfuse.regionIds().map((id) => window.scanfuse.state.regions.get(id))")
+    gains = [r["gain"] for r in regions]
+    assert gains == sorted(gains, reverse=True) and len(regions) <= 50
+    items = page.locator("#region-list li")
+    assert items.count() == len(regions) and counter(page, "regions") >= len(regions)
+    first_text = items.nth(0).inner_text()
+    assert regions[0]["kind"] in first_text and "cm²" in first_text
+
+    before = page.evaluate("() => window.scanfuse.camera()")
+    target_id = regions[min(1, len(regions) - 1)]["id"]
+    page.locator(f"#region-list li[data-region-id='{target_id}']").click()
+    wait_for(page, f"() => window.scanfuse.state.lastSelection?.id === {target_id}")
+    wait_for(page, "() => !window.scanfuse.camera().moving")  # it moves there over 600 ms
+    after = page.evaluate("() => window.scanfuse.camera()")
+    chosen = page.evaluate("() => window.scanfuse.state.lastSelection")
+    assert np.linalg.norm(np.subtract(after["position"], before["position"])) > 1e-3
+    np.testing.assert_allclose(after["position"], chosen["position"], atol=1e-3)
+    np.testing.assert_allclose(after["target"], chosen["target"], atol=1e-3)
+    # the view chosen is the region's suggested one (regions are refined as frames come: allow for that)
+    region = page.evaluate(f"() => window.scanfuse.state.regions.get({target_id})")
+    if region is not None:
+        assert np.linalg.norm(np.subtract(chosen["target"], region["next_view"]["target"])) < 0.25
+    assert page.locator("#region-list li.selected").get_attribute("data-region-id") == str(target_id)
+    assert log.errors == []
+
+
+def test_a_slice_image_renders_and_follows_the_controls(live: tuple[Page, ConsoleLog]) -> None:
+    page, log = live
+    wait_for(page, "() => window.scanfuse.debug.sliceRenders > 0")
+    assert page.evaluate("() => document.getElementById('slice-image').width") == 128
+    colours = page.evaluate(
+        """() => { const c = document.getElementById('slice-image');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; const seen = new Set();
+        for (let i = 0; i < d.length; i += 4) seen.add((d[i] << 16) | (d[i + 1] << 8) | d[i + 2]);
+        return seen.size; }"""
+    )
+    assert colours > 10  # a map, not a flat image
+    renders = page.evaluate("() => window.scanfuse.debug.sliceRenders")
+    page.select_option("#slice-kind", "confidence")
+    page.locator("#slice-elevation").fill("60")
+    wait_for(page, "() => document.getElementById('slice-info').textContent.startsWith('confidence')")
+    wait_for(page, f"() => window.scanfuse.debug.sliceRenders > {renders}")
+    assert page.evaluate("() => window.scanfuse.debug.lastSliceMax") > 0
+    assert log.errors == []
+
+
+def test_start_and_stop_a_capture_from_the_page(live: tuple[Page, ConsoleLog], replaying_server: str) -> None:
+    page, log = live
+    page.select_option("#source-picker", label="synthetic sphere")
+    before = {s["id"] for s in call("GET", f"{replaying_server}/sessions", token=ALPHA)[1]}
+    shown = page.evaluate("() => window.scanfuse.state.sessionId")
+    page.click("#start-capture")
+    wait_for(page, f"() => window.scanfuse.state.sessionId !== '{shown}'")
+    created = {s["id"] for s in call("GET", f"{replaying_server}/sessions", token=ALPHA)[1]} - before
+    assert len(created) == 1
+    (session_id,) = created
+    wait_for(page, f"() => window.scanfuse.state.sessionId === '{session_id}'")
+    wait_for(page, "() => window.scanfuse.debug.cloudPointsDrawn > 100 && window.scanfuse.state.counters.frames > 0")
+    assert page.url.split("?")[0].endswith(f"/view/{session_id}")
+    wait_for(page, f"() => document.getElementById('session-picker').value === '{session_id}'")
+    if page.inner_text("#session-state") == "running":
+        page.click("#stop-capture")
+    wait_for(page, "() => ['stopped', 'stopping'].includes(document.getElementById('session-state').textContent)")
+    status = call("GET", f"{replaying_server}/sessions/{session_id}", token=ALPHA)[1]
+    assert status["state"] in ("stopped", "stopping")
+    assert log.errors == []
+
+
+def test_a_page_opened_on_a_session_shows_it_and_asks_for_a_token(browser: Browser, replaying_server: str) -> None:
+    sessions = call("GET", f"{replaying_server}/sessions", token=ALPHA)[1]
+    default = next(s for s in sessions if s["source"]["kind"] == "recording")
+    page = browser.new_page()
+    try:
+        page.goto(f"{replaying_server}/view/{default['id']}")  # no token: the page asks for one
+        page.wait_for_selector("#token-box:not([hidden])")
+        page.fill("#token-input", ALPHA)
+        page.click("#token-form button")
+        wait_for(page, f"() => window.scanfuse.state.sessionId === '{default['id']}'")
+        wait_for(page, "() => window.scanfuse.state.counters.points > 0")
+        wait_for(page, f"() => document.getElementById('session-picker').value === '{default['id']}'")
+        page.goto(f"{replaying_server}/view/no-such-session?token={ALPHA}")
+        wait_for(page, "() => document.getElementById('banner').textContent.includes('no-such-session')")
+    finally:
+        page.close()
