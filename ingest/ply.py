@@ -345,6 +345,27 @@ def read_ply_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int
     return vertices, np.ascontiguousarray(faces)
 
 
+def write_ply_mesh(path: str | Path, vertices: ArrayLike, faces: ArrayLike, *, comment: str = "") -> None:
+    """Write a triangle mesh as binary little-endian PLY: float32 x y z per vertex, then ``vertex_indices`` lists
+    (uchar count, int32 indices) per face, the layout :func:`read_ply_mesh` reads. ValueError (before writing
+    anything) on wrong shapes, NaN/inf vertices or face indices outside the vertices."""
+    verts = _float_array(vertices, "vertices", (-1, 3))
+    tri = np.asarray(faces)
+    if tri.ndim != 2 or tri.shape[1] != 3 or not np.issubdtype(tri.dtype, np.integer):
+        raise ValueError(f"faces must be an integer (F, 3) array, got {tri.dtype} of shape {tri.shape}")
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(verts)):
+        raise ValueError(f"faces must index the {len(verts)} vertices")
+    record = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+    table = np.empty(len(tri), dtype=record)
+    table["n"] = 3
+    table["i"] = tri
+    lines = ["ply", "format binary_little_endian 1.0"] + [f"comment {c}" for c in comment.splitlines() if c]
+    lines += [f"element vertex {len(verts)}", "property float x", "property float y", "property float z"]
+    lines += [f"element face {len(tri)}", "property list uchar int vertex_indices", "end_header"]
+    header = ("\n".join(lines) + "\n").encode("ascii")
+    Path(path).write_bytes(header + verts.astype("<f4").tobytes() + table.tobytes())
+
+
 def _group(path: Path, columns: dict[str, NDArray[np.float64]], names: tuple[str, ...], what: str) -> Any:
     present = [name for name in names if name in columns]
     if not present:

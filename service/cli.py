@@ -13,7 +13,7 @@ from pathlib import Path
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="scanfuse", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
-    figures = commands.add_parser("figures", help="write PNG reproductions of the paper's Figures 3-7")
+    figures = commands.add_parser("figures", help="write PNG reproductions of the paper's Figures 3-8 and 10")
     figures.add_argument("--out", type=Path, default=None, help="output folder (default: $SCANFUSE_OUT_DIR/figures)")
     figures.add_argument("--scale", type=float, default=None, help="global scale of Eq. 11 (default 1.5)")
 
@@ -57,6 +57,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     inspect.add_argument("--frames", type=int, default=None, help="stop after this many frames")
 
+    resample = commands.add_parser(
+        "resample", help="re-sample a 3D cloud where the confidence says (Sec. 6.1): fewer or more points"
+    )
+    resample.add_argument("input", type=Path, help="PLY cloud to read (x y z; other properties kept where known)")
+    resample.add_argument("output", type=Path, help="PLY cloud to write (scanfuse's cloud layout)")
+    resample.add_argument("--target", type=int, default=None, help="points to end with (below or above the input's)")
+    resample.add_argument(
+        "--max-variation", type=float, default=None,
+        help="error bound on the surface variation lambda_i in (0, 1/3]: remove while no lambda_i rises above it "
+        "(or, with --up, insert until none is above it)",
+    )  # fmt: skip
+    resample.add_argument("--up", action="store_true", help="with --max-variation alone: insert instead of remove")
+    resample.add_argument("--scale", type=float, default=1.5, help="global scale of Eq. 11 (default 1.5)")
+
+    reconstruct = commands.add_parser(
+        "reconstruct", help="watertight triangle mesh from a 3D cloud by geodesic active contours (Sec. 6.3)"
+    )
+    reconstruct.add_argument("input", type=Path, help="PLY cloud to read (x y z)")
+    reconstruct.add_argument("output", type=Path, help="PLY mesh to write (vertices and triangles)")
+    reconstruct.add_argument("--resolution", type=int, default=128, help="grid cells along the longest side")
+    reconstruct.add_argument("--scale", type=float, default=1.5, help="kernel width in voxels (Eq. 11, default 1.5)")
+    reconstruct.add_argument("--iterations", type=int, default=300, help="at most this many level-set steps")
+
     record = commands.add_parser("record", help="record depth from a connected OAK with DepthAI's RecordMessage")
     record.add_argument("--out", type=Path, required=True, help="recording folder to create")
     record.add_argument("--frames", type=int, default=None, help="stop after this many frames")
@@ -87,6 +110,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _replay(args)
     if args.command == "merge":
         return _merge(args)
+    if args.command == "resample":
+        return _resample(args)
+    if args.command == "reconstruct":
+        return _reconstruct(args)
     if args.command == "record":
         return _record(args)
     if args.command == "convert":
@@ -106,7 +133,7 @@ def _figures(args: argparse.Namespace) -> int:
         sys.stderr.write(f"scanfuse figures: --scale must be positive, got {scale}\n")
         return 2
     start = time.perf_counter()
-    sys.stdout.write(f"scanfuse figures: writing 5 figures into {out}/\n")
+    sys.stdout.write(f"scanfuse figures: writing 7 figures into {out}/\n")
 
     def report(path: str) -> None:
         sys.stdout.write(f"  wrote {path}\n")
@@ -366,6 +393,151 @@ def _merge(args: argparse.Namespace) -> int:
     sys.stdout.write(
         f"done: {len(scans)} scans -> {len(snapshot)} fused points {weighting} in {args.out.resolve()} "
         f"({time.perf_counter() - start:.1f} s)\n"
+    )
+    return 0
+
+
+class _Fraction:
+    """Progress of one long computation on stderr: a rewritten line on a terminal, else a line per 10%."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.start = time.perf_counter()
+        self.shown = -1
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, fraction: float) -> None:
+        percent = int(100 * min(max(fraction, 0.0), 1.0))
+        step = percent if self.tty else percent // 10 * 10
+        if step <= self.shown:
+            return
+        self.shown = step
+        line = f"{self.label}: {step:3d}% ({time.perf_counter() - self.start:.1f} s)"
+        sys.stderr.write(("\r" + line) if self.tty else line + "\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.tty and self.shown >= 0:
+            sys.stderr.write("\n")
+
+
+def _resample(args: argparse.Namespace) -> int:
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    import fusion
+    from ingest import IngestError
+    from ingest.ply import read_cloud_ply, write_cloud_ply
+
+    name = "scanfuse resample"
+    if args.target is None and args.max_variation is None:
+        sys.stderr.write(f"{name}: give --target N (points to end with) or --max-variation\n")
+        return 2
+    if args.target is not None and args.target < 1:
+        sys.stderr.write(f"{name}: --target must be a positive number of points, got {args.target}\n")
+        return 2
+    if args.max_variation is not None and not 0 < args.max_variation <= 1 / 3:
+        sys.stderr.write(f"{name}: --max-variation must lie in (0, 1/3], got {args.max_variation}\n")
+        return 2
+    if not args.scale > 0:
+        sys.stderr.write(f"{name}: --scale must be positive, got {args.scale}\n")
+        return 2
+    start = time.perf_counter()
+    try:
+        cloud = read_cloud_ply(args.input)
+    except IngestError as exc:
+        sys.stderr.write(f"{name}: {exc}\n")
+        return 1
+    count = len(cloud)
+    up = args.up if args.target is None else args.target > count
+    sys.stdout.write(f"{name}: {args.input} ({count} points) -> {args.output}\n")
+    progress = _Fraction(name)
+    try:
+        options = {"target": args.target, "max_variation": args.max_variation, "scale": args.scale}
+        if args.target == count:
+            result_points = cloud.points
+            fits = fusion.analyze(cloud.points, scale=args.scale)
+        else:
+            run = fusion.upsample if up else fusion.downsample
+            result = run(cloud.points, progress=progress, **options)
+            result_points, fits = result.points, result.fits
+    except ValueError as exc:
+        progress.close()
+        sys.stderr.write(f"{name}: {args.input}: {exc}\n")
+        return 1
+    progress.close()
+    # Kept points keep their properties; inserted ones take those of their nearest input point.
+    _, source = cKDTree(cloud.points).query(result_points)
+    covariances = np.zeros((count, 3, 3)) if cloud.covariances is None else cloud.covariances
+    fidelity = np.ones(count) if cloud.fidelity is None else cloud.fidelity
+    observed = np.ones(count) if cloud.count is None else cloud.count
+    try:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        write_cloud_ply(
+            args.output,
+            result_points,
+            normals=fits.normals,
+            confidence=fits.confidence,
+            fidelity=fidelity[source],
+            count=observed[source],
+            covariances=covariances[source],
+            comment=f"scanfuse resample of {args.input.name}: confidence = 1 - 3 lambda_i of the re-sampled cloud",
+        )
+    except OSError as exc:
+        sys.stderr.write(f"{name}: cannot write {args.output}: {exc}\n")
+        return 1
+    sys.stdout.write(
+        f"done: {count} -> {len(result_points)} points, largest lambda {float(fits.variation.max()):.4f}, "
+        f"{time.perf_counter() - start:.1f} s -> {args.output.resolve()}\n"
+    )
+    return 0
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
+    import fusion
+    from ingest import IngestError
+    from ingest.ply import read_cloud_ply, write_ply_mesh
+
+    name = "scanfuse reconstruct"
+    if args.resolution < 8 or args.resolution > 1024:
+        sys.stderr.write(f"{name}: --resolution must lie in 8..1024, got {args.resolution}\n")
+        return 2
+    if not args.scale > 0:
+        sys.stderr.write(f"{name}: --scale must be positive, got {args.scale}\n")
+        return 2
+    if args.iterations < 1:
+        sys.stderr.write(f"{name}: --iterations must be positive, got {args.iterations}\n")
+        return 2
+    start = time.perf_counter()
+    try:
+        cloud = read_cloud_ply(args.input)
+    except IngestError as exc:
+        sys.stderr.write(f"{name}: {exc}\n")
+        return 1
+    sys.stdout.write(f"{name}: {args.input} ({len(cloud)} points) -> {args.output}, {args.resolution} cells\n")
+    progress = _Fraction(name)
+    try:
+        vertices, faces = fusion.reconstruct_mesh(
+            cloud.points,
+            resolution=args.resolution,
+            scale=args.scale,
+            iterations=args.iterations,
+            progress=progress,
+        )
+    except ValueError as exc:
+        progress.close()
+        sys.stderr.write(f"{name}: {args.input}: {exc}\n")
+        return 1
+    progress.close()
+    try:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        write_ply_mesh(args.output, vertices, faces, comment=f"scanfuse reconstruct of {args.input.name}")
+    except OSError as exc:
+        sys.stderr.write(f"{name}: cannot write {args.output}: {exc}\n")
+        return 1
+    sys.stdout.write(
+        f"done: {len(vertices)} vertices, {len(faces)} triangles, watertight, "
+        f"{time.perf_counter() - start:.1f} s -> {args.output.resolve()}\n"
     )
     return 0
 

@@ -1,8 +1,10 @@
-"""``scanfuse figures``: PNG reproductions of the paper's Figures 3-7 from our own maps.
+"""``scanfuse figures``: PNG reproductions of the paper's Figures 3-8 and 10 from our own maps.
 
 The 2D figures use a seeded synthetic closed curve with a narrow waist (two sheets that come close),
 uneven sampling and one noisy section, the situations the paper's figures illustrate. Figure 5 uses a
 sparse real scan: every 20th point of the Stanford Bunny scan bun000 (shipped, see ingest/samples).
+Figure 8 up-samples the same curve, given exactly, in successive steps (Sec. 6.1); Figure 10 reconstructs it
+from noisy samples with a geodesic active contour grown from a circle in the middle (Sec. 6.3).
 Colours as in the paper: jet, red = high, blue = low.
 """
 
@@ -41,6 +43,37 @@ def paper_curve(*, count: int = 160, noise: float = 0.03, seed: int = 7) -> tupl
     return pts, sd
 
 
+def curve_point(t: FloatArray) -> FloatArray:
+    """Points (M, 2) of the noise-free curve of :func:`paper_curve` at parameters t (M,)."""
+    return np.stack([1.6 * np.cos(t), np.sin(t) * (0.22 + 0.78 * np.cos(t) ** 2)], axis=1)
+
+
+def closest_on_curve(x: FloatArray, *, samples: int = 20000) -> FloatArray:
+    """The nearest of ``samples`` points densely spread along the noise-free curve, for each row of x (M, 2)."""
+    from scipy.spatial import cKDTree
+
+    dense = curve_point(np.linspace(0.0, 2 * math.pi, samples, endpoint=False))
+    _, nearest = cKDTree(dense).query(x)
+    out: FloatArray = dense[nearest]
+    return out
+
+
+def upsampling_steps(
+    *, start: int = 40, steps: int = 4, growth: float = 1.6, scale: float = 1.5, k: int = 8, cutoff: float = 3.0
+) -> list[fusion.LocalFits]:
+    """Fig. 8's sequence: ``start`` samples of the exact curve (even in t), up-sampled ``steps - 1`` times by
+    ``growth`` with ``fusion.upsample``, new points moved onto the given curve. Returns the fits of each step."""
+    pts = curve_point(np.linspace(0.0, 2 * math.pi, start, endpoint=False))
+    fits = [fusion.analyze(pts, scale=scale, k=k, cutoff=cutoff)]
+    for _ in range(steps - 1):
+        target = round(growth * fits[-1].count)
+        result = fusion.upsample(
+            fits[-1].points, target=target, project=closest_on_curve, scale=scale, k=k, cutoff=cutoff
+        )
+        fits.append(result.fits)
+    return fits
+
+
 def write_all(
     out_dir: Path, *, scale: float = 1.5, k: int = 8, cutoff: float = 3.0, progress: Callable[[str], None] | None = None
 ) -> list[Path]:
@@ -52,6 +85,8 @@ def write_all(
         ("fig5-bunny-slices.png", lambda p: figure_bunny_slices(p, scale=scale, k=k, cutoff=cutoff)),
         ("fig6-noise.png", lambda p: figure_noise(p, scale=scale, k=k, cutoff=cutoff)),
         ("fig7-scale-space.png", lambda p: figure_scale_space(p, k=k, cutoff=cutoff)),
+        ("fig8-upsampling.png", lambda p: figure_upsampling(p, scale=scale, k=k, cutoff=cutoff)),
+        ("fig10-active-contour.png", lambda p: figure_active_contour(p, scale=scale, k=k, cutoff=cutoff)),
     ]
     written = []
     for name, make in jobs:
@@ -224,6 +259,73 @@ def figure_bunny_slices(path: Path, *, scale: float, k: int, cutoff: float) -> N
             ax.set_title(title, fontsize=9)
             ax.set_xticks([])
             ax.set_yticks([])
+
+
+def figure_upsampling(path: Path, *, scale: float, k: int, cutoff: float) -> None:
+    """Fig. 8: successive up-sampling where the confidence is low (top), the confidence map C_P of each (bottom)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    all_fits = upsampling_steps(scale=scale, k=k, cutoff=cutoff)
+    fig, axes = plt.subplots(2, len(all_fits), figsize=(3.6 * len(all_fits), 4.4), squeeze=False)
+    try:
+        for col, fits in enumerate(all_fits):
+            maps, extent = _grid_maps(fits, fits.points)
+            top = axes[0][col]
+            top.scatter(fits.points[:, 0], fits.points[:, 1], s=5, c=fits.variation, cmap=COLORMAP, linewidths=0)
+            top.set_xlim(extent[0], extent[1])
+            top.set_ylim(extent[2], extent[3])
+            top.set_aspect("equal")
+            top.set_xticks([])
+            top.set_yticks([])
+            top.set_title(f"{fits.count} points (colour: lambda_i)", fontsize=9)
+            _show(axes[1][col], maps.confidence, extent, "confidence map C_P (Eq. 6), red = low confidence")
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+    finally:
+        plt.close(fig)
+
+
+def noisy_curve(*, count: int = 300, noise: float = 0.03, seed: int = 5) -> FloatArray:
+    """Fig. 10's input: the curve of :func:`paper_curve`, sampled without its own noise, plus Gaussian noise."""
+    clean, _ = paper_curve(count=count, noise=0.0)
+    noisy: FloatArray = clean + np.random.default_rng(seed).normal(scale=noise, size=clean.shape)
+    return noisy
+
+
+def active_contour_reconstruction(*, scale: float = 1.5, k: int = 8, cutoff: float = 3.0) -> fusion.CurveReconstruction:
+    """Fig. 10's reconstruction: a circle of radius 0.15 in the middle inflated (balloon -0.25) on F_P."""
+    return fusion.reconstruct_curve(
+        noisy_curve(),
+        scale=scale,
+        k=k,
+        cutoff=cutoff,
+        initial=lambda x: np.linalg.norm(x, axis=-1) < 0.15,
+        balloon=-0.25,
+        iterations=4000,
+        record_every=150,
+    )
+
+
+def figure_active_contour(path: Path, *, scale: float, k: int, cutoff: float) -> None:
+    """Fig. 10: noisy input, its likelihood map, and the evolving contour from a circle in the middle."""
+    pts = noisy_curve()
+    result = active_contour_reconstruction(scale=scale, k=k, cutoff=cutoff)
+    grid = result.grid
+    extent = [float(grid[0, 0, 0]), float(grid[-1, -1, 0]), float(grid[0, 0, 1]), float(grid[-1, -1, 1])]
+    with _figure(path, 3) as (_, axes):
+        _dots(axes[0], pts)
+        axes[0].set_title(f"noisy input, {len(pts)} points", fontsize=9)
+        axes[0].set_aspect("equal")
+        _show(axes[1], result.likelihood, extent, "likelihood map F_P (Eq. 5)")
+        _show(axes[2], result.likelihood, extent, "geodesic active contour, from the circle in the middle")
+        for phi in result.level_set.history:
+            for line in fusion.contour_polylines(phi, grid):
+                axes[2].plot(line[:, 0], line[:, 1], color="w", linewidth=0.6)
+        for line in result.polylines:
+            axes[2].plot(line[:, 0], line[:, 1], color="r", linewidth=1.4)
 
 
 def _subset(fits: fusion.LocalFits, rows: NDArray[np.intp]) -> fusion.LocalFits:

@@ -16,17 +16,19 @@ def _scanfuse() -> str:
     return str(exe) if exe.exists() else (shutil.which("scanfuse") or "scanfuse")
 
 
-def test_figures_command_writes_the_five_figures(tmp_path: Path) -> None:
+def test_figures_command_writes_the_seven_figures(tmp_path: Path) -> None:
     out = tmp_path / "figs"
     run = subprocess.run([_scanfuse(), "figures", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     names = sorted(p.name for p in out.glob("*.png"))
     assert names == [
+        "fig10-active-contour.png",
         "fig3-likelihood-2d.png",
         "fig4-normals-confidence.png",
         "fig5-bunny-slices.png",
         "fig6-noise.png",
         "fig7-scale-space.png",
+        "fig8-upsampling.png",
     ]
     assert str(out.resolve()) in run.stdout
     import matplotlib.image as mpimg
@@ -40,6 +42,13 @@ def test_figures_command_writes_the_five_figures(tmp_path: Path) -> None:
         blue = (rgb[..., 2] > 0.4) & (rgb[..., 0] < 0.1)
         assert red.sum() > 20 and blue.sum() > 1000, name
         assert np.isfinite(image).all()
+    # Fig. 8 has two rows of four panels (points, confidence map); Fig. 10 three panels with the contours in red.
+    fig8 = mpimg.imread(out / "fig8-upsampling.png")
+    assert fig8.shape[1] > 3 * fig8.shape[0]
+    fig10 = mpimg.imread(out / "fig10-active-contour.png")[..., :3]
+    right = fig10[:, 2 * fig10.shape[1] // 3 :]
+    contour_red = (right[..., 0] > 0.9) & (right[..., 1] < 0.2) & (right[..., 2] < 0.2)
+    assert contour_red.sum() > 300
 
 
 def test_figures_command_rejects_bad_scale(tmp_path: Path) -> None:
