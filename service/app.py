@@ -9,6 +9,9 @@ is the station ``local`` (``scanfuse serve`` then refuses to bind beyond loopbac
 updates of a session as JSON messages; the token goes in the ``Authorization`` header or, for browsers, in a
 ``token`` query parameter (see ``service.live`` for the messages and close codes).
 
+Long computations on a session's cloud (``POST /sessions/{id}/resample``, ``/compare``, ``/reconstruct``) are
+background jobs: 202 with the job's status, then ``GET /jobs/{id}`` (progress) and ``GET /jobs/{id}/result``.
+
 ``GET /`` (and ``/view/{id}`` for one session): the operator's live page (``service/web``): the fused cloud
 coloured by confidence, the low-confidence regions with their next views, a movable map slice, live counters.
 It is static and needs no token itself; it asks for one when the API answers 401.
@@ -28,7 +31,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response, WebSocket
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, Field
@@ -37,6 +40,8 @@ from starlette.concurrency import run_in_threadpool
 from fusion import cloud_maps, cloud_maps_on_plane
 from ingest import DepthFrame, IngestError, LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise
 from ingest.images import decode_depth_png, depth_units_to_metres
+from service.applications import compare_surface, reconstruct_points, resample_snapshot
+from service.jobs import Job, JobManager, JobNotFound, JobResult, JobsBusy, Progress, Work
 from service.live import (
     CLOSE_BAD_REQUEST,
     CLOSE_NOT_FOUND,
@@ -81,6 +86,29 @@ class SessionCreated(BaseModel):
 
 class QueryPoints(BaseModel):
     points: list[tuple[float, float, float]] = Field(..., max_length=100_000)
+
+
+class ResampleRequest(BaseModel):
+    target: int | None = Field(None, ge=1, le=20_000_000, description="points to end with (below or above now)")
+    max_variation: float | None = Field(
+        None, gt=0, le=1 / 3, description="error bound on lambda_i: remove while none rises above it (up: insert)"
+    )
+    up: bool = Field(False, description="with max_variation alone: insert points instead of removing them")
+    scale: float = Field(1.5, gt=0, le=10, description="global scale of Eq. 11")
+
+
+class CompareRequest(BaseModel):
+    vertices: list[tuple[float, float, float]] = Field(
+        ..., min_length=1, max_length=1_000_000, description="mesh vertices, or surface samples with weights"
+    )
+    faces: list[tuple[int, int, int]] | None = Field(None, max_length=2_000_000, description="triangles")
+    weights: list[float] | None = Field(None, max_length=1_000_000, description="samples' areas (no faces)")
+
+
+class ReconstructRequest(BaseModel):
+    resolution: int = Field(128, ge=8, le=512, description="grid cells along the cloud's longest side")
+    scale: float = Field(1.5, gt=0, le=10, description="kernel width in voxels (Eq. 11)")
+    iterations: int = Field(300, ge=1, le=5000, description="at most this many level-set steps")
 
 
 def current_station(request: Request) -> str:
@@ -143,6 +171,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     hubs = LiveHubs(coverage_threshold=settings.regions.confidence_threshold)
     metrics = ServerMetrics(manager, hubs)
+    jobs = JobManager(
+        folder=settings.data_dir,
+        workers=settings.server.job_workers,
+        max_pending=settings.server.jobs_pending,
+        keep=settings.server.jobs_kept,
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -161,6 +195,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
             metrics.watch(demo)
         yield
+        jobs.close()
         hubs.close()
         manager.close()
 
@@ -431,6 +466,113 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise HTTPException(422, "points must be finite")
         likelihood, confidence = cloud_maps(session.snapshot(), points)
         return {"kind": kind, "values": (likelihood if kind == "likelihood" else confidence).tolist()}
+
+    def start_job(session: Session, kind: str, params: dict[str, Any], work: Work) -> JSONResponse:
+        try:
+            job = jobs.submit(station=session.station, session_id=session.id, kind=kind, params=params, work=work)
+        except JobsBusy as exc:
+            raise HTTPException(429, str(exc), headers={"Retry-After": "5"}) from None
+        return JSONResponse(job.status(), status_code=202, headers={"Location": f"/jobs/{job.id}"})
+
+    @app.post("/sessions/{session_id}/resample", status_code=202)
+    def resample_session(session: SessionDep, body: ResampleRequest) -> JSONResponse:
+        """Start a job re-sampling the session's fused cloud (Sec. 6.1): fewer points where the confidence is
+        high or more where it is low, to ``target`` points or the ``max_variation`` bound. Result: a PLY cloud."""
+        if body.target is None and body.max_variation is None:
+            raise HTTPException(422, "give target (points to end with) or max_variation (an error bound)")
+        snapshot = session.snapshot()  # the cloud as it is now
+
+        def work(progress: Progress, folder: Path) -> JobResult:
+            path = folder / "resampled.ply"
+            summary = resample_snapshot(snapshot, path, progress=progress, **body.model_dump())
+            return JobResult(summary, path, "application/octet-stream")
+
+        return start_job(session, "resample", body.model_dump(), work)
+
+    @app.post("/sessions/{session_id}/compare", status_code=202)
+    def compare_session(session: SessionDep, body: CompareRequest) -> JSONResponse:
+        """Start a job computing L(S) (Sec. 6) of a surface against the session's cloud: a triangle mesh
+        (vertices + faces) or surface samples (vertices + weights, their areas). Result: JSON with the value."""
+        vertices = np.asarray(body.vertices, dtype=np.float64)
+        if not np.isfinite(vertices).all():
+            raise HTTPException(422, "vertices must be finite")
+        if (body.faces is None) == (body.weights is None):
+            raise HTTPException(422, "give faces (a triangle mesh) or weights (surface samples), one of them")
+        faces = None if body.faces is None else np.asarray(body.faces, dtype=np.int64).reshape(-1, 3)
+        if faces is not None and (faces.size == 0 or faces.min() < 0 or faces.max() >= len(vertices)):
+            raise HTTPException(
+                422, f"faces must be a non-empty list of triangles indexing the {len(vertices)} vertices"
+            )
+        weights = None if body.weights is None else np.asarray(body.weights, dtype=np.float64)
+        if weights is not None and (len(weights) != len(vertices) or not (np.isfinite(weights) & (weights >= 0)).all()):
+            raise HTTPException(422, "weights must be one finite, non-negative area per vertex")
+        snapshot = session.snapshot()
+
+        def work(progress: Progress, folder: Path) -> JobResult:
+            return JobResult(
+                compare_surface(snapshot, vertices=vertices, faces=faces, weights=weights, progress=progress)
+            )
+
+        params = {"vertices": len(vertices), "faces": None if faces is None else len(faces)}
+        return start_job(session, "compare", params, work)
+
+    @app.post("/sessions/{session_id}/reconstruct", status_code=202)
+    def reconstruct_session(session: SessionDep, body: ReconstructRequest) -> JSONResponse:
+        """Start a job reconstructing a watertight mesh from the session's cloud by geodesic active contours on
+        its likelihood map (Sec. 6.3). Result: a binary PLY mesh."""
+        snapshot = session.snapshot()
+
+        def work(progress: Progress, folder: Path) -> JobResult:
+            path = folder / "mesh.ply"
+            points = np.asarray(snapshot.positions, dtype=np.float64)
+            summary = reconstruct_points(
+                points, path, progress=progress, comment=f"scanfuse reconstruct of session {session.id}",
+                **body.model_dump(),
+            )  # fmt: skip
+            return JobResult(summary, path, "application/octet-stream")
+
+        return start_job(session, "reconstruct", body.model_dump(), work)
+
+    def job_of(job_id: str, who: str) -> Job:
+        try:
+            return jobs.get(job_id, station=who)
+        except JobNotFound:
+            raise HTTPException(404, f"no job {job_id!r}") from None
+
+    @app.get("/jobs")
+    def list_jobs(who: Station) -> list[dict[str, Any]]:
+        """The caller's jobs (queued, running, and the latest finished ones)."""
+        return [j.status() for j in jobs.list(station=who)]
+
+    @app.get("/jobs/{job_id}")
+    def read_job(job_id: str, who: Station) -> dict[str, Any]:
+        """A job's state (queued, running, done, failed, cancelled), progress in [0, 1], error, summary."""
+        return job_of(job_id, who).status()
+
+    @app.get("/jobs/{job_id}/result")
+    def read_job_result(job_id: str, who: Station) -> Response:
+        """A finished job's result (PLY file or JSON); 409 with Retry-After while it runs, 410 when it was
+        cancelled, 422 when its input could not be computed, 500 when it failed otherwise."""
+        job = job_of(job_id, who)
+        if job.state in ("queued", "running"):
+            detail = f"job {job.id} is {job.state} ({100 * job.progress:.0f}% done)"
+            raise HTTPException(409, detail, headers={"Retry-After": "1"})
+        if job.state == "cancelled":
+            raise HTTPException(410, f"job {job.id} was cancelled")
+        if job.state == "failed" or job.result is None:
+            raise HTTPException(422 if job.error_kind == "input" else 500, f"job {job.id} failed: {job.error}")
+        if job.result.path is None:
+            return JSONResponse(job.result.summary)
+        filename = f"{job.kind}-{job.id}{job.result.path.suffix}"
+        return FileResponse(job.result.path, media_type=job.result.media_type, filename=filename)
+
+    @app.delete("/jobs/{job_id}")
+    def cancel_job(job_id: str, who: Station) -> dict[str, Any]:
+        """Cancel a queued or running job (it stops at its next progress step), or forget a finished one."""
+        try:
+            return jobs.cancel(job_id, station=who).status()
+        except JobNotFound:
+            raise HTTPException(404, f"no job {job_id!r}") from None
 
     @app.websocket("/sessions/{session_id}/live")
     async def live_session(websocket: WebSocket, session_id: str) -> None:

@@ -422,12 +422,10 @@ class _Fraction:
 
 
 def _resample(args: argparse.Namespace) -> int:
-    import numpy as np
-    from scipy.spatial import cKDTree
-
     import fusion
     from ingest import IngestError
-    from ingest.ply import read_cloud_ply, write_cloud_ply
+    from ingest.ply import read_cloud_ply
+    from service.applications import resample_cloud, write_resampled_cloud
 
     name = "scanfuse resample"
     if args.target is None and args.max_variation is None:
@@ -449,38 +447,32 @@ def _resample(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{name}: {exc}\n")
         return 1
     count = len(cloud)
-    up = args.up if args.target is None else args.target > count
     sys.stdout.write(f"{name}: {args.input} ({count} points) -> {args.output}\n")
     progress = _Fraction(name)
     try:
-        options = {"target": args.target, "max_variation": args.max_variation, "scale": args.scale}
-        if args.target == count:
-            result_points = cloud.points
-            fits = fusion.analyze(cloud.points, scale=args.scale)
+        result = resample_cloud(
+            cloud.points, target=args.target, max_variation=args.max_variation, up=args.up, scale=args.scale,
+            progress=progress,
+        )  # fmt: skip
+        if result is None:  # the target is the input's count
+            result_points, fits = cloud.points, fusion.analyze(cloud.points, scale=args.scale)
         else:
-            run = fusion.upsample if up else fusion.downsample
-            result = run(cloud.points, progress=progress, **options)
             result_points, fits = result.points, result.fits
     except ValueError as exc:
         progress.close()
         sys.stderr.write(f"{name}: {args.input}: {exc}\n")
         return 1
     progress.close()
-    # Kept points keep their properties; inserted ones take those of their nearest input point.
-    _, source = cKDTree(cloud.points).query(result_points)
-    covariances = np.zeros((count, 3, 3)) if cloud.covariances is None else cloud.covariances
-    fidelity = np.ones(count) if cloud.fidelity is None else cloud.fidelity
-    observed = np.ones(count) if cloud.count is None else cloud.count
     try:
         args.output.parent.mkdir(parents=True, exist_ok=True)
-        write_cloud_ply(
+        write_resampled_cloud(
             args.output,
-            result_points,
-            normals=fits.normals,
-            confidence=fits.confidence,
-            fidelity=fidelity[source],
-            count=observed[source],
-            covariances=covariances[source],
+            source_points=cloud.points,
+            covariances=cloud.covariances,
+            fidelity=cloud.fidelity,
+            count=cloud.count,
+            points=result_points,
+            fits=fits,
             comment=f"scanfuse resample of {args.input.name}: confidence = 1 - 3 lambda_i of the re-sampled cloud",
         )
     except OSError as exc:

@@ -1,0 +1,149 @@
+"""The paper's Section 6 applications on a fused cloud: what the CLI commands and the API's jobs run.
+
+Each takes plain arrays (a snapshot's or a PLY file's), reports progress in [0, 1] and writes its result file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+import fusion
+from fusion import CloudSnapshot, snapshot_fits
+from ingest.ply import write_cloud_ply, write_ply_mesh
+
+Progress = Callable[[float], None]
+
+
+def resample_cloud(
+    points: NDArray[np.float64],
+    *,
+    target: int | None,
+    max_variation: float | None,
+    up: bool,
+    scale: float,
+    progress: Progress | None = None,
+) -> fusion.ResamplingResult | None:
+    """Down- or up-sample (N, 3) points (Sec. 6.1): towards ``target`` (up when it exceeds N) or the error bound
+    ``max_variation`` (``up`` chooses). None when ``target`` equals N (nothing to do)."""
+    if target is None and max_variation is None:
+        raise ValueError("give a target number of points or a max_variation bound")
+    if target == len(points):
+        return None
+    direction_up = up if target is None else target > len(points)
+    run = fusion.upsample if direction_up else fusion.downsample
+    return run(points, target=target, max_variation=max_variation, scale=scale, progress=progress)
+
+
+def write_resampled_cloud(
+    path: Path,
+    *,
+    source_points: NDArray[np.float64],
+    covariances: NDArray[np.float64] | None,
+    fidelity: NDArray[Any] | None,
+    count: NDArray[Any] | None,
+    points: NDArray[np.float64],
+    fits: fusion.LocalFits,
+    comment: str,
+) -> None:
+    """Write re-sampled ``points`` in scanfuse's cloud layout: kept points keep their properties, inserted ones
+    take those of their nearest source point; normals and confidence (1 - 3 lambda_i) are the new fits'."""
+    n = len(source_points)
+    _, source = cKDTree(source_points).query(points)
+    write_cloud_ply(
+        path,
+        points,
+        normals=fits.normals,
+        confidence=fits.confidence,
+        fidelity=(np.ones(n) if fidelity is None else fidelity)[source],
+        count=(np.ones(n) if count is None else count)[source],
+        covariances=(np.zeros((n, 3, 3)) if covariances is None else covariances)[source],
+        comment=comment,
+    )
+
+
+def resample_snapshot(
+    snapshot: CloudSnapshot,
+    path: Path,
+    *,
+    target: int | None,
+    max_variation: float | None,
+    up: bool,
+    scale: float,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Re-sample a fused cloud's cells into the PLY ``path``; returns the counts and the largest lambda."""
+    points = np.asarray(snapshot.positions, dtype=np.float64)
+    if len(points) < 10:
+        raise ValueError(f"the cloud has {len(points)} cells: too few to re-sample (fuse some frames first)")
+    result = resample_cloud(points, target=target, max_variation=max_variation, up=up, scale=scale, progress=progress)
+    if result is None:
+        kept, fits = points, fusion.analyze(points, scale=scale)
+    else:
+        kept, fits = result.points, result.fits
+    write_resampled_cloud(
+        path,
+        source_points=points,
+        covariances=snapshot.covariances,
+        fidelity=snapshot.fidelity,
+        count=snapshot.count,
+        points=kept,
+        fits=fits,
+        comment="scanfuse resample of a session's fused cloud: confidence = 1 - 3 lambda_i of the re-sampled cloud",
+    )
+    return {"input_points": len(points), "points": len(kept), "max_variation": float(fits.variation.max())}
+
+
+def compare_surface(
+    snapshot: CloudSnapshot,
+    *,
+    vertices: NDArray[np.float64],
+    faces: NDArray[np.int64] | None,
+    weights: NDArray[np.float64] | None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """L(S) of a mesh (vertices, faces) or of weighted samples against the fused cloud's fits (Sec. 6)."""
+    if len(snapshot) == 0:
+        raise ValueError("the session's cloud is empty: nothing to compare against")
+    if (faces is None) == (weights is None):
+        raise ValueError("give faces (a triangle mesh) or weights (surface samples), one of them")
+    if progress is not None:
+        progress(0.05)
+    fits = snapshot_fits(snapshot)
+    if progress is not None:
+        progress(0.3)
+    value = fusion.surface_likelihood(fits, vertices, faces=faces, weights=weights)
+    if faces is not None:
+        a, b, c = (vertices[faces[:, i]] for i in range(3))
+        size = float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    elif weights is not None:
+        size = float(np.sum(weights))
+    return {
+        "likelihood": value,
+        "area_m2": size,
+        "cells": len(snapshot),
+        "note": "L(S) = (1/|S|) integral of F_P over S; higher: S explains the points better",
+    }
+
+
+def reconstruct_points(
+    points: NDArray[np.float64],
+    path: Path,
+    *,
+    resolution: int,
+    scale: float,
+    iterations: int,
+    progress: Progress | None = None,
+    comment: str = "",
+) -> dict[str, Any]:
+    """A watertight mesh by geodesic active contours (Sec. 6.3) written as PLY ``path``; returns its size."""
+    vertices, faces = fusion.reconstruct_mesh(
+        points, resolution=resolution, scale=scale, iterations=iterations, progress=progress
+    )
+    write_ply_mesh(path, vertices, faces, comment=comment)
+    return {"vertices": len(vertices), "triangles": len(faces), "resolution": resolution}

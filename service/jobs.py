@@ -1,0 +1,189 @@
+"""Background jobs: long computations on a session's cloud (re-sampling, comparison, reconstruction) that the
+API starts and the station polls, with progress, a result URL, cancellation and bounded resources.
+
+A job runs on the manager's worker threads (default 1, so jobs queue rather than compete with fusion for the
+cores); at most ``max_pending`` wait or run at once (beyond: ``JobsBusy``, HTTP 429). Results are files in the
+job's folder (``$SCANFUSE_DATA_DIR/jobs/<id>/``, or a temporary folder without a data dir) or small JSON
+documents; the oldest finished jobs beyond ``keep`` are forgotten with their files. Jobs are not restored after
+a restart: their inputs (the session's cloud at the time) are gone, so they are simply submitted again.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger("scanfuse.jobs")
+
+JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
+Progress = Callable[[float], None]
+
+
+class JobNotFound(KeyError):
+    """No such job, or another station's."""
+
+
+class JobsBusy(RuntimeError):
+    """Too many jobs waiting or running (HTTP 429)."""
+
+
+class JobCancelled(Exception):
+    """Raised inside a job's work by its progress callback once the job was cancelled."""
+
+
+@dataclass
+class JobResult:
+    """What a job's work returns: a JSON summary, and optionally a file with its media type."""
+
+    summary: dict[str, Any]
+    path: Path | None = None
+    media_type: str = "application/json"
+
+
+# work(progress, folder) -> JobResult; ValueError: bad input (the job fails with the message)
+Work = Callable[[Progress, Path], JobResult]
+
+
+@dataclass
+class Job:
+    id: str
+    station: str
+    session_id: str
+    kind: str
+    params: dict[str, Any]
+    folder: Path
+    state: str = "queued"
+    progress: float = 0.0
+    created: float = field(default_factory=time.time)
+    started: float | None = None
+    finished: float | None = None
+    error: str | None = None
+    error_kind: str | None = None  # "input" (the request could not be computed) or "internal"
+    result: JobResult | None = None
+    cancel_requested: threading.Event = field(default_factory=threading.Event)
+
+    def status(self) -> dict[str, Any]:
+        elapsed = None
+        if self.started is not None:
+            elapsed = round((self.finished or time.time()) - self.started, 3)
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "session": self.session_id,
+            "state": self.state,
+            "progress": round(self.progress, 4),
+            "params": self.params,
+            "created": self.created,
+            "seconds": elapsed,
+            "error": self.error,
+            "summary": None if self.result is None else self.result.summary,
+            "status_url": f"/jobs/{self.id}",
+            "result_url": f"/jobs/{self.id}/result",
+        }
+
+
+class JobManager:
+    """The jobs of one app."""
+
+    def __init__(self, *, folder: Path | None, workers: int = 1, max_pending: int = 8, keep: int = 32) -> None:
+        if workers < 1 or max_pending < 1 or keep < 1:
+            raise ValueError("workers, max_pending and keep must be positive")
+        self._own_folder = folder is None
+        self.folder = Path(tempfile.mkdtemp(prefix="scanfuse-jobs-")) if folder is None else folder / "jobs"
+        self.max_pending = max_pending
+        self.keep = keep
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="job")
+        self._lock = threading.Lock()
+        self._jobs: dict[str, Job] = {}
+
+    def submit(self, *, station: str, session_id: str, kind: str, params: dict[str, Any], work: Work) -> Job:
+        with self._lock:
+            pending = sum(j.state in ("queued", "running") for j in self._jobs.values())
+            if pending >= self.max_pending:
+                raise JobsBusy(f"{pending} jobs are waiting or running (at most {self.max_pending}); retry later")
+            job_id = secrets.token_hex(6)
+            job = Job(job_id, station, session_id, kind, params, folder=self.folder / job_id)
+            self._jobs[job_id] = job
+            self._forget_oldest()
+        self._pool.submit(self._run, job, work)
+        return job
+
+    def get(self, job_id: str, *, station: str) -> Job:
+        with self._lock:
+            job = self._jobs.get(job_id)
+        if job is None or job.station != station:
+            raise JobNotFound(job_id)
+        return job
+
+    def list(self, *, station: str) -> list[Job]:
+        with self._lock:
+            return [j for j in self._jobs.values() if j.station == station]
+
+    def cancel(self, job_id: str, *, station: str) -> Job:
+        """Cancel a queued or running job (it stops at its next progress report); forget a finished one."""
+        job = self.get(job_id, station=station)
+        job.cancel_requested.set()
+        with self._lock:
+            if job.state == "queued":
+                job.state, job.finished = "cancelled", time.time()
+            elif job.state != "running":
+                self._jobs.pop(job.id, None)
+                shutil.rmtree(job.folder, ignore_errors=True)
+        return job
+
+    def close(self) -> None:
+        for job in list(self._jobs.values()):
+            job.cancel_requested.set()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._own_folder:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+    def _run(self, job: Job, work: Work) -> None:
+        with self._lock:
+            if job.state != "queued":  # cancelled while queued
+                return
+            job.state, job.started = "running", time.time()
+
+        def progress(fraction: float) -> None:
+            if job.cancel_requested.is_set():
+                raise JobCancelled(job.id)
+            job.progress = max(job.progress, min(1.0, max(0.0, float(fraction))))
+
+        try:
+            job.folder.mkdir(parents=True, exist_ok=True)
+            result = work(progress, job.folder)
+        except JobCancelled:
+            self._finish(job, "cancelled")
+        except ValueError as exc:  # the input cannot be computed: the station's to fix
+            self._finish(job, "failed", error=str(exc), error_kind="input")
+        except Exception as exc:  # a bug or an exhausted resource: logged with its traceback
+            logger.exception("job %s (%s of session %s) failed", job.id, job.kind, job.session_id)
+            self._finish(job, "failed", error=f"{type(exc).__name__}: {exc}", error_kind="internal")
+        else:
+            job.result = result
+            job.progress = 1.0
+            self._finish(job, "done")
+
+    def _finish(self, job: Job, state: str, *, error: str | None = None, error_kind: str | None = None) -> None:
+        with self._lock:
+            job.state, job.error, job.error_kind, job.finished = state, error, error_kind, time.time()
+        if state != "done":
+            shutil.rmtree(job.folder, ignore_errors=True)
+
+    def _forget_oldest(self) -> None:
+        """Drop the oldest finished jobs (and their files) beyond ``keep``; called with the lock held."""
+        finished = sorted(
+            (j for j in self._jobs.values() if j.state in ("done", "failed", "cancelled")), key=lambda j: j.created
+        )
+        for job in finished[: max(0, len(self._jobs) - self.keep)]:
+            del self._jobs[job.id]
+            shutil.rmtree(job.folder, ignore_errors=True)
