@@ -72,14 +72,18 @@ def _run_scanfuse(cloud: str, out: str, resolution: int, queue: Any) -> None:
     data = np.load(cloud)
     points = data["points"]
     before = _peak_rss_mb()
+    marks: list[tuple[float, float]] = []  # (fraction reported, seconds since start): the phases of the run
     tracemalloc.start()
     start = time.perf_counter()
-    vertices, faces = fusion.reconstruct_mesh(points, resolution=resolution)
+    vertices, faces = fusion.reconstruct_mesh(
+        points, resolution=resolution, progress=lambda f: marks.append((f, time.perf_counter() - start))
+    )
     seconds = time.perf_counter() - start
     _, traced = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     np.savez(out, vertices=vertices, faces=faces)
-    queue.put({"seconds": seconds, "rss_mb": _peak_rss_mb() - before, "traced_mb": traced / 2**20})
+    stats = {"seconds": seconds, "rss_mb": _peak_rss_mb() - before, "traced_mb": traced / 2**20}
+    queue.put(stats | {"progress": marks})
 
 
 def _run_poisson(cloud: str, out: str, depth: int, queue: Any) -> None:
@@ -101,7 +105,7 @@ def _run_poisson(cloud: str, out: str, depth: int, queue: Any) -> None:
     queue.put({"seconds": seconds, "rss_mb": _peak_rss_mb() - before, "traced_mb": float("nan")})
 
 
-def run_isolated(target: Any, cloud: str, parameter: int) -> tuple[dict[str, float], FloatArray, NDArray[np.int64]]:
+def run_isolated(target: Any, cloud: str, parameter: int) -> tuple[dict[str, Any], FloatArray, NDArray[np.int64]]:
     """Run ``target`` in a fresh spawned process; return its measurements and the mesh it wrote."""
     context = mp.get_context("spawn")
     queue = context.Queue()
