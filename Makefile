@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.scanfuse-installed
 OUT    ?= out
 
-.PHONY: setup setup-test run test lint typecheck unit figures bench clean
+.PHONY: setup setup-test run test reliability lint typecheck unit figures bench clean
 
 setup: $(STAMP)
 	@scripts/ensure-system-deps.sh
@@ -43,6 +43,12 @@ typecheck: setup
 
 unit: setup-test
 	@$(BIN)/python -m pytest; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
+
+## the reliability suite at full size (load for 5 minutes, 20+ kill -9 trials, 100+ damaged recordings, fuzzing
+## for minutes); it rewrites docs/RELIABILITY.md. `make test` runs it reduced (out/reliability/RELIABILITY.md).
+reliability: setup-test
+	@SCANFUSE_RELIABILITY=full $(BIN)/python -m pytest tests/reliability -o timeout=3600; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
 
 bench: setup

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,9 @@ from ingest.errors import DatasetError
 # The raw code Kinect-class sensors write for "saturated / too far"; it becomes +inf, not a distance.
 SATURATED_CODE = 65535
 _SIXTEEN_BIT_MODES = ("I;16", "I;16L", "I;16B", "I;16N")
+# Larger images are refused before decoding: a few kilobytes of PNG can declare 150 million pixels (300 MB
+# decoded) below Pillow's own bomb limit; depth sensors stay far below 4096 x 4096.
+MAX_DEPTH_PIXELS = 4096 * 4096
 
 
 def read_depth_png(path: str | Path) -> NDArray[np.uint16]:
@@ -30,12 +34,21 @@ def read_depth_png(path: str | Path) -> NDArray[np.uint16]:
 
 def decode_depth_png(data: bytes, *, name: str = "request body") -> NDArray[np.uint16]:
     """:func:`read_depth_png` of an image held in memory (e.g. an HTTP body); errors name ``name``."""
-    return _decode_depth(io.BytesIO(data), name)
+    return _decode_depth(io.BytesIO(data), name, formats=("PNG",))
 
 
-def _decode_depth(source: Path | io.BytesIO, name: str) -> NDArray[np.uint16]:
+def _decode_depth(source: Path | io.BytesIO, name: str, formats: tuple[str, ...] | None = None) -> NDArray[np.uint16]:
     try:
-        with Image.open(source) as image:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)  # refused, not decoded with a warning
+            image = Image.open(source, formats=formats)
+        with image:
+            width, height = image.size
+            if width * height > MAX_DEPTH_PIXELS:
+                raise DatasetError(
+                    f"{name}: a {width}x{height} image is larger than a depth frame may be "
+                    f"({MAX_DEPTH_PIXELS} pixels); refused before decoding"
+                )
             image.load()
             mode, image_format = image.mode, image.format
             pixels = np.asarray(image)
@@ -43,7 +56,14 @@ def _decode_depth(source: Path | io.BytesIO, name: str) -> NDArray[np.uint16]:
         raise DatasetError(f"{name}: depth image does not exist") from None
     except UnidentifiedImageError:
         raise DatasetError(f"{name}: not an image file Pillow can identify (corrupt or wrong format)") from None
-    except (OSError, SyntaxError, ValueError, EOFError, Image.DecompressionBombError) as exc:
+    except (
+        OSError,
+        SyntaxError,
+        ValueError,
+        EOFError,
+        Image.DecompressionBombError,
+        Image.DecompressionBombWarning,
+    ) as exc:
         # Truncated data, a bad checksum or a broken chunk surface as any of these, depending on the decoder.
         raise DatasetError(f"{name}: cannot decode the depth image: {exc}") from None
     if mode in _SIXTEEN_BIT_MODES:

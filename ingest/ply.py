@@ -47,18 +47,28 @@ def read_ply_vertices(path: str | Path) -> dict[str, NDArray[np.float64]]:
     header = data[:end].decode("ascii", errors="replace").splitlines()
     fmt, count, props = _parse_header(path, header)
     body = data[body_start:]
+    if count > len(body):  # every vertex takes a byte at least
+        raise PlyError(f"{path}: truncated: header declares {count} vertices, the file has {len(body)} bytes of data")
     if fmt == "ascii":
         lines = [line for line in body.split(b"\n", count)[:count] if line.strip()]
         if len(lines) < count:
             raise PlyError(f"{path}: header declares {count} vertices but the file has {len(lines)} lines")
         try:
-            table = np.loadtxt(lines, dtype=np.float64, ndmin=2, usecols=range(len(props)))
+            table = (
+                np.loadtxt(lines, dtype=np.float64, ndmin=2, usecols=range(len(props)))
+                if count
+                else np.empty((0, len(props)))  # loadtxt warns on no data
+            )
         except ValueError as exc:
             raise PlyError(f"{path}: malformed vertex data: {exc}") from None
         if table.shape != (count, len(props)):
             raise PlyError(f"{path}: expected {count} vertices of {len(props)} values, got {table.shape}")
         # Values take the declared type's precision, as in a binary file of the same header.
-        columns = {name: table[:, i].astype(code).astype(np.float64) for i, (name, code) in enumerate(props)}
+        for i, (name, code) in enumerate(props):
+            if np.dtype(code).kind in "iu" and not np.isfinite(table[:, i]).all():
+                raise PlyError(f"{path}: integer property {name!r} holds NaN or infinite values")
+        with np.errstate(invalid="ignore", over="ignore"):  # out-of-range values wrap as in a binary file
+            columns = {name: table[:, i].astype(code).astype(np.float64) for i, (name, code) in enumerate(props)}
     else:
         order = "<" if fmt == "binary_little_endian" else ">"
         dtype = np.dtype([(name, order + code) for name, code in props])
@@ -67,7 +77,8 @@ def read_ply_vertices(path: str | Path) -> dict[str, NDArray[np.float64]]:
                 f"{path}: truncated: {count} vertices need {count * dtype.itemsize} bytes, found {len(body)}"
             )
         records: Any = np.frombuffer(body, dtype=dtype, count=count)
-        columns = {name: records[name].astype(np.float64) for name, _ in props}
+        with np.errstate(invalid="ignore"):  # signalling NaNs become quiet ones (refused later where not allowed)
+            columns = {name: records[name].astype(np.float64) for name, _ in props}
     for axis in ("x", "y", "z"):
         if axis not in columns:
             raise PlyError(f"{path}: vertex element has no '{axis}' property")
@@ -299,7 +310,8 @@ def read_ply_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int
     end = data.find(b"end_header")
     body = data[data.index(b"\n", end) + 1 :]
     header = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt = next((line.split()[1] for line in header if line.split()[:1] == ["format"]), "")
+    formats = [line.split()[1:2] for line in header if line.split()[:1] == ["format"]]
+    fmt = formats[-1][0] if formats and formats[-1] else ""  # the last one, as _parse_header reads it
     elements: list[tuple[str, int, list[list[str]]]] = []
     for line in header[1:]:
         words = line.split()
@@ -312,14 +324,18 @@ def read_ply_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int
     if len(elements) < 2 or elements[1][0] != "face":
         raise PlyError(f"{path}: no 'face' element right after 'vertex'")
     _, n_faces, props = elements[1]
-    if len(props) != 1 or props[0][0] != "list" or len(props[0]) != 4:
+    if len(props) != 1 or len(props[0]) != 4 or props[0][0] != "list":
         raise PlyError(f"{path}: face element must have exactly one list property, found {props}")
     _, count_type, index_type, name = props[0]
     if name not in ("vertex_indices", "vertex_index") or count_type not in _TYPES or index_type not in _TYPES:
         raise PlyError(f"{path}: unsupported face property 'list {count_type} {index_type} {name}'")
     n_vertices = len(vertices)
+    if n_faces > len(body):  # every face takes a byte at least
+        raise PlyError(f"{path}: truncated: header declares {n_faces} faces, the file has {len(body)} bytes of data")
     if fmt == "ascii":
         lines = body.split(b"\n", n_vertices + n_faces)[n_vertices : n_vertices + n_faces]
+        if len([line for line in lines if line.strip()]) < n_faces:  # loadtxt would warn on the missing lines
+            raise PlyError(f"{path}: header declares {n_faces} faces but the file has fewer lines")
         try:
             table = np.loadtxt(lines, dtype=np.int64, ndmin=2) if n_faces else np.zeros((0, 4), np.int64)
         except ValueError as exc:

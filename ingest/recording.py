@@ -366,9 +366,11 @@ def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
     from mcap.reader import NonSeekingReader
     from mcap_protobuf.decoder import DecoderFactory
 
-    reader = NonSeekingReader(stream, decoder_factories=[DecoderFactory()])
+    # chunk CRCs checked: a damaged byte inside an LZ4 chunk can still decompress, into a wrong frame
+    reader = NonSeekingReader(stream, validate_crcs=True, decoder_factories=[DecoderFactory()])
     messages = reader.iter_decoded_messages(log_time_order=False)  # file order, streamed; sorting loads it all
     count = 0
+    checked: set[int] = set()
     while True:
         try:
             schema, _channel, _message, decoded = next(messages)
@@ -382,15 +384,65 @@ def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
             raise RecordingError(
                 f"{where}: expected {IMG_FRAME_SCHEMA} messages, found {getattr(schema, 'name', None)}"
             )
+        if schema.id not in checked:  # the MCAP carries its own schema: it must have the fields read here
+            problem = _schema_problem(decoded.DESCRIPTOR, _IMG_FRAME_FIELDS)
+            if problem:
+                raise RecordingError(f"{where}: the {IMG_FRAME_SCHEMA} schema in the file is not DepthAI's: {problem}")
+            checked.add(schema.id)
         count += 1
         yield decoded
     if count == 0:
         raise RecordingError(f"{where}: the MCAP holds no frames")
 
 
+_INT, _REAL, _ENUM, _BYTES, _MESSAGE = frozenset({1, 2, 3, 4}), frozenset({5, 6}), 8, 9, 10  # FieldDescriptor.CPPTYPE_*
+_MATRIX: dict[str, Any] = {"arrays": ("repeated", {"values": ("repeated", _REAL)})}
+# The fields of dai.proto.img_frame.ImgFrame that are read, with their C++ types (a dict: a message's fields).
+_IMG_FRAME_FIELDS: dict[str, Any] = {
+    "ts": {"sec": _INT, "nsec": _INT},
+    "sequenceNum": _INT,
+    "fb": {"type": _ENUM, "width": _INT, "height": _INT, "stride": _INT},
+    "data": _BYTES,
+    "transformation": {
+        "transformationMatrix": _MATRIX,
+        "sourceIntrinsicMatrix": _MATRIX,
+        "distortionCoefficients": {"values": ("repeated", _REAL)},
+        "width": _INT,
+        "height": _INT,
+    },
+}
+
+
+def _schema_problem(descriptor: Any, fields: dict[str, Any], prefix: str = "") -> str:
+    """The first field of ``fields`` that ``descriptor`` lacks or holds with another type ("" if none)."""
+    for name, expected in fields.items():
+        field = descriptor.fields_by_name.get(name)
+        repeated = isinstance(expected, tuple)
+        kind = expected[1] if repeated else expected
+        if field is None:
+            return f"no field {prefix}{name}"
+        is_repeated = getattr(field, "is_repeated", None)
+        if is_repeated is None:
+            is_repeated = field.label == 3  # LABEL_REPEATED, before protobuf 5.29
+        if bool(is_repeated) != repeated:
+            return f"field {prefix}{name} is {'' if is_repeated else 'not '}repeated"
+        if isinstance(kind, dict):
+            if field.cpp_type != _MESSAGE:
+                return f"field {prefix}{name} is not a message"
+            problem = _schema_problem(field.message_type, kind, f"{prefix}{name}.")
+            if problem:
+                return problem
+        elif field.cpp_type not in (kind if isinstance(kind, frozenset) else {kind}):
+            return f"field {prefix}{name} has type {field.cpp_type}"
+    return ""
+
+
 def _pixels(message: Any, expected: str, where: str) -> NDArray[Any]:
     fb = message.fb
-    type_name = type(fb).DESCRIPTOR.fields_by_name["type"].enum_type.values_by_number[fb.type].name
+    kind = type(fb).DESCRIPTOR.fields_by_name["type"].enum_type.values_by_number.get(fb.type)
+    if kind is None:  # proto3 keeps enum numbers it does not know
+        raise RecordingError(f"{where}: unknown pixel type number {fb.type}, expected {expected}")
+    type_name = kind.name
     if type_name != expected:
         raise RecordingError(f"{where}: pixel type is {type_name}, expected {expected}")
     dtype = np.uint16 if expected == _RAW16 else np.uint8
@@ -420,6 +472,8 @@ def _intrinsics(message: Any, where: str) -> FloatArray:
     transform = _matrix(t.transformationMatrix) if t.HasField("transformationMatrix") else np.eye(3)
     if source.shape != (3, 3) or transform.shape != (3, 3):
         raise RecordingError(f"{where}: malformed intrinsics in the frame's transformation")
+    if not (np.isfinite(source).all() and np.isfinite(transform).all()):
+        raise RecordingError(f"{where}: the frame's intrinsics hold NaN or infinite values")
     if (t.width, t.height) != (message.fb.width, message.fb.height):
         raise RecordingError(
             f"{where}: intrinsics are for {t.width}x{t.height} but the depth image is "

@@ -24,7 +24,8 @@ import io
 import logging
 import math
 import secrets
-from collections.abc import AsyncIterator
+import threading
+from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -41,6 +42,7 @@ from fusion import cloud_maps, cloud_maps_on_plane
 from ingest import DepthFrame, IngestError, LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise
 from ingest.images import decode_depth_png, depth_units_to_metres
 from service.applications import compare_surface, reconstruct_points, resample_snapshot
+from service.deadlines import BodyLimits
 from service.jobs import Job, JobManager, JobNotFound, JobResult, JobsBusy, Progress, Work
 from service.live import (
     CLOSE_BAD_REQUEST,
@@ -54,7 +56,15 @@ from service.live import (
     stream,
 )
 from service.outputs import region_to_dict
-from service.sessions import Session, SessionBusy, SessionClosed, SessionManager, SessionNotFound
+from service.sessions import (
+    JournalError,
+    JournalFull,
+    Session,
+    SessionBusy,
+    SessionClosed,
+    SessionManager,
+    SessionNotFound,
+)
 from service.settings import Settings, points_options, station_tokens
 from service.web.vendor import THREE_VERSION, is_vendored
 
@@ -159,6 +169,37 @@ def session_of(session_id: str, request: Request, who: Station) -> Session:
 SessionDep = Annotated[Session, Depends(session_of)]
 
 
+class FrameAdmission:
+    """Sheds load before any work: a frame is refused (429) while its session already has ``limit`` frames
+    queued or being received, so an overloaded server answers at once instead of reading, decoding and
+    journaling frames it would refuse anyway (which made every station wait seconds for its answer)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._lock = threading.Lock()
+        self._receiving: dict[str, int] = {}
+
+    def __call__(self, session: SessionDep) -> Iterator[None]:
+        with self._lock:
+            busy = self._receiving.get(session.id, 0) + session.queue_depth
+            if busy >= self.limit:
+                raise HTTPException(
+                    429,
+                    f"session {session.id} has {busy} frames waiting or arriving (at most {self.limit}); retry later",
+                    headers={"Retry-After": "1"},
+                )
+            self._receiving[session.id] = self._receiving.get(session.id, 0) + 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                left = self._receiving[session.id] - 1
+                if left:
+                    self._receiving[session.id] = left
+                else:
+                    del self._receiving[session.id]
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The application with its own session manager; ``settings`` default to the environment."""
     settings = settings or Settings()
@@ -204,21 +245,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.manager = manager
     app.state.live = hubs
     app.state.metrics = metrics
+    admission = FrameAdmission(settings.server.queue_size)
 
-    @app.middleware("http")
-    async def limit_body_size(request: Request, call_next: Any) -> Response:
-        """Refuse a body larger than the frame limit from its Content-Length without keeping any of it (the
-        body is drained and dropped, so the client reads the 413 instead of a broken pipe)."""
-        declared = request.headers.get("content-length")
-        limit = settings.server.max_frame_bytes
-        if declared is not None and (not declared.isdigit() or int(declared) > limit):
-            async for _ in request.stream():
-                pass
-            return JSONResponse(
-                {"detail": f"request body of {declared} bytes exceeds the limit of {limit} bytes"}, status_code=413
-            )
-        response: Response = await call_next(request)
-        return response
+    # Content-Length over the limit: 413 without keeping the body; a chunked body is counted as it arrives (413);
+    # a body trickled byte by byte gets 408 after body_timeout_s (slowloris). See service.deadlines.
+    app.add_middleware(BodyLimits, seconds=settings.server.body_timeout_s, max_bytes=settings.server.max_frame_bytes)
+    source_roots = _source_roots(settings)
+    app.openapi = lambda: _openapi_with_links(app)  # type: ignore[method-assign]
 
     if not is_vendored():
         logger.warning(
@@ -262,12 +295,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         session, sessions by state, and a histogram of push-to-fused latency, for the caller's sessions."""
         return Response(metrics.exposition(who), media_type=CONTENT_TYPE_LATEST)
 
-    @app.post("/sessions", status_code=201, response_model=SessionCreated)
+    @app.post(
+        "/sessions",
+        status_code=201,
+        response_model=SessionCreated,
+        responses={403: {"description": "a recording or dataset path outside the allowed source folders"}},
+    )
     def create_session(body: SessionCreate, who: Station) -> SessionCreated:
         """Start a session: frames pushed by the station, or a recording, dataset or synthetic source."""
         source = body.source.model_dump(exclude_none=True)
-        if body.source.kind in ("recording", "dataset") and not body.source.path:
-            raise HTTPException(422, f"a {body.source.kind} source needs a path")
+        if body.source.kind in ("recording", "dataset"):
+            if not body.source.path:
+                raise HTTPException(422, f"a {body.source.kind} source needs a path")
+            source["path"] = str(_allowed_source_path(body.source.path, source_roots))
         try:
             session = manager.create(
                 station=who,
@@ -304,10 +344,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise HTTPException(404, f"no session {session_id!r}") from None
         return Response(status_code=204)
 
-    @app.post("/sessions/{session_id}/frames", status_code=202)
+    @app.post("/sessions/{session_id}/frames", status_code=202, openapi_extra={"requestBody": _FRAME_BODY})
     async def push_frame(
         request: Request,
         session: SessionDep,
+        _admitted: None = Depends(admission),  # a local object: a string annotation (Annotated) cannot name it
         fx: Annotated[float | None, Query(gt=0, description="PNG frames: focal length x, pixels")] = None,
         fy: Annotated[float | None, Query(gt=0, description="PNG frames: focal length y, pixels")] = None,
         cx: Annotated[float | None, Query(ge=0, description="PNG frames: principal point x, pixels")] = None,
@@ -381,6 +422,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise HTTPException(429, str(exc), headers={"Retry-After": "1"}) from None
         except SessionClosed as exc:
             raise HTTPException(409, str(exc)) from None
+        except JournalFull as exc:  # the data disk is full: nothing stored, send it again later
+            raise HTTPException(507, str(exc)) from None
+        except JournalError as exc:
+            raise HTTPException(500, str(exc)) from None
         return {"accepted": True, "seq": frame.seq, "queue_depth": session.queue_depth}
 
     @app.get("/sessions/{session_id}/cloud")
@@ -595,6 +640,81 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await stream(websocket, session, hubs, options)
 
     return app
+
+
+_FRAME_BODY = {
+    "required": True,
+    "content": {
+        "image/png": {"schema": {"type": "string", "format": "binary"}},
+        PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
+    },
+}
+
+
+def _source_roots(settings: Settings) -> list[Path]:
+    """Folders under which a station may open recordings and datasets: the shipped samples, the default
+    recording and ``server.source_roots``, resolved (symbolic links followed)."""
+    from ingest.sample_data import sample_path
+
+    roots = [sample_path(""), settings.server.default_recording(), *settings.server.source_roots]
+    return [Path(root).resolve() for root in roots]
+
+
+def _allowed_source_path(path: str, roots: list[Path]) -> Path:
+    """``path`` resolved, when it lies under one of ``roots``; 403 otherwise (without saying whether it exists)."""
+    if "\x00" in path:
+        raise HTTPException(422, "the source path contains a NUL character")
+    try:
+        resolved = Path(path).resolve()
+    except (OSError, RuntimeError, ValueError):
+        raise HTTPException(403, f"source path {path!r} is outside the allowed source folders") from None
+    if not any(resolved == root or resolved.is_relative_to(root) for root in roots):
+        raise HTTPException(
+            403,
+            f"source path {path!r} is outside the allowed source folders (the shipped samples, the default "
+            "recording and SCANFUSE_SERVER__SOURCE_ROOTS)",
+        )
+    return resolved
+
+
+def _openapi_with_links(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI schema with links from POST /sessions (201) to every operation taking a ``session_id``, and
+    from every 202 job answer to every operation taking a ``job_id`` (clients and stateful testers chain them)."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    paths: dict[str, dict[str, Any]] = schema.get("paths", {})
+
+    def consumers(parameter: str) -> dict[str, Any]:
+        links: dict[str, Any] = {}
+        for path, operations in paths.items():
+            for method, operation in operations.items():
+                names = {p.get("name") for p in operation.get("parameters", []) if p.get("in") == "path"}
+                if parameter in names:
+                    links[operation["operationId"]] = {
+                        "operationId": operation["operationId"],
+                        "parameters": {parameter: "$response.body#/id"},
+                        "description": f"{method.upper()} {path} on the created resource",
+                    }
+        return links
+
+    session_links, job_links = consumers("session_id"), consumers("job_id")
+    for path, operations in paths.items():
+        for method, operation in operations.items():
+            responses = operation.get("responses", {})
+            if path == "/sessions" and method == "post" and "201" in responses:
+                responses["201"]["links"] = session_links
+            elif (
+                "{session_id}" in path
+                and method == "post"
+                and "202" in responses
+                and path.endswith(("/resample", "/compare", "/reconstruct"))
+            ):
+                responses["202"]["links"] = job_links
+    app.openapi_schema = schema
+    return schema
 
 
 def _imgframe_to_frame(

@@ -573,7 +573,15 @@ def _serve(args: argparse.Namespace) -> int:
             "'station=token,...' or bind 127.0.0.1\n"
         )
         return 2
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="warning")
+    from service.deadlines import header_deadline_protocol
+
+    uvicorn.run(
+        create_app(settings),
+        host=host,
+        port=port,
+        log_level="warning",
+        http=header_deadline_protocol(settings.server.header_timeout_s),  # slowloris: headers have a deadline
+    )
     return 0
 
 

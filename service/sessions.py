@@ -19,6 +19,8 @@ from typing import Any
 from fusion import CloudSnapshot, Region, low_confidence_regions
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.journal import (
+    JournalError,
+    JournalFull,
     SessionJournal,
     compact_journal,
     load_sessions,
@@ -45,6 +47,17 @@ class SessionClosed(RuntimeError):
     """The session no longer accepts frames."""
 
 
+__all__ = [
+    "JournalError",
+    "JournalFull",
+    "Session",
+    "SessionBusy",
+    "SessionClosed",
+    "SessionManager",
+    "SessionNotFound",
+]
+
+
 @dataclass
 class Session:
     """A running scan: its fusion state, its worker and what it has done.
@@ -64,6 +77,7 @@ class Session:
     error: str = ""
     created: float = field(default_factory=time.time)
     frames_received: int = 0
+    disconnects: int = 0  # a live camera that went away mid-stream (then reconnected or still "reconnecting")
     _queue: queue.Queue[Any] = field(init=False)
     _worker: threading.Thread | None = field(default=None, init=False)
     _regions: list[Region] = field(default_factory=list, init=False)
@@ -86,19 +100,24 @@ class Session:
 
     def push(self, frame: DepthFrame) -> None:
         """Journal a station's frame durably, then queue it for fusion; SessionBusy / SessionClosed /
-        ValueError (a frame from another sensor) leave nothing written."""
+        ValueError (a frame from another sensor) / JournalFull (no room on the data disk) / JournalError
+        leave nothing written and nothing counted."""
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
         with self._push_lock:
             if self._queue.full():
                 raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
             if self.journal is not None:
-                self.journal.append(frame)
+                try:
+                    self.journal.append(frame)
+                except JournalError as exc:
+                    self.error = str(exc)
+                    raise
             self._queue.put_nowait((frame, time.monotonic()))
             self.frames_received += 1
 
     def stop(self) -> None:
-        if self.state == "running":
+        if self.state in ("running", "reconnecting"):  # a camera session may be waiting for its device
             self.state = "stopping"
             try:
                 self._queue.put_nowait(_STOP)
@@ -135,16 +154,21 @@ class Session:
                 for frame in frames:
                     if self.state not in ("running", "reconnecting"):
                         break
-                    self.state = "running"
+                    if self.state == "reconnecting":  # the device is back (a stop meanwhile wins)
+                        self.state = "running"
                     self.frames_received += 1
                     self._fuse(frame, time.monotonic())
                 break
             except DeviceError as exc:
                 if self.state not in ("running", "reconnecting"):
                     break
+                if self.state == "running":
+                    self.disconnects += 1
                 self.state, self.error = "reconnecting", str(exc)
-                logger.warning("session %s: %s; reconnecting in %.0f s", self.id, exc, RECONNECT_DELAY_S)
+                logger.warning("session %s: %s; reconnecting in %.1f s", self.id, exc, RECONNECT_DELAY_S)
                 time.sleep(RECONNECT_DELAY_S)
+                if self.state != "reconnecting":  # stopped or deleted while waiting
+                    break
                 frames = open_source(str(self.source["kind"]), **_source_options(self.source))
             except (IngestError, ValueError, RuntimeError) as exc:
                 self.state, self.error = "failed", str(exc)
@@ -202,6 +226,7 @@ class Session:
             "error": self.error,
             "source": self.source,
             "frames_received": self.frames_received,
+            "disconnects": self.disconnects,
             "frames_integrated": frames - rejected,
             "frames_rejected": rejected,
             "points": points,
@@ -276,6 +301,8 @@ class SessionManager:
                 session.journal = (
                     compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
                 )
+                if session.journal.pending_rewrite:  # no room to rewrite it yet: the next push tries again
+                    session.error = "the restored journal awaits room on the data disk to be rewritten"
         with self._lock:
             self._sessions[session.id] = session
         session.start(frames, restored=restored)
@@ -292,18 +319,20 @@ class SessionManager:
             return []
         restored = []
         for folder, data in load_sessions(self.root):
-            frames = read_journal(folder) if data["source"].get("kind") == "push" else None
             try:
+                source = data["source"]
+                frames = read_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
                 session = self.create(
                     station=data["station"],
-                    source=data["source"],
+                    source=source,
                     voxel_size=float(data["voxel_size"]),
                     fidelity=bool(data["fidelity"]),
                     session_id=data["id"],
                     restored=frames,
                 )
-            except (IngestError, ValueError, KeyError) as exc:
-                logger.warning("%s: cannot restore this session: %s", folder, exc)
+            except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
+                # a damaged session.json or an unusable source: the other sessions still come back
+                logger.warning("%s: cannot restore this session: %s: %s", folder, type(exc).__name__, exc)
                 continue
             if data.get("state") in ("stopped", "stopping"):
                 session.stop()

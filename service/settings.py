@@ -64,6 +64,13 @@ class ServerSettings(BaseModel):
     default_session: bool = Field(True, description="start one session replaying the shipped recording in a loop")
     source: Literal["recording", "oak"] = Field("recording", description="the default session's source")
     recording: Path | None = Field(None, description="recording of the default session (default: the shipped one)")
+    header_timeout_s: float = Field(10.0, gt=0, description="a request's line and headers must arrive within it (408)")
+    body_timeout_s: float = Field(60.0, gt=0, description="a request's body must arrive within it of its start (408)")
+    source_roots: list[Path] = Field(
+        default_factory=list,
+        description="folders under which POST /sessions may open recordings and datasets (besides the shipped "
+        "samples and the default recording); any other path is refused with 403",
+    )
 
     def default_recording(self) -> Path:
         from ingest.sample_data import DEFAULT_RECORDING, sample_path

@@ -23,27 +23,42 @@ from tests.service.test_server import ALPHA, BETA, call, frame_query, free_port,
 pytestmark = pytest.mark.timeout(300)
 
 
-def start_server(data_dir: Path, port: int, log: Any) -> subprocess.Popen[bytes]:
+def launch_server(data_dir: Path, port: int, log: Any, *, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    """`scanfuse serve` on ``port`` over ``data_dir``, not yet answering (see ``wait_until_up``)."""
     script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
     assert script is not None
-    env = {
+    full_env = {
         **os.environ,
         "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
         "SCANFUSE_DATA_DIR": str(data_dir),
         "SCANFUSE_SERVER__QUEUE_SIZE": "64",
+        **(env or {}),
     }
-    process = subprocess.Popen(
-        [script, "serve", "--port", str(port), "--no-default-session"], env=env, stdout=log, stderr=subprocess.STDOUT
+    return subprocess.Popen(
+        [script, "serve", "--port", str(port), "--no-default-session"],
+        env=full_env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
+
+
+def wait_until_up(process: subprocess.Popen[bytes], port: int, timeout_s: float = 60.0) -> None:
+    """Return once /health answers; kill the server and raise if it exits or does not come up in time."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and process.poll() is None:
         try:
             if call("GET", f"http://127.0.0.1:{port}/health")[0] == 200:
-                return process
+                return
         except OSError:
-            time.sleep(0.2)
+            time.sleep(0.1)
     process.kill()
     raise RuntimeError("scanfuse serve did not come up")
+
+
+def start_server(data_dir: Path, port: int, log: Any, **options: Any) -> subprocess.Popen[bytes]:
+    process = launch_server(data_dir, port, log, **options)
+    wait_until_up(process, port)
+    return process
 
 
 def as_the_server_sees_it(frame: DepthFrame) -> DepthFrame:

@@ -39,6 +39,13 @@ def free_port() -> int:
 def running_server(log_path: Path, env: dict[str, str], *args: str) -> Iterator[str]:
     """A real `scanfuse serve --port <free port> *args` with ``env`` added to the environment, from when /health
     answers until the block ends; yields its base URL. Its output goes to ``log_path``."""
+    with server_process(log_path, env, *args) as (_, base):
+        yield base
+
+
+@contextmanager
+def server_process(log_path: Path, env: dict[str, str], *args: str) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    """:func:`running_server`, yielding the process too (its pid, to watch its memory)."""
     port = free_port()
     script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
     assert script is not None
@@ -58,7 +65,7 @@ def running_server(log_path: Path, env: dict[str, str], *args: str) -> Iterator[
                 raise RuntimeError(f"scanfuse serve did not come up: {log_path.read_text()}")
             time.sleep(0.2)
         try:
-            yield base
+            yield process, base
         finally:
             process.terminate()
             process.wait(timeout=20)
@@ -263,7 +270,7 @@ def test_sessions_from_sources_and_bad_session_requests(server: str) -> None:
 
     for body, fragment in [
         ({"source": {"kind": "recording"}}, "needs a path"),
-        ({"source": {"kind": "recording", "path": "/nonexistent/rec"}}, "no such recording"),
+        ({"source": {"kind": "recording", "path": str(sample_path("bunny").parent / "gone")}}, "no such recording"),
         ({"source": {"kind": "lidar"}}, "kind"),
         ({"source": {"kind": "push"}, "voxel_size_m": -1}, "voxel_size_m"),
     ]:
