@@ -41,17 +41,18 @@ def _decode_depth(source: Path | io.BytesIO, name: str, formats: tuple[str, ...]
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)  # refused, not decoded with a warning
-            image = Image.open(source, formats=formats)
-        with image:
-            width, height = image.size
-            if width * height > MAX_DEPTH_PIXELS:
-                raise DatasetError(
-                    f"{name}: a {width}x{height} image is larger than a depth frame may be "
-                    f"({MAX_DEPTH_PIXELS} pixels); refused before decoding"
-                )
-            image.load()
-            mode, image_format = image.mode, image.format
-            pixels = np.asarray(image)
+            # a broken animation chunk: Pillow decodes the PNG's default image, which is what is wanted
+            warnings.filterwarnings("ignore", message="Invalid APNG", category=UserWarning)
+            with Image.open(source, formats=formats) as image:
+                width, height = image.size
+                if width * height > MAX_DEPTH_PIXELS:
+                    raise DatasetError(
+                        f"{name}: a {width}x{height} image is larger than a depth frame may be "
+                        f"({MAX_DEPTH_PIXELS} pixels); refused before decoding"
+                    )
+                image.load()
+                mode, image_format = image.mode, image.format
+                pixels = np.asarray(image)
     except FileNotFoundError:
         raise DatasetError(f"{name}: depth image does not exist") from None
     except UnidentifiedImageError:

@@ -70,6 +70,9 @@ from service.web.vendor import THREE_VERSION, is_vendored
 
 LOCAL_STATION = "local"
 PROTOBUF = "application/x-protobuf"
+# The journal's MCAP stores a frame's time as unsigned 64-bit nanoseconds and its sequence number as uint32.
+MAX_TIMESTAMP_S = 1e10
+MAX_SEQ = 2**32 - 1
 WEB_STATIC = Path(__file__).with_name("web") / "static"
 logger = logging.getLogger("scanfuse.app")
 
@@ -107,11 +110,17 @@ class ResampleRequest(BaseModel):
     scale: float = Field(1.5, gt=0, le=10, description="global scale of Eq. 11")
 
 
+# a vertex index: within the largest vertex list (an unbounded int overflowed int64: a 500)
+FaceIndex = Annotated[int, Field(ge=0, lt=1_000_000)]
+
+
 class CompareRequest(BaseModel):
     vertices: list[tuple[float, float, float]] = Field(
         ..., min_length=1, max_length=1_000_000, description="mesh vertices, or surface samples with weights"
     )
-    faces: list[tuple[int, int, int]] | None = Field(None, max_length=2_000_000, description="triangles")
+    faces: list[tuple[FaceIndex, FaceIndex, FaceIndex]] | None = Field(
+        None, max_length=2_000_000, description="triangles"
+    )
     weights: list[float] | None = Field(None, max_length=1_000_000, description="samples' areas (no faces)")
 
 
@@ -355,8 +364,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         cy: Annotated[float | None, Query(ge=0, description="PNG frames: principal point y, pixels")] = None,
         depth_scale: Annotated[float, Query(gt=0, description="depth units per metre (1000 for mm)")] = 1000.0,
         pose: Annotated[str | None, Query(description="16 comma-separated numbers, row-major camera-to-world")] = None,
-        timestamp: Annotated[float | None, Query(description="seconds (ImgFrame: its own timestamp)")] = None,
-        seq: Annotated[int | None, Query(ge=0, description="sequence number (ImgFrame: its own)")] = None,
+        timestamp: Annotated[
+            float | None,
+            Query(ge=0, le=MAX_TIMESTAMP_S, allow_inf_nan=False, description="seconds (ImgFrame: its own timestamp)"),
+        ] = None,
+        seq: Annotated[int | None, Query(ge=0, le=MAX_SEQ, description="sequence number (ImgFrame: its own)")] = None,
         sensor: Literal["stereo", "structured_light", "laser"] = "structured_light",
         baseline_m: Annotated[float, Query(gt=0)] = 0.075,
         sigma_disparity_px: Annotated[float, Query(gt=0)] = 0.1,
@@ -415,6 +427,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     sensor_id=sensor_id,
                     noise=noise,
                 )
+            _check_stamps(frame)  # what the journal can store, before anything is written
             await run_in_threadpool(session.push, frame)  # journal + fsync: off the event loop
         except (IngestError, ValueError) as exc:
             raise HTTPException(422, str(exc)) from None
@@ -649,6 +662,15 @@ _FRAME_BODY = {
         PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
     },
 }
+
+
+def _check_stamps(frame: DepthFrame) -> None:
+    """ValueError unless the frame's timestamp is in [0, MAX_TIMESTAMP_S] s and its seq in [0, MAX_SEQ] (an ImgFrame
+    carries its own: a negative or huge one would break the journal's MCAP writer)."""
+    if not (math.isfinite(frame.timestamp) and 0 <= frame.timestamp <= MAX_TIMESTAMP_S):
+        raise ValueError(f"the frame's timestamp {frame.timestamp!r} s is outside 0..{MAX_TIMESTAMP_S:g} s")
+    if not 0 <= frame.seq <= MAX_SEQ:
+        raise ValueError(f"the frame's sequence number {frame.seq} is outside 0..{MAX_SEQ}")
 
 
 def _source_roots(settings: Settings) -> list[Path]:

@@ -10,6 +10,7 @@ folder of SCANFUSE_SERVER__SOURCE_ROOTS: anything else is refused with 403, sayi
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import re
@@ -56,7 +57,9 @@ def server(tmp_path_factory: pytest.TempPathFactory, roots: Path) -> Iterator[st
         "SCANFUSE_SERVER__SOURCE_ROOTS": json.dumps([str(roots)]),
         "SCANFUSE_DATA_DIR": str(tmp_path_factory.mktemp("data")),
     }
-    with running_server(tmp_path_factory.mktemp("server") / "serve.log", env, "--no-default-session") as base:
+    log = ROOT / "out" / "reliability" / "hostile-serve.log"  # kept after the run: a 5xx's traceback is in it
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with running_server(log, env, "--no-default-session") as base:
         yield base
 
 
@@ -271,8 +274,14 @@ def test_fuzzed_decoders_neither_crash_nor_hang(target: str, tmp_path: Path, rep
     ]  # fmt: skip
     run = subprocess.run(command, capture_output=True, text=True, timeout=seconds + 120, cwd=ROOT)
     output = run.stdout + run.stderr
-    artifacts = [p.name for p in tmp_path.iterdir() if p.name.startswith(("crash-", "timeout-", "oom-", "leak-"))]
-    assert run.returncode == 0 and not artifacts, (artifacts, output[-4000:])
+    artifacts = [p for p in tmp_path.iterdir() if p.name.startswith(("crash-", "timeout-", "oom-", "leak-"))]
+    if artifacts:  # kept for a regression file under tests/reliability/corpus/<target>/
+        kept = ROOT / "out" / "reliability" / f"fuzz-{target}"
+        kept.mkdir(parents=True, exist_ok=True)
+        for artifact in artifacts:
+            shutil.copy(artifact, kept / artifact.name)
+    excerpt = output[output.find("=== Uncaught Python exception") :][:3000] if artifacts else output[-3000:]
+    assert run.returncode == 0 and not artifacts, ([p.name for p in artifacts], excerpt)
     executions = int(re.findall(r"stat::number_of_executed_units:\s*(\d+)", output)[-1])
     coverage = re.findall(r"cov: (\d+)", output)
     assert executions > 100
@@ -299,9 +308,30 @@ def test_crashing_inputs_found_by_the_fuzzers_are_refused_cleanly(report: Report
     )
 
 
-def test_the_found_bugs_answer_422_over_http(server: str) -> None:
-    """The fuzzers' crashes, sent as frames: a clear 422, never a 500."""
+def test_the_found_bugs_answer_422_over_http(server: str, frames: list[Any]) -> None:
+    """The crashes found by the fuzzers and by schemathesis, sent as frames: a clear 422, never a 500."""
     status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    for timestamp in ("1e300", "-1", "-1e300", "inf", "nan"):  # schemathesis: timestamps the journal cannot store
+        url = f"{server}/sessions/{created['id']}/frames?{frame_query(frames[0])}".replace(
+            f"timestamp={frames[0].timestamp}", f"timestamp={timestamp}"
+        )
+        status, answer = call("POST", url, token=ALPHA, body=png16(frames[0].depth), content_type="image/png")
+        assert status == 422 and "timestamp" in json.dumps(answer), (timestamp, answer)
+    url = f"{server}/sessions/{created['id']}/frames?{frame_query(frames[0])}"
+    status, answer = call(
+        "POST", url.replace(f"seq={frames[0].seq}", f"seq={2**32}"), token=ALPHA, body=png16(frames[0].depth),
+        content_type="image/png",
+    )  # fmt: skip
+    assert status == 422 and "seq" in json.dumps(answer), answer  # uint32 in the MCAP (a 500, and a broken journal)
+    from service.journal import _encode  # an ImgFrame carries its own stamps: a negative one is refused the same
+
+    frame = fuzz_module("png").sample_frames(1)[0]
+    negative = dataclasses.replace(frame, timestamp=-5.0)
+    status, answer = call(
+        "POST", f"{server}/sessions/{created['id']}/frames", token=ALPHA, body=_encode(negative),
+        content_type="application/x-protobuf",
+    )  # fmt: skip
+    assert status == 422 and "timestamp" in answer["detail"], answer
     url = f"{server}/sessions/{created['id']}/frames?fx=500&fy=500&cx=10&cy=10"
     for name, content_type in [("imgframe/unknown-pixel-type", "application/x-protobuf")]:
         status, answer = call("POST", url, token=ALPHA, body=(CORPUS / name).read_bytes(), content_type=content_type)
@@ -311,6 +341,12 @@ def test_the_found_bugs_answer_422_over_http(server: str) -> None:
         content_type="image/png",
     )  # fmt: skip
     assert status == 422 and "not an image file" in answer["detail"], answer
+    status, answer = call(
+        "POST", f"{server}/sessions/{created['id']}/compare", token=ALPHA,
+        body={"vertices": [[0, 0, 0]] * 3, "faces": [[0, 1, 2**70]]},
+    )  # fmt: skip
+    assert status == 422 and "faces" in json.dumps(answer), answer  # schemathesis: int64 overflow (a 500)
+    assert call("DELETE", f"{server}/sessions/{created['id']}", token=ALPHA)[0] == 204  # the journal is intact
 
 
 # --- 3. oversized bodies, slow uploads, path traversal ------------------------------------------------------
