@@ -44,6 +44,7 @@ from ingest.images import decode_depth_png, depth_units_to_metres
 from service.applications import compare_surface, reconstruct_points, resample_snapshot
 from service.deadlines import BodyLimits
 from service.jobs import Job, JobManager, JobNotFound, JobResult, JobsBusy, Progress, Work
+from service.journal import MAX_SEQ, MAX_TIMESTAMP_S
 from service.live import (
     CLOSE_BAD_REQUEST,
     CLOSE_NOT_FOUND,
@@ -70,9 +71,6 @@ from service.web.vendor import THREE_VERSION, is_vendored
 
 LOCAL_STATION = "local"
 PROTOBUF = "application/x-protobuf"
-# The journal's MCAP stores a frame's time as unsigned 64-bit nanoseconds and its sequence number as uint32.
-MAX_TIMESTAMP_S = 1e10
-MAX_SEQ = 2**32 - 1
 WEB_STATIC = Path(__file__).with_name("web") / "static"
 logger = logging.getLogger("scanfuse.app")
 
@@ -427,7 +425,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     sensor_id=sensor_id,
                     noise=noise,
                 )
-            _check_stamps(frame)  # what the journal can store, before anything is written
             await run_in_threadpool(session.push, frame)  # journal + fsync: off the event loop
         except (IngestError, ValueError) as exc:
             raise HTTPException(422, str(exc)) from None
@@ -662,15 +659,6 @@ _FRAME_BODY = {
         PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
     },
 }
-
-
-def _check_stamps(frame: DepthFrame) -> None:
-    """ValueError unless the frame's timestamp is in [0, MAX_TIMESTAMP_S] s and its seq in [0, MAX_SEQ] (an ImgFrame
-    carries its own: a negative or huge one would break the journal's MCAP writer)."""
-    if not (math.isfinite(frame.timestamp) and 0 <= frame.timestamp <= MAX_TIMESTAMP_S):
-        raise ValueError(f"the frame's timestamp {frame.timestamp!r} s is outside 0..{MAX_TIMESTAMP_S:g} s")
-    if not 0 <= frame.seq <= MAX_SEQ:
-        raise ValueError(f"the frame's sequence number {frame.seq} is outside 0..{MAX_SEQ}")
 
 
 def _source_roots(settings: Settings) -> list[Path]:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import math
 import os
 import resource
 import shutil
@@ -97,9 +98,23 @@ def _img_frame_schema() -> _Schema:
     return _Schema(data=schema.data, message_class=message_class, raw16=raw16)
 
 
+MAX_TIMESTAMP_S = 1e10  # seconds; the MCAP stores unsigned 64-bit nanoseconds
+MAX_SEQ = 2**32 - 1  # the ImgFrame's sequence number is a uint32
+
+
 def img_frame_message_class() -> Any:
     """The protobuf class of DepthAI's ImgFrame messages (from the installed depthai's own schema)."""
     return _img_frame_schema().message_class
+
+
+def check_stamps(frame: DepthFrame) -> None:
+    """ValueError unless the frame's timestamp is in [0, MAX_TIMESTAMP_S] s and its seq in [0, MAX_SEQ]: the MCAP
+    stores times as unsigned 64-bit nanoseconds and sequence numbers as uint32, and a value outside them would
+    break the journal on disk."""
+    if not (math.isfinite(frame.timestamp) and 0 <= frame.timestamp <= MAX_TIMESTAMP_S):
+        raise ValueError(f"the frame's timestamp {frame.timestamp!r} s is outside 0..{MAX_TIMESTAMP_S:g} s")
+    if not 0 <= frame.seq <= MAX_SEQ:
+        raise ValueError(f"the frame's sequence number {frame.seq} is outside 0..{MAX_SEQ}")
 
 
 def _encode(frame: DepthFrame) -> bytes:
@@ -189,8 +204,10 @@ class SessionJournal:
 
     def append(self, frame: DepthFrame) -> None:
         """Write one frame durably (fsync). The first frame fixes the session's sensor: a later frame with
-        another noise model or image size is refused with ValueError before anything is written.
+        another noise model or image size is refused with ValueError before anything is written, as is a
+        timestamp or sequence number the MCAP cannot store (see :func:`check_stamps`).
         JournalFull when the disk has no room (nothing written), JournalError for other write failures."""
+        check_stamps(frame)
         if self._broken:
             raise JournalError(self._broken)
         if self._restored:
