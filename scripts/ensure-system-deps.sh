@@ -24,7 +24,9 @@ if ! "$python" -c 'import venv, ensurepip' >/dev/null 2>&1; then
   fi
 fi
 
-have_libusb() { ldconfig -p 2>/dev/null | grep -q 'libusb-1\.0\.so\.0'; }
+# grep reads all of ldconfig's output (not -q): with pipefail, grep -q quitting early makes ldconfig die of
+# SIGPIPE and the pipeline fail, so a present library was reported missing now and then
+have_libusb() { ldconfig -p 2>/dev/null | grep 'libusb-1\.0\.so\.0' >/dev/null; }
 if ! have_libusb; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
     echo "scanfuse set-up: installing libusb-1.0-0 (needed by open3d) with apt-get"
@@ -42,7 +44,7 @@ fi
 # most desktops, missing on minimal images: the same treatment as libusb.
 missing=()
 for pair in libGL.so.1:libgl1 libEGL.so.1:libegl1 libX11.so.6:libx11-6 libudev.so.1:libudev1 libgomp.so.1:libgomp1; do
-  ldconfig -p 2>/dev/null | grep -q "${pair%%:*}" || missing+=("${pair##*:}")
+  ldconfig -p 2>/dev/null | grep "${pair%%:*}" >/dev/null || missing+=("${pair##*:}")
 done
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
