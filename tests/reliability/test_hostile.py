@@ -139,7 +139,7 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
     statuses: dict[str, dict[int, int]] = {}
     created: set[str] = set()
     jobs: set[str] = set()
-    on_created = {"calls": 0, "found": 0, "real_frames": 0, "accepted_frames": 0}
+    on_created = {"calls": 0, "found": 0, "frame_pushes": 0, "real_frames": 0, "accepted_frames": 0}
     errors: list[str] = []
 
     class Hostile(schema.as_state_machine()):  # type: ignore[misc]
@@ -147,10 +147,13 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
             return {"headers": {"Authorization": f"Bearer {ALPHA}"}, "timeout": 60}
 
         def before_call(self, case: Any) -> None:
-            if case.operation.path.endswith("/frames") and on_created["calls"] % 2 == 0:
-                case.body, case.media_type = body, "image/png"  # every other push: a real frame
-                case.query = {**(case.query or {}), **intrinsics}
-                on_created["real_frames"] += 1
+            session = (case.path_parameters or {}).get("session_id")
+            if case.operation.path.endswith("/frames") and session in created:
+                on_created["frame_pushes"] += 1
+                if on_created["frame_pushes"] % 2 == 1:  # every other push to a live session: a real frame
+                    case.body, case.media_type = body, "image/png"
+                    case.query = {**(case.query or {}), **intrinsics}
+                    on_created["real_frames"] += 1
 
         def after_call(self, response: Any, case: Any) -> None:
             super().after_call(response, case)
@@ -203,7 +206,10 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
             flaky += 1
         elapsed = time.monotonic() - start
         calls = sum(sum(by_status.values()) for by_status in statuses.values())
-        if elapsed > sized(300, 50) or (not FULL and linked <= set(statuses) and calls >= 500):
+        # the reduced run also waits for a real frame pushed to a live session: which operations a scenario
+        # draws is random, and a clean-clone CI run once drew only pushes to unknown sessions
+        enough = linked <= set(statuses) and calls >= 500 and on_created["real_frames"] >= 1
+        if elapsed > sized(300, 120) or (not FULL and enough):
             break
     # operations no link leads to (/health, /metrics, /sources): a stateless pass, so every operation is hit
     for operation in operations:
@@ -218,8 +224,8 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
     assert not errors, "\n".join(errors[:10])
     assert len(reached) == len(operations), sorted({f"{op.method.upper()} {op.path}" for op in operations} - reached)
     assert len(created) >= 3 and on_created["found"] >= 10, (len(created), on_created)
-    # the frame route was reached with a real frame (accepted or refused, never a 5xx); acceptance depends on the
-    # random order the state machine drew, so it is reported, not required
+    # the frame route of a live session was reached with a real frame (accepted or refused, never a 5xx);
+    # acceptance depends on the random order the state machine drew, so it is reported, not required
     assert on_created["real_frames"] >= 1, (on_created, statuses.get("POST /sessions/{session_id}/frames"))
     report.add(
         "hostile input",
@@ -228,7 +234,7 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
         amount=f"{calls} requests over {len(operations)} operations in {elapsed:.0f} s ({runs} runs); "
         f"{len(created)} sessions "
         f"created, {on_created['calls']} calls on them ({on_created['found']} found), "
-        f"{on_created['accepted_frames']} real frames accepted",
+        f"{on_created['real_frames']} real frames pushed, {on_created['accepted_frames']} accepted",
         result="no 5xx, no crash",
     )
 
