@@ -461,7 +461,11 @@ def _pixels(message: Any, expected: str, where: str) -> NDArray[Any]:
 
 
 def _matrix(proto: Any) -> FloatArray:
-    return np.array([list(row.values) for row in proto.arrays], dtype=np.float64)
+    """A protobuf matrix as a 2-D array; rows of unequal length give an empty one (callers check the shape)."""
+    rows = [list(row.values) for row in proto.arrays]
+    if len({len(row) for row in rows}) > 1:
+        return np.zeros((0, 0))
+    return np.array(rows, dtype=np.float64)
 
 
 def _intrinsics(message: Any, where: str) -> FloatArray:

@@ -309,8 +309,9 @@ def test_crashing_inputs_found_by_the_fuzzers_are_refused_cleanly(report: Report
         "hostile input",
         "regression inputs the fuzzers crashed on",
         amount=f"{len(files)} files ({', '.join(sorted(p.parent.name + '/' + p.name for p in files))})",
-        result="each refused with IngestError/ValueError (were KeyError, AttributeError, IndexError, OverflowError, "
-        "RuntimeWarning, UserWarning, DecompressionBombWarning)",
+        result="each refused with IngestError/ValueError, journals read up to the damage (were KeyError, "
+        "AttributeError, IndexError, OverflowError, a ValueError out of read_journal, RuntimeWarning, UserWarning, "
+        "DecompressionBombWarning)",
     )
 
 
