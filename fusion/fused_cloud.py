@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fusion import _cells
 from fusion._validation import as_positive_float
+from fusion.cell_tables import CellTable
 
 FloatArray = NDArray[np.float64]
 REFERENCE_VARIANCE = 1e-6  # (1 mm)^2: an observation with 1 mm sigma on each axis has fidelity 1
@@ -227,24 +228,7 @@ class FusedCloud:
         with self._lock:
             before = self._n
             frame = self._frames
-            if len(self._pending) < self._n_pending + len(pts):
-                grown = np.zeros(max(2 * len(self._pending), self._n_pending + len(pts)), np.int32)
-                grown[: self._n_pending] = self._pending[: self._n_pending]
-                self._pending = grown
-            done, n_touched = 0, 0
-            while True:
-                done, self._n_blocks, self._n, n_touched, self._n_pending = _cells.accumulate(
-                    pts, cov, weights, done, 1.0 / self.voxel_size, frame, self._table_keys, self._table_blocks,
-                    self._block_keys, self._block_cells, self._n_blocks, self._keys, self._n, self._count,
-                    self._last_frame, self._w, self._w2, self._s1, self._omega, n_touched,
-                    self._normals, origin, self._queued, self._epoch, self._pending, self._n_pending,
-                )  # fmt: skip
-                if done == len(pts):
-                    break
-                if self._n >= len(self._keys):
-                    self._grow_cells()
-                else:
-                    self._grow_blocks()
+            n_touched = self._accumulate_locked(pts, cov, weights, frame, origin)
             self._frames += 1
             cells = self._n
             pending = self._n_pending
@@ -258,6 +242,79 @@ class FusedCloud:
             seconds=time.perf_counter() - start,
             sensor=sensor,
         )
+
+    def _accumulate_locked(
+        self, pts: FloatArray, cov: FloatArray, weights: FloatArray, frame: int, origin: FloatArray
+    ) -> int:
+        """Add weighted observations to their cells (growing the arrays as needed); returns the cells touched."""
+        if len(self._pending) < self._n_pending + len(pts):
+            grown = np.zeros(max(2 * len(self._pending), self._n_pending + len(pts)), np.int32)
+            grown[: self._n_pending] = self._pending[: self._n_pending]
+            self._pending = grown
+        done, n_touched = 0, 0
+        while True:
+            done, self._n_blocks, self._n, n_touched, self._n_pending = _cells.accumulate(
+                pts, cov, weights, done, 1.0 / self.voxel_size, frame, self._table_keys, self._table_blocks,
+                self._block_keys, self._block_cells, self._n_blocks, self._keys, self._n, self._count,
+                self._last_frame, self._w, self._w2, self._s1, self._omega, n_touched,
+                self._normals, origin, self._queued, self._epoch, self._pending, self._n_pending,
+            )  # fmt: skip
+            if done == len(pts):
+                return int(n_touched)
+            if self._n >= len(self._keys):
+                self._grow_cells()
+            else:
+                self._grow_blocks()
+
+    def cell_table(self, *, order: int = 0, frame_offset: int = 0) -> CellTable:
+        """The cells' sums as a :class:`fusion.cell_tables.CellTable` sorted by key (a copy, O(cells)).
+
+        The orientation hints are the cells' current normals: for a cloud not refreshed since its cells were
+        created, the direction to their first viewpoint; after a refresh, a normal on the same side. ``order``
+        is the rank stored with the hints (merges keep the lowest); ``frame_offset`` is added to last_frame.
+        """
+        with self._lock:
+            n = self._n
+            rows = np.argsort(self._keys[:n], kind="stable")
+            return CellTable(
+                keys=self._keys[:n][rows],
+                count=self._count[:n][rows],
+                w=self._w[:n][rows],
+                w2=self._w2[:n][rows].astype(np.float64),
+                s1=self._s1[:n][rows],
+                omega=self._omega[:n][rows].astype(np.float64),
+                last_frame=(self._last_frame[:n][rows] + np.int32(frame_offset)).astype(np.int32),
+                hint=self._normals[:n][rows],
+                order=np.full(n, order, np.int32),
+                voxel_size=self.voxel_size,
+            )
+
+    @classmethod
+    def from_table(
+        cls, table: CellTable, *, scale: float = 0.75, noise_aware: bool = True, fidelity: bool = True
+    ) -> FusedCloud:
+        """A fused cloud holding the cells of ``table`` (their fits are computed on the next read), as if its
+        observations had been integrated here; integrating more frames goes on from there."""
+        cloud = cls(table.voxel_size, scale=scale, noise_aware=noise_aware, fidelity=fidelity,
+                    initial_cells=len(table) + 16)  # fmt: skip
+        n = len(table)
+        if n == 0:
+            return cloud
+        centres = np.asarray((table.voxels + 0.5) * table.voxel_size, dtype=np.float64)
+        with cloud._lock:
+            # inserting one weightless observation per cell creates the cells in table order: slot i = row i
+            cloud._accumulate_locked(centres, np.zeros((n, 3, 3)), np.zeros(n), 0, np.zeros(3))
+            if cloud._n != n or not np.array_equal(cloud._keys[:n], table.keys):
+                raise ValueError("the cell table's keys are not unique cells of its voxel grid")
+            cloud._count[:n] = table.count
+            cloud._w[:n] = table.w
+            cloud._w2[:n] = table.w2
+            cloud._s1[:n] = table.s1
+            cloud._omega[:n] = table.omega
+            cloud._last_frame[:n] = table.last_frame
+            cloud._normals[:n] = table.hint
+            cloud._frames = int(table.last_frame.max()) + 1
+        return cloud
 
     def refresh(self) -> int:
         """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of their

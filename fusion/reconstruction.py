@@ -157,9 +157,24 @@ def fuse_scans(
     for index, (pts, cov) in enumerate(checked):
         if cov is None:
             raise ValueError("fuse_scans needs covariances for every scan")
-        confidence = analyze(pts, scale=scale, k=k, covariances=cov).confidence
-        cloud.integrate(pts, cov, confidence=confidence, viewpoint=None if viewpoints is None else viewpoints[index])
+        integrate_scan(cloud, pts, cov, scale=scale, k=k, viewpoint=None if viewpoints is None else viewpoints[index])
     return cloud.snapshot()
+
+
+def integrate_scan(
+    cloud: FusedCloud,
+    points: ArrayLike,
+    covariances: ArrayLike,
+    *,
+    scale: float = 1.0,
+    k: int = 8,
+    viewpoint: ArrayLike | None = None,
+) -> None:
+    """Integrate one scan, points (N, 3) and covariances (N, 3, 3), as one frame with ``confidence=`` its own
+    1 - d lambda_i (Sec. 6.2): the step :func:`fuse_scans` repeats per scan, and ``scanfuse batch`` runs on
+    the scans of one worker."""
+    confidence = analyze(points, scale=scale, k=k, covariances=covariances).confidence
+    cloud.integrate(points, covariances, confidence=confidence, viewpoint=viewpoint)
 
 
 def wls_project(

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from ingest.errors import CalibrationError, FrameError, RecordingError
@@ -536,6 +536,36 @@ def write_recording(
         return count
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def relocate_recording(source: str | Path, out: str | Path, transform: ArrayLike, *, link: bool = True) -> Path:
+    """A copy of a recording folder whose poses are ``transform`` (4x4, rigid, world_new <- world) applied to
+    its own: the same frames seen from another place, e.g. copies of one recording spread over a site for a
+    scale-out benchmark. The streams are symbolic links (``link``) or copies; poses.txt is rewritten."""
+    source, out = Path(source), Path(out)
+    if not (source / DEPTH_STREAM).is_file():
+        raise RecordingError(f"{source}: not a recording folder (no {DEPTH_STREAM})")
+    if not (source / POSES).is_file():
+        raise RecordingError(f"{source}: has no {POSES} to move")
+    matrix = np.asarray(transform, dtype=np.float64)
+    if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
+        raise ValueError(f"transform must be a finite (4, 4) matrix, got shape {matrix.shape}")
+    rotation = matrix[:3, :3]
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) or np.linalg.det(rotation) <= 0:
+        raise ValueError("transform is not a rigid motion")
+    if out.exists() and any(out.iterdir()):
+        raise RecordingError(f"{out}: already exists and is not empty")
+    stamps, poses = read_tum_trajectory((source / POSES).read_text(), f"{source}/{POSES}")
+    out.mkdir(parents=True, exist_ok=True)
+    for part in sorted(source.iterdir()):
+        if part.name == POSES or not part.is_file():
+            continue
+        if link:
+            (out / part.name).symlink_to(part.resolve())
+        else:
+            shutil.copy2(part, out / part.name)
+    (out / POSES).write_text(format_tum_trajectory(stamps, [matrix @ pose for pose in poses]))
+    return out
 
 
 def _record_depth(

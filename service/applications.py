@@ -147,3 +147,25 @@ def reconstruct_points(
     )
     write_ply_mesh(path, vertices, faces, comment=comment)
     return {"vertices": len(vertices), "triangles": len(faces), "resolution": resolution}
+
+
+def load_scan(path: Path, *, voxel: float, sigma_mm: float | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(points (N, 3), covariances (N, 3, 3)) of one scan for merging (Sec. 6.2): a PLY file, or a recording or
+    dataset folder fused on its own at ``voxel`` metres. ``sigma_mm`` states the noise of PLY files that carry
+    no covariances (isotropic)."""
+    from ingest import open_source
+    from ingest.ply import read_cloud_ply
+    from service.pipeline import ScanSession, replay
+
+    if path.suffix.lower() == ".ply":
+        cloud = read_cloud_ply(path)
+        if cloud.covariances is not None:
+            return cloud.points, cloud.covariances
+        if sigma_mm is None:
+            raise ValueError(f"{path}: the PLY has no covariances; state its noise with --sigma-mm")
+        return cloud.points, np.tile(np.eye(3) * (sigma_mm * 1e-3) ** 2, (len(cloud.points), 1, 1))
+    kind = "recording" if (path.is_file() or (path / "depth.mcap").is_file()) else "dataset"
+    session = ScanSession(voxel_size=voxel)
+    replay(open_source(kind, path=path), session)
+    snapshot = session.snapshot()
+    return np.asarray(snapshot.positions), snapshot.covariances

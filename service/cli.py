@@ -46,6 +46,41 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--sigma-mm", type=float, default=None, help="noise sigma for PLY files without covariances (isotropic)"
     )
 
+    batch = commands.add_parser(
+        "batch", help="merge scan archives and compute their maps tile by tile, on Dask or in this process"
+    )
+    batch_commands = batch.add_subparsers(dest="batch_command", required=True)
+    batch_merge = batch_commands.add_parser(
+        "merge", help="merge scans into a tiled cell store (Zarr); equals scanfuse merge of the same scans"
+    )
+    batch_merge.add_argument(
+        "scans", type=Path, nargs="+", help="recordings, dataset folders, PLY files, or folders of recordings"
+    )
+    batch_merge.add_argument("--out", type=Path, required=True, help="store folder to write")
+    batch_merge.add_argument("--voxel", type=float, default=None, help="cell size in metres (default 0.01)")
+    batch_merge.add_argument("--no-fidelity", action="store_true", help="merge without fidelity weights")
+    batch_merge.add_argument(
+        "--sigma-mm", type=float, default=None, help="noise sigma for PLY files without covariances (isotropic)"
+    )
+    batch_merge.add_argument(
+        "--tile-cells", type=int, default=None, help="tile edge in cells (default 64, SCANFUSE_BATCH__TILE_CELLS)"
+    )
+    batch_merge.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    batch_maps = batch_commands.add_parser(
+        "maps", help="per-cell fits and likelihood/confidence volumes of a store, tile by tile (Zarr)"
+    )
+    batch_maps.add_argument("store", type=Path, help="store folder written by scanfuse batch merge")
+    batch_maps.add_argument(
+        "--stride", type=int, default=None, help="volumes sample every stride-th cell centre (default 2)"
+    )
+    for command in (batch_merge, batch_maps):
+        command.add_argument(
+            "--scheduler",
+            default=None,
+            help="Dask scheduler address (tcp://host:8786), or local[:N] for a local cluster of N workers "
+            "(default SCANFUSE_BATCH__SCHEDULER; none: the job runs in this process)",
+        )
+
     inspect = commands.add_parser(
         "inspect", help="read a source frame by frame and report points, dropped pixels and noise sigmas"
     )
@@ -110,6 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _replay(args)
     if args.command == "merge":
         return _merge(args)
+    if args.command == "batch":
+        return _batch(args)
     if args.command == "resample":
         return _resample(args)
     if args.command == "reconstruct":
@@ -343,32 +380,11 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_scan(path: Path, *, voxel: float, sigma_mm: float | None) -> tuple[object, object]:
-    """(points, covariances) of one scan: a PLY file, or a recording / dataset folder fused on its own."""
-    import numpy as np
-
-    from ingest import open_source
-    from ingest.ply import read_cloud_ply
-    from service.pipeline import ScanSession, replay
-
-    if path.suffix.lower() == ".ply":
-        cloud = read_cloud_ply(path)
-        if cloud.covariances is not None:
-            return cloud.points, cloud.covariances
-        if sigma_mm is None:
-            raise ValueError(f"{path}: the PLY has no covariances; state its noise with --sigma-mm")
-        return cloud.points, np.tile(np.eye(3) * (sigma_mm * 1e-3) ** 2, (len(cloud.points), 1, 1))
-    kind = "recording" if (path.is_file() or (path / "depth.mcap").is_file()) else "dataset"
-    session = ScanSession(voxel_size=voxel)
-    replay(open_source(kind, path=path), session)
-    snapshot = session.snapshot()
-    return snapshot.positions, snapshot.covariances
-
-
 def _merge(args: argparse.Namespace) -> int:
     from fusion.reconstruction import fuse_scans
     from ingest import IngestError
     from ingest.ply import write_snapshot_ply
+    from service.applications import load_scan
     from service.settings import Settings
 
     settings = Settings()
@@ -379,8 +395,8 @@ def _merge(args: argparse.Namespace) -> int:
         for number, path in enumerate(args.scans, start=1):
             sys.stdout.write(f"  [{number}/{len(args.scans)}] {path}\n")
             sys.stdout.flush()
-            scans.append(_load_scan(path, voxel=voxel, sigma_mm=args.sigma_mm))
-        snapshot = fuse_scans(scans, voxel_size=voxel, fidelity=not args.no_fidelity)  # type: ignore[arg-type]
+            scans.append(load_scan(path, voxel=voxel, sigma_mm=args.sigma_mm))
+        snapshot = fuse_scans(scans, voxel_size=voxel, fidelity=not args.no_fidelity)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         write_snapshot_ply(args.out, snapshot)
     except (IngestError, ValueError) as exc:
@@ -395,6 +411,86 @@ def _merge(args: argparse.Namespace) -> int:
         f"({time.perf_counter() - start:.1f} s)\n"
     )
     return 0
+
+
+def _batch(args: argparse.Namespace) -> int:
+    from service.batch import BatchError, batch_maps, batch_merge, iter_sources, open_executor
+    from service.settings import Settings
+
+    name = f"scanfuse batch {args.batch_command}"
+    settings = Settings()
+    scheduler = args.scheduler if args.scheduler is not None else settings.batch.scheduler
+    bar = _Stages(name)
+    try:
+        with open_executor(scheduler) as executor:
+            where = "in this process" if scheduler is None else f"on Dask ({scheduler})"
+            sys.stdout.write(f"{name}: running {where}\n")
+            if executor.dashboard_link:
+                sys.stdout.write(f"{name}: Dask dashboard at {executor.dashboard_link}\n")
+            sys.stdout.flush()
+            if args.batch_command == "merge":
+                voxel = args.voxel if args.voxel is not None else settings.fusion.voxel_size_m
+                tile_cells = args.tile_cells if args.tile_cells is not None else settings.batch.tile_cells
+                merged = batch_merge(
+                    iter_sources(args.scans), args.out, executor=executor, voxel_size=voxel,
+                    fidelity=not args.no_fidelity, sigma_mm=args.sigma_mm, tile_cells=tile_cells,
+                    overwrite=args.overwrite, progress=bar,
+                )  # fmt: skip
+                bar.close()
+                sys.stdout.write(
+                    f"done: {merged.scans} scans -> {merged.cells} cells ({merged.observations} observations) in "
+                    f"{merged.tiles} tiles, {merged.seconds:.1f} s -> {merged.out.resolve()}\n"
+                )
+            else:
+                stride = args.stride if args.stride is not None else settings.batch.stride
+                maps = batch_maps(args.store, executor=executor, stride=stride, progress=bar)
+                bar.close()
+                sys.stdout.write(
+                    f"done: fits of {maps.cells} cells and {maps.samples} map samples in {maps.tiles} tiles, "
+                    f"{maps.seconds:.1f} s -> {maps.out.resolve()}\n"
+                )
+    except BatchError as exc:
+        bar.close()
+        sys.stderr.write(f"{name}: {exc}\n")
+        return 1
+    except OSError as exc:
+        bar.close()
+        sys.stderr.write(f"{name}: {exc}\n")
+        return 1
+    return 0
+
+
+class _Stages:
+    """Progress of a batch job's stages on stderr: a bar rewritten on a terminal, else a line per 10%."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+        self.shown: tuple[str, int] = ("", -1)
+        self.open = False
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        percent = 100 if total == 0 else int(100 * done / total)
+        step = percent if self.tty else percent // 10 * 10
+        if (stage, step) == self.shown or (stage == self.shown[0] and step < self.shown[1]):
+            return
+        if self.tty and self.open and stage != self.shown[0]:
+            sys.stderr.write("\n")
+        self.shown = (stage, step)
+        filled = 30 * percent // 100
+        line = (
+            f"{self.label} {stage:>5} [{'#' * filled}{'.' * (30 - filled)}] {done}/{total} "
+            f"({time.perf_counter() - self.start:.1f} s)"
+        )
+        sys.stderr.write(("\r" + line) if self.tty else line + "\n")
+        sys.stderr.flush()
+        self.open = True
+
+    def close(self) -> None:
+        if self.tty and self.open:
+            sys.stderr.write("\n")
+        self.open = False
 
 
 class _Fraction:

@@ -78,6 +78,16 @@ class ServerSettings(BaseModel):
         return self.recording if self.recording is not None else sample_path(DEFAULT_RECORDING)
 
 
+class BatchSettings(BaseModel):
+    """scanfuse batch (service.batch): where it runs and how the store is cut."""
+
+    scheduler: str | None = Field(
+        None, description="Dask scheduler address or local[:N] (none: in this process); --scheduler overrides"
+    )
+    tile_cells: int = Field(64, ge=8, description="tile edge of the store, in cells")
+    stride: int = Field(2, ge=1, description="the map volumes sample every stride-th cell centre")
+
+
 class Settings(BaseSettings):
     """Environment variables win over the config file (TOML, ``$SCANFUSE_CONFIG``, default ./scanfuse.toml when
     it exists, same names without the prefix: ``[server] port = 8001``), which wins over the defaults."""
@@ -106,6 +116,7 @@ class Settings(BaseSettings):
     fusion: FusionSettings = FusionSettings()
     regions: RegionSettings = RegionSettings()
     server: ServerSettings = ServerSettings()
+    batch: BatchSettings = BatchSettings()
     tokens: str = Field("", description="station tokens: 'station=token,station2=token2' (none: local use only)")
     data_dir: Path | None = Field(
         Path("scanfuse-data"), description="where sessions and their recordings live (empty: nothing is kept)"
