@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import logging
 import statistics
 import tempfile
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -55,25 +55,27 @@ def make_copies(folder: Path, count: int, *, seed: int = 9) -> list[Path]:
     return copies
 
 
-class MemorySampler:
-    """Peak RSS of every worker process, sampled with Client.run in a background thread."""
+def process_rss() -> int:
+    import psutil
 
-    def __init__(self, client: Any, period: float = 0.2) -> None:
-        self.client, self.period = client, period
+    return int(psutil.Process().memory_info().rss)
+
+
+class MemorySampler:
+    """Peak RSS per process, sampled in a background thread: ``sample()`` gives {name: bytes} (for a cluster,
+    ``client.run(process_rss)``; for this process, ``{"self": process_rss()}``)."""
+
+    def __init__(self, sample: Callable[[], dict[str, int]], period: float = 0.2) -> None:
+        self.sample, self.period = sample, period
         self.peak: dict[str, int] = defaultdict(int)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
-        import psutil
-
-        def rss() -> int:
-            return int(psutil.Process().memory_info().rss)
-
         while not self._stop.is_set():
             try:
-                for worker, value in self.client.run(rss).items():
-                    self.peak[worker] = max(self.peak[worker], value)
+                for name, value in self.sample().items():
+                    self.peak[name] = max(self.peak[name], value)
             except Exception:  # a worker restarting between samples
                 pass
             self._stop.wait(self.period)
@@ -99,20 +101,13 @@ def task_seconds(stream: list[dict[str, Any]]) -> dict[str, tuple[int, float]]:
 
 
 def run_batch(copies: list[Path], out: Path, *, workers: int, voxel: float, tile_cells: int, stride: int) -> dict:
-    from distributed import Client, LocalCluster, get_task_stream
+    from distributed import get_task_stream
 
-    from service.batch import TASK_THREADS, batch_maps, batch_merge
+    from service.batch import batch_maps, batch_merge, open_executor
 
-    env = {TASK_THREADS: "1", "OMP_NUM_THREADS": "1"}  # as scanfuse batch --scheduler local:N
-    with (
-        LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, env=env, dashboard_address=":0",
-            silence_logs=logging.ERROR,
-        ) as cluster,
-        Client(cluster) as client,
-    ):  # fmt: skip
+    with open_executor(f"local:{workers}") as client:  # what scanfuse batch --scheduler local:N starts
         client.run(lambda: __import__("service.batch"))  # imports happen before the clock starts
-        with MemorySampler(client) as memory, get_task_stream(client) as stream:
+        with MemorySampler(lambda: client.run(process_rss)) as memory, get_task_stream(client) as stream:
             start = time.perf_counter()
             merged = batch_merge(copies, out, executor=client, voxel_size=voxel, tile_cells=tile_cells, overwrite=True)
             merge_s = time.perf_counter() - start
@@ -133,27 +128,14 @@ def run_batch(copies: list[Path], out: Path, *, workers: int, voxel: float, tile
 
 def run_single(copies: list[Path], *, voxel: float) -> dict:
     """What scanfuse merge does, in this process: every scan loaded, then fused into one cloud."""
-    import psutil
-
     from fusion.reconstruction import fuse_scans
     from service.applications import load_scan
 
     start = time.perf_counter()
-    before = psutil.Process().memory_info().rss
-    peak = [before]
-    stop = threading.Event()
-
-    def sample() -> None:
-        while not stop.is_set():
-            peak[0] = max(peak[0], psutil.Process().memory_info().rss)
-            stop.wait(0.2)
-
-    sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
-    snapshot = fuse_scans([load_scan(p, voxel=voxel, sigma_mm=None) for p in copies], voxel_size=voxel)
-    stop.set()
-    sampler.join()
-    return {"merge_s": time.perf_counter() - start, "cells": len(snapshot), "peak_rss": peak[0]}
+    with MemorySampler(lambda: {"self": process_rss()}) as memory:
+        snapshot = fuse_scans([load_scan(p, voxel=voxel, sigma_mm=None) for p in copies], voxel_size=voxel)
+    peak = max(memory.peak.values(), default=process_rss())
+    return {"merge_s": time.perf_counter() - start, "cells": len(snapshot), "peak_rss": peak}
 
 
 def raw_points() -> int:
