@@ -41,6 +41,7 @@ from starlette.concurrency import run_in_threadpool
 from fusion import cloud_maps, cloud_maps_on_plane
 from ingest import DepthFrame, IngestError, LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise
 from ingest.images import decode_depth_png, depth_units_to_metres
+from ingest.sources.synthetic import MAX_FRAMES as SYNTHETIC_MAX_FRAMES
 from service.applications import compare_surface, reconstruct_points, resample_snapshot
 from service.deadlines import BodyLimits
 from service.jobs import Job, JobManager, JobNotFound, JobResult, JobsBusy, Progress, Work
@@ -80,7 +81,7 @@ class SourceSpec(BaseModel):
     path: str | None = Field(None, description="recording or dataset folder (kinds recording, dataset)")
     device_id: str | None = Field(None, description="oak: device id or IP (default: the first one found)")
     scene: str | None = Field(None, description="synthetic scene: plane, sphere, box, hole")
-    frames: int | None = Field(None, ge=1, description="synthetic: number of frames")
+    frames: int | None = Field(None, ge=1, le=SYNTHETIC_MAX_FRAMES, description="synthetic: number of frames")
     loop: bool = Field(False, description="recording: start again at the end")
     max_frames: int | None = Field(None, ge=1, description="stop after this many frames")
 

@@ -312,9 +312,14 @@ def noise_model(noise: NoiseModel | str) -> NoiseModel:
     raise ValueError(f"unknown noise {noise!r}; known: {', '.join(NOISE_NAMES)} or a NoiseModel instance")
 
 
-def _positive_int(name: str, value: object) -> int:
+MAX_FRAMES = 100_000  # the orbit's poses are made up front: (frames, 4, 4) float64, 12.8 MB at this bound
+
+
+def _positive_int(name: str, value: object, *, at_most: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if at_most is not None and value > at_most:
+        raise ValueError(f"{name} must be at most {at_most}, got {value!r}")
     return int(value)
 
 
@@ -423,7 +428,7 @@ def open_synthetic(
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     return SyntheticSource(
         scene_name=scene,
-        frames=_positive_int("frames", frames),
+        frames=_positive_int("frames", frames, at_most=MAX_FRAMES),
         width=_positive_int("width", width),
         height=_positive_int("height", height),
         focal_px=_positive_float("focal_px", focal_px),

@@ -248,6 +248,7 @@ def test_custom_size_and_rate() -> None:
         ({"noise": 3}, "known: stereo, structured_light, laser"),
         ({"frames": 0}, "frames must be a positive integer"),
         ({"frames": 2.5}, "frames must be a positive integer"),
+        ({"frames": 15481927547162}, "frames must be at most 100000, got 15481927547162"),  # once a 500 over HTTP
         ({"width": 0}, "width must be a positive integer"),
         ({"height": -4}, "height must be a positive integer"),
         ({"focal_px": 0.0}, "focal_px must be a positive"),
