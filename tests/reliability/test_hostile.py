@@ -206,11 +206,12 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
             flaky += 1
         elapsed = time.monotonic() - start
         calls = sum(sum(by_status.values()) for by_status in statuses.values())
-        # the reduced run also waits for a real frame pushed to a live session: which operations a scenario
-        # draws is random, and a clean-clone CI run once drew only pushes to unknown sessions
-        enough = linked <= set(statuses) and calls >= 500 and on_created["real_frames"] >= 1
+        enough = linked <= set(statuses) and calls >= 500
         if elapsed > sized(300, 120) or (not FULL and enough):
             break
+    # which operations a scenario draws is random (two clean-clone CI runs drew only pushes to unknown sessions),
+    # so generated pushes to a live session are made sure of here, not left to the draw
+    live_frame_pass(server, schema, statuses, errors, on_created, body=body, intrinsics=intrinsics)
     # operations no link leads to (/health, /metrics, /sources): a stateless pass, so every operation is hit
     for operation in operations:
         if f"{operation.method.upper()} {operation.path}" not in statuses:
@@ -224,9 +225,12 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
     assert not errors, "\n".join(errors[:10])
     assert len(reached) == len(operations), sorted({f"{op.method.upper()} {op.path}" for op in operations} - reached)
     assert len(created) >= 3 and on_created["found"] >= 10, (len(created), on_created)
-    # the frame route of a live session was reached with a real frame (accepted or refused, never a 5xx);
-    # acceptance depends on the random order the state machine drew, so it is reported, not required
-    assert on_created["real_frames"] >= 1, (on_created, statuses.get("POST /sessions/{session_id}/frames"))
+    # the frame route of a live session got real frames among the generated ones: the plain one was accepted,
+    # those with generated query fields were accepted or refused, never a 5xx (checked above)
+    assert on_created["real_frames"] >= 2 and on_created["accepted_frames"] >= 1, (
+        on_created,
+        statuses.get("POST /sessions/{session_id}/frames"),
+    )
     report.add(
         "hostile input",
         "schemathesis stateful (POST /sessions -> every /sessions/{id}/..., job links; a stateless pass for the "
@@ -237,6 +241,56 @@ def test_stateful_schemathesis_finds_no_server_error(server: str, frames: list[A
         f"{on_created['real_frames']} real frames pushed, {on_created['accepted_frames']} accepted",
         result="no 5xx, no crash",
     )
+
+
+def live_frame_pass(
+    server: str,
+    schema: Any,
+    statuses: dict[str, dict[int, int]],
+    errors: list[str],
+    on_created: dict[str, int],
+    *,
+    body: bytes,
+    intrinsics: dict[str, float],
+) -> None:
+    """Generated pushes to one live push session: first the real frame with its intrinsics alone (which must be
+    accepted), then generated cases, every other one carrying the real frame amid generated query fields."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    if status != 201:
+        errors.append(f"POST /sessions (push) -> {status}: {created}")
+        return
+    session = created["id"]
+    operation = schema["/sessions/{session_id}/frames"]["POST"]
+    label = f"{operation.method.upper()} {operation.path}"
+    pushes = {"count": 0}
+
+    def send(case: Any, *, real: bool, plain: bool = False) -> None:
+        case.path_parameters = {**(case.path_parameters or {}), "session_id": session}
+        if real:
+            case.body, case.media_type = body, "image/png"
+            case.query = dict(intrinsics) if plain else {**(case.query or {}), **intrinsics}
+            on_created["real_frames"] += 1
+        on_created["frame_pushes"] += 1
+        response = case.call(headers={"Authorization": f"Bearer {ALPHA}"}, timeout=60)
+        statuses.setdefault(label, {}).setdefault(response.status_code, 0)
+        statuses[label][response.status_code] += 1
+        on_created["calls"] += 1
+        on_created["found"] += response.status_code != 404
+        on_created["accepted_frames"] += response.status_code == 202
+        if response.status_code >= 500:
+            errors.append(f"{label} (live session) -> {response.status_code}: {response.text[:300]}")
+
+    @given(data=st.data())
+    @settings(max_examples=sized(40, 8), deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    def exercise(data: Any) -> None:
+        pushes["count"] += 1
+        send(data.draw(operation.as_strategy()), real=pushes["count"] % 2 == 1, plain=pushes["count"] == 1)
+
+    exercise()
+    call("DELETE", f"{server}/sessions/{session}", token=ALPHA)
 
 
 def stateless_pass(operation: Any, statuses: dict[str, dict[int, int]], errors: list[str]) -> None:
