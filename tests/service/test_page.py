@@ -212,3 +212,28 @@ def test_a_page_opened_on_a_session_shows_it_and_asks_for_a_token(browser: Brows
         wait_for(page, "() => document.getElementById('banner').textContent.includes('no-such-session')")
     finally:
         page.close()
+
+
+def test_without_webgl_counters_regions_and_the_slice_still_update(browser: Browser, replaying_server: str) -> None:
+    # a real Chromium with WebGL switched off (as with a blocked driver or a locked-down kiosk browser)
+    plain = browser.browser_type.launch(
+        executable_path=chromium_path(), args=["--disable-3d-apis", "--disable-dev-shm-usage"]
+    )
+    try:
+        page = plain.new_page(viewport={"width": 1400, "height": 1000})
+        log = ConsoleLog(page)
+        page.goto(f"{replaying_server}/?token={ALPHA}")
+        page.wait_for_selector("#no-webgl")
+        assert "needs WebGL" in page.inner_text("#no-webgl")
+        assert page.evaluate("() => window.scanfuse.webgl") is False
+        wait_for(page, "() => window.scanfuse.state.counters.points > 0")
+        first = counter(page, "points")
+        wait_for(page, f"() => Number(document.getElementById('count-points').textContent.replace(/,/g, '')) > {first}")
+        wait_for(page, "() => document.querySelectorAll('#region-list li').length > 0")
+        wait_for(page, "() => window.scanfuse.debug.sliceRenders > 0 && window.scanfuse.debug.lastSliceMax > 0")
+        assert page.evaluate("() => window.scanfuse.selectRegion(window.scanfuse.regionIds()[0])") is True
+        # three.js reports the failed context (why, then that it failed); nothing else goes wrong
+        assert [e for e in log.errors if not e.startswith("error: THREE.WebGLRenderer:")] == [], log.errors
+        assert 1 <= len(log.errors) <= 3, log.errors
+    finally:
+        plain.close()

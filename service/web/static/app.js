@@ -107,11 +107,26 @@ function showTokenBox(message) {
 
 // ---------- the 3D view
 const container = $('view');
-const renderer = new THREE.WebGLRenderer({ antialias: false });
 THREE.ColorManagement.enabled = false; // colours are drawn as given (the legend's), not converted
-renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
-renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+const renderer = makeRenderer();
 container.appendChild(renderer.domElement);
+
+// Without WebGL (blocked, no driver) the scene is kept but not drawn: counters, regions and the slice image
+// still update, and the view says why it is empty.
+function makeRenderer() {
+  try {
+    const made = new THREE.WebGLRenderer({ antialias: false });
+    made.outputColorSpace = THREE.LinearSRGBColorSpace;
+    made.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+    return made;
+  } catch (error) {
+    const notice = document.createElement('div');
+    notice.id = 'no-webgl';
+    notice.textContent = 'The 3D view needs WebGL, which this browser does not offer '
+      + `(${error.message}). Counters, regions and the map slice still update.`;
+    return { domElement: notice, webgl: false, render() {}, setSize() {} };
+  }
+}
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x15171c);
 const camera = new THREE.PerspectiveCamera(55, 1, 0.01, 100);
@@ -716,7 +731,9 @@ window.scanfuse = {
   regionIds: () => regionList().map((r) => r.id),
   // the share of the view's pixels that are not background (rendered and read in one task: the drawing
   // buffer is not preserved, for speed)
+  webgl: renderer.webgl !== false,
   litFraction: () => {
+    if (renderer.webgl === false) return 0;
     renderer.render(scene, camera);
     const probe = document.createElement('canvas');
     probe.width = 200; probe.height = 120;
