@@ -582,9 +582,9 @@ def _resample(args: argparse.Namespace) -> int:
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
-    import fusion
     from ingest import IngestError
-    from ingest.ply import read_cloud_ply, write_ply_mesh
+    from ingest.ply import read_cloud_ply
+    from service.applications import reconstruct_points
 
     name = "scanfuse reconstruct"
     if args.resolution < 8 or args.resolution > 1024:
@@ -605,26 +605,26 @@ def _reconstruct(args: argparse.Namespace) -> int:
     sys.stdout.write(f"{name}: {args.input} ({len(cloud)} points) -> {args.output}, {args.resolution} cells\n")
     progress = _Fraction(name)
     try:
-        vertices, faces = fusion.reconstruct_mesh(
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        mesh = reconstruct_points(
             cloud.points,
+            args.output,
             resolution=args.resolution,
             scale=args.scale,
             iterations=args.iterations,
             progress=progress,
+            comment=f"scanfuse reconstruct of {args.input.name}",
         )
     except ValueError as exc:
-        progress.close()
         sys.stderr.write(f"{name}: {args.input}: {exc}\n")
         return 1
-    progress.close()
-    try:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        write_ply_mesh(args.output, vertices, faces, comment=f"scanfuse reconstruct of {args.input.name}")
     except OSError as exc:
         sys.stderr.write(f"{name}: cannot write {args.output}: {exc}\n")
         return 1
+    finally:
+        progress.close()
     sys.stdout.write(
-        f"done: {len(vertices)} vertices, {len(faces)} triangles, watertight, "
+        f"done: {mesh['vertices']} vertices, {mesh['triangles']} triangles, watertight, "
         f"{time.perf_counter() - start:.1f} s -> {args.output.resolve()}\n"
     )
     return 0
