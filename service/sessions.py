@@ -32,6 +32,7 @@ from service.pipeline import ScanSession
 
 _STOP = object()
 RECONNECT_DELAY_S = 3.0
+REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
 logger = logging.getLogger("scanfuse.sessions")
 
 
@@ -86,7 +87,11 @@ class Session:
     parameters: dict[str, Any] = field(default_factory=dict)  # the fusion parameters, saved with the session
     folder: Path | None = None
     journal: SessionJournal | None = None
+    # a stopped source session being rebuilt after a restart from the first ``replay_frames`` frames of its source
+    replay_frames: int | None = None
+    ended: bool = False  # the worker is done: frames_received is final
     _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+    _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
@@ -124,6 +129,25 @@ class Session:
             except queue.Full:
                 pass
 
+    def save(self) -> None:
+        """Write session.json (with a data dir). A source session that has ended records how many frames it
+        read, so that a restart rebuilds its cloud from the same frames of a replayable source."""
+        with self._save_lock:  # the worker (at its end) and the API (stop, shutdown) both save
+            if self.folder is None:
+                return
+            data: dict[str, Any] = {"id": self.id, "station": self.station, "source": self.source, "state": self.state}
+            if self.replay_frames is not None:  # still being rebuilt (or stopped meanwhile): it had stopped
+                data.update(state="stopped", frames_read=self.replay_frames)
+            elif self.ended and self.source.get("kind") != "push":
+                data["frames_read"] = self.frames_received
+            save_session(self.folder, {**data, **self.parameters})
+
+    def forget_folder(self) -> Path | None:
+        """Detach the session from its folder (which the caller removes): no later save brings it back."""
+        with self._save_lock:
+            folder, self.folder = self.folder, None
+            return folder
+
     def wait(self, timeout: float | None = None) -> None:
         if self._worker is not None:
             self._worker.join(timeout)
@@ -145,6 +169,7 @@ class Session:
             if self.state == "stopping" and self._queue.empty():
                 break
         self.state = "stopped" if self.state != "failed" else "failed"
+        self.ended = True
 
     def _run_source(self, frames: Iterable[Frame]) -> None:
         """Fuse a source to its end. A live camera that goes away is reopened every few seconds
@@ -172,8 +197,14 @@ class Session:
                 frames = open_source(str(self.source["kind"]), **_source_options(self.source))
             except (IngestError, ValueError, RuntimeError) as exc:
                 self.state, self.error = "failed", str(exc)
-                return
-        self.state = "stopped"
+                break
+        if self.state != "failed":
+            self.state = "stopped"
+        self.ended = True
+        try:
+            self.save()
+        except OSError as exc:
+            logger.error("session %s: cannot record that it ended: %s", self.id, exc)
 
     def _fuse(self, frame: Frame, received: float) -> None:
         accepted, reason = True, ""
@@ -215,14 +246,16 @@ class Session:
 
     def status(self) -> dict[str, Any]:
         summary = self.scan.summary
-        # counters first, then the snapshot: the cells then hold at least the frames counted
+        # the state first: once it says stopped, the counters read after it are final; counters before the
+        # snapshot: the cells then hold at least the frames counted
+        state = self.state
         frames, rejected, points = summary.frames, summary.frames_rejected, summary.points
         snapshot = self.snapshot()
         confidence = snapshot.confidence
         return {
             "id": self.id,
             "station": self.station,
-            "state": self.state,
+            "state": state,
             "error": self.error,
             "source": self.source,
             "frames_received": self.frames_received,
@@ -277,14 +310,18 @@ class SessionManager:
         persist: bool = True,
         session_id: str | None = None,
         restored: list[DepthFrame] | None = None,
+        replay_frames: int | None = None,
     ) -> Session:
-        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options."""
+        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``:
+        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read."""
         kind = source.get("kind")
         frames: Iterable[Frame] | None = None
         if kind != "push":
             frames = open_source(str(kind), **_source_options(source))  # errors here are the client's
             if source.get("max_frames") is not None:
                 frames = itertools.islice(frames, int(source["max_frames"]))
+            if replay_frames is not None:
+                frames = itertools.islice(frames, replay_frames)
         session = Session(
             id=session_id or uuid.uuid4().hex[:12],
             station=station,
@@ -293,10 +330,11 @@ class SessionManager:
             queue_size=self.queue_size,
             region_options=self.region_options,
             parameters={"voxel_size": voxel_size, "fidelity": fidelity},
+            replay_frames=replay_frames,
         )
         if persist and self.root is not None:
             session.folder = self.root / session.id
-            self._save(session)
+            session.save()
             if kind == "push":
                 session.journal = (
                     compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
@@ -308,13 +346,9 @@ class SessionManager:
         session.start(frames, restored=restored)
         return session
 
-    def _save(self, session: Session) -> None:
-        if session.folder is not None:
-            data = {"id": session.id, "station": session.station, "source": session.source, "state": session.state}
-            save_session(session.folder, {**data, **session.parameters})
-
     def restore(self) -> list[Session]:
-        """Bring back every saved session: push sessions replay their journal, source sessions restart."""
+        """Bring back every saved session: push sessions replay their journal; stopped sessions of a replayable
+        source (recording, dataset, synthetic) fuse again the frames they had read; others restart."""
         if self.root is None:
             return []
         restored = []
@@ -322,6 +356,9 @@ class SessionManager:
             try:
                 source = data["source"]
                 frames = read_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
+                replay = data.get("frames_read") if data.get("state") in ("stopped", "stopping") else None
+                if source.get("kind") not in REPLAYABLE or not (isinstance(replay, int) and replay >= 0):
+                    replay = None
                 session = self.create(
                     station=data["station"],
                     source=source,
@@ -329,12 +366,13 @@ class SessionManager:
                     fidelity=bool(data["fidelity"]),
                     session_id=data["id"],
                     restored=frames,
+                    replay_frames=replay,
                 )
             except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
                 # a damaged session.json or an unusable source: the other sessions still come back
                 logger.warning("%s: cannot restore this session: %s: %s", folder, type(exc).__name__, exc)
                 continue
-            if data.get("state") in ("stopped", "stopping"):
+            if data.get("state") in ("stopped", "stopping") and replay is None:
                 session.stop()
             restored.append(session)
         return restored
@@ -353,7 +391,7 @@ class SessionManager:
     def stop(self, session_id: str, *, station: str) -> Session:
         session = self.get(session_id, station=station)
         session.stop()
-        self._save(session)
+        session.save()
         return session
 
     def delete(self, session_id: str, *, station: str) -> None:
@@ -365,8 +403,9 @@ class SessionManager:
         session.wait(5.0)
         if session.journal is not None:
             session.journal.close()
-        if session.folder is not None:
-            remove_session(session.folder)
+        folder = session.forget_folder()  # before its worker (if still busy) records its end
+        if folder is not None:
+            remove_session(folder)
 
     def close(self) -> None:
         """Clean shutdown: stop the workers (queued frames are fused), finish the journals."""
@@ -379,4 +418,4 @@ class SessionManager:
             if session.journal is not None:
                 session.journal.close()
             session.state = state  # a running session comes back running after a restart
-            self._save(session)
+            session.save()

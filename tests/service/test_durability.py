@@ -138,3 +138,48 @@ def test_a_torn_last_write_is_dropped_and_the_rest_restored(tmp_path: Path) -> N
     with pytest.raises(ValueError, match="this session's sensor"):
         journal.append(DepthFrame(**{**frames[0].__dict__, "noise": StructuredLightNoise(axial_base_m=0.002)}))
     journal.close()
+
+
+def test_stopped_source_sessions_come_back_with_the_same_cloud(tmp_path: Path) -> None:
+    """A finished synthetic scan and a looping recording stopped by the station keep their clouds through a clean
+    restart and a kill -9: the restart fuses the same frames of the source again, and the session stays stopped."""
+    data, port = tmp_path / "data", free_port()
+    base = f"http://127.0.0.1:{port}"
+
+    def cloud(session: str) -> tuple[dict[str, Any], Any]:
+        deadline = time.monotonic() + 120
+        while (status := call("GET", f"{base}/sessions/{session}", token=ALPHA)[1])["state"] != "stopped":
+            assert time.monotonic() < deadline, status
+            time.sleep(0.1)
+        positions = call("GET", f"{base}/sessions/{session}/cloud?max_points=5000000", token=ALPHA)[1]["positions"]
+        return status, np.asarray(positions)
+
+    with (tmp_path / "serve.log").open("w") as log:
+        process = start_server(data, port, log)
+        try:
+            body = {"source": {"kind": "synthetic", "scene": "sphere", "frames": 6}}
+            sphere = call("POST", f"{base}/sessions", token=ALPHA, body=body)[1]["id"]
+            recording = {"kind": "recording", "path": str(sample_path(DEFAULT_RECORDING)), "loop": True}
+            looping = call("POST", f"{base}/sessions", token=ALPHA, body={"source": recording})[1]["id"]
+            deadline = time.monotonic() + 120
+            while call("GET", f"{base}/sessions/{looping}", token=ALPHA)[1]["frames_integrated"] < 3:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            assert call("POST", f"{base}/sessions/{looping}/stop", token=ALPHA)[0] == 200
+            before = {session: cloud(session) for session in (sphere, looping)}
+            for restart in ("clean", "kill -9"):
+                if restart == "clean":
+                    process.terminate()
+                else:
+                    process.send_signal(signal.SIGKILL)
+                process.wait(timeout=30)
+                process = start_server(data, port, log)
+                for session, (status, positions) in before.items():
+                    again, positions_again = cloud(session)
+                    for key in ("frames_integrated", "frames_rejected", "points", "cells"):
+                        assert again[key] == status[key], (restart, session, key)
+                    np.testing.assert_allclose(positions_again, positions, atol=1e-5)
+            assert before[looping][0]["frames_integrated"] >= 3 and before[sphere][0]["frames_integrated"] == 6
+        finally:
+            process.kill()
+            process.wait(timeout=30)
