@@ -528,6 +528,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             job = jobs.submit(station=session.station, session_id=session.id, kind=kind, params=params, work=work)
         except JobsBusy as exc:
             raise HTTPException(429, str(exc), headers={"Retry-After": "5"}) from None
+        except OSError as exc:  # the data dir is full or read-only: the job could not be recorded
+            raise HTTPException(503, f"cannot record the job: {exc}", headers={"Retry-After": "30"}) from None
         return JSONResponse(job.status(), status_code=202, headers={"Location": f"/jobs/{job.id}"})
 
     @app.post("/sessions/{session_id}/resample", status_code=202)
@@ -608,13 +610,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get("/jobs/{job_id}/result")
     def read_job_result(job_id: str, who: Station) -> Response:
         """A finished job's result (PLY file or JSON); 409 with Retry-After while it runs, 410 when it was
-        cancelled, 422 when its input could not be computed, 500 when it failed otherwise."""
+        cancelled or the server stopped before it ended (submit it again), 422 when its input could not be
+        computed, 500 when it failed otherwise."""
         job = job_of(job_id, who)
         if job.state in ("queued", "running"):
             detail = f"job {job.id} is {job.state} ({100 * job.progress:.0f}% done)"
             raise HTTPException(409, detail, headers={"Retry-After": "1"})
         if job.state == "cancelled":
             raise HTTPException(410, f"job {job.id} was cancelled")
+        if job.error_kind == "restart":
+            raise HTTPException(410, f"job {job.id} failed: {job.error}")
         if job.state == "failed" or job.result is None:
             raise HTTPException(422 if job.error_kind == "input" else 500, f"job {job.id} failed: {job.error}")
         if job.result.path is None:

@@ -4,13 +4,20 @@ API starts and the station polls, with progress, a result URL, cancellation and 
 A job runs on the manager's worker threads (default 1, so jobs queue rather than compete with fusion for the
 cores); at most ``max_pending`` wait or run at once (beyond: ``JobsBusy``, HTTP 429). Results are files in the
 job's folder (``$SCANFUSE_DATA_DIR/jobs/<id>/``, or a temporary folder without a data dir) or small JSON
-documents; the oldest finished jobs beyond ``keep`` are forgotten with their files. Jobs are not restored after
-a restart: their inputs (the session's cloud at the time) are gone, so they are simply submitted again.
+documents; the oldest finished jobs beyond ``keep`` are forgotten with their files.
+
+With a data dir each job's folder holds its record (``job.json``, replaced atomically at each change of state),
+so a restarted server still lists its jobs and serves the results of finished ones. A job that was queued or
+running when the server stopped cannot be resumed (its input, the session's cloud at the time, is gone): it
+comes back failed, saying so, to be submitted again.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import re
 import secrets
 import shutil
 import tempfile
@@ -26,6 +33,11 @@ logger = logging.getLogger("scanfuse.jobs")
 
 JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 Progress = Callable[[float], None]
+RECORD = "job.json"
+JOB_ID = re.compile(r"[0-9a-f]{12}")
+
+
+STOPPED = "the server stopped before this job ended; submit it again"
 
 
 class JobNotFound(KeyError):
@@ -67,7 +79,8 @@ class Job:
     started: float | None = None
     finished: float | None = None
     error: str | None = None
-    error_kind: str | None = None  # "input" (the request could not be computed) or "internal"
+    # "input" (the request could not be computed), "restart" (the server stopped before it ended) or "internal"
+    error_kind: str | None = None
     result: JobResult | None = None
     cancel_requested: threading.Event = field(default_factory=threading.Event)
 
@@ -90,6 +103,53 @@ class Job:
             "result_url": f"/jobs/{self.id}/result",
         }
 
+    def record(self) -> dict[str, Any]:
+        """What ``job.json`` holds: all but the cancellation flag, the result as its summary and file name."""
+        result = self.result
+        return {
+            "id": self.id,
+            "station": self.station,
+            "session_id": self.session_id,
+            "kind": self.kind,
+            "params": self.params,
+            "state": self.state,
+            "progress": self.progress,
+            "created": self.created,
+            "started": self.started,
+            "finished": self.finished,
+            "error": self.error,
+            "error_kind": self.error_kind,
+            "summary": None if result is None else result.summary,
+            "result_file": None if result is None or result.path is None else result.path.name,
+            "media_type": None if result is None else result.media_type,
+        }
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any], folder: Path) -> Job:
+        """The job ``record`` describes (KeyError, TypeError or ValueError when it is not a job record)."""
+        if record["state"] not in JOB_STATES or record["id"] != folder.name:
+            raise ValueError(f"state {record['state']!r}, id {record['id']!r}")
+        result = None
+        if record["summary"] is not None:
+            path = None if record["result_file"] is None else folder / Path(record["result_file"]).name
+            result = JobResult(dict(record["summary"]), path, str(record["media_type"]))
+        return cls(
+            id=str(record["id"]),
+            station=str(record["station"]),
+            session_id=str(record["session_id"]),
+            kind=str(record["kind"]),
+            params=dict(record["params"]),
+            folder=folder,
+            state=str(record["state"]),
+            progress=float(record["progress"]),
+            created=float(record["created"]),
+            started=record["started"],
+            finished=record["finished"],
+            error=record["error"],
+            error_kind=record["error_kind"],
+            result=result,
+        )
+
 
 class JobManager:
     """The jobs of one app."""
@@ -104,6 +164,9 @@ class JobManager:
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="job")
         self._lock = threading.Lock()
         self._jobs: dict[str, Job] = {}
+        self._closing = threading.Event()
+        if not self._own_folder:
+            self._restore()
 
     def submit(self, *, station: str, session_id: str, kind: str, params: dict[str, Any], work: Work) -> Job:
         with self._lock:
@@ -111,7 +174,10 @@ class JobManager:
             if pending >= self.max_pending:
                 raise JobsBusy(f"{pending} jobs are waiting or running (at most {self.max_pending}); retry later")
             job_id = secrets.token_hex(6)
+            while job_id in self._jobs:
+                job_id = secrets.token_hex(6)
             job = Job(job_id, station, session_id, kind, params, folder=self.folder / job_id)
+            self._save(job)  # before it is listed: an unwritable data dir refuses the job (OSError)
             self._jobs[job_id] = job
             self._forget_oldest()
         self._pool.submit(self._run, job, work)
@@ -135,14 +201,15 @@ class JobManager:
         with self._lock:
             if job.state == "queued":
                 job.state, job.finished = "cancelled", time.time()
+                self._save(job)
             elif job.state != "running":
                 self._jobs.pop(job.id, None)
                 shutil.rmtree(job.folder, ignore_errors=True)
         return job
 
     def close(self) -> None:
-        for job in list(self._jobs.values()):
-            job.cancel_requested.set()
+        """Stop: running jobs end at their next progress report, recorded as stopped by the server."""
+        self._closing.set()
         self._pool.shutdown(wait=True, cancel_futures=True)
         if self._own_folder:
             shutil.rmtree(self.folder, ignore_errors=True)
@@ -152,9 +219,10 @@ class JobManager:
             if job.state != "queued":  # cancelled while queued
                 return
             job.state, job.started = "running", time.time()
+            self._save(job)
 
         def progress(fraction: float) -> None:
-            if job.cancel_requested.is_set():
+            if job.cancel_requested.is_set() or self._closing.is_set():
                 raise JobCancelled(job.id)
             job.progress = max(job.progress, min(1.0, max(0.0, float(fraction))))
 
@@ -162,7 +230,10 @@ class JobManager:
             job.folder.mkdir(parents=True, exist_ok=True)
             result = work(progress, job.folder)
         except JobCancelled:
-            self._finish(job, "cancelled")
+            if job.cancel_requested.is_set():
+                self._finish(job, "cancelled")
+            else:
+                self._finish(job, "failed", error=STOPPED, error_kind="restart")
         except ValueError as exc:  # the input cannot be computed: the station's to fix
             self._finish(job, "failed", error=str(exc), error_kind="input")
         except Exception as exc:  # a bug or an exhausted resource: logged with its traceback
@@ -176,8 +247,54 @@ class JobManager:
     def _finish(self, job: Job, state: str, *, error: str | None = None, error_kind: str | None = None) -> None:
         with self._lock:
             job.state, job.error, job.error_kind, job.finished = state, error, error_kind, time.time()
-        if state != "done":
+        if state != "done":  # its files go; its record stays (when kept) to say how it ended
             shutil.rmtree(job.folder, ignore_errors=True)
+        try:
+            self._save(job)
+        except OSError as exc:
+            logger.error("job %s: cannot record that it is %s: %s", job.id, state, exc)
+
+    def _save(self, job: Job) -> None:
+        """Write ``job.json`` in the job's folder (atomically), when jobs are kept in a data dir."""
+        if self._own_folder:
+            return
+        job.folder.mkdir(parents=True, exist_ok=True)
+        partial = job.folder / f".{RECORD}.partial"
+        partial.write_text(json.dumps(job.record()))
+        os.replace(partial, job.folder / RECORD)
+
+    def _restore(self) -> None:
+        """Load the jobs recorded in the data dir; those that had not ended fail, saying the server stopped."""
+        if not self.folder.is_dir():
+            return
+        for entry in sorted(self.folder.iterdir()):
+            if not (entry.is_dir() and JOB_ID.fullmatch(entry.name)):
+                logger.warning("jobs: %s is not a job folder; left alone", entry)
+                continue
+            try:
+                job = Job.from_record(json.loads((entry / RECORD).read_text()), entry)
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+                logger.warning("jobs: %s has no readable record (%s); removed", entry, exc)
+                shutil.rmtree(entry, ignore_errors=True)
+                continue
+            if job.state in ("queued", "running"):
+                for path in entry.iterdir():  # what it had written so far is of no use
+                    if path.is_dir():
+                        shutil.rmtree(path)
+                    elif path.name != RECORD:
+                        path.unlink()
+                job.state, job.error, job.error_kind, job.finished = "failed", STOPPED, "restart", time.time()
+                self._save(job)
+            elif job.state == "done" and job.result is not None and job.result.path is not None:
+                if not job.result.path.is_file():
+                    job.state, job.error, job.error_kind = "failed", "its result file is missing", "internal"
+                    job.result = None
+                    self._save(job)
+            self._jobs[job.id] = job
+        with self._lock:
+            self._forget_oldest()
+        if self._jobs:
+            logger.info("jobs: %d restored from %s", len(self._jobs), self.folder)
 
     def _forget_oldest(self) -> None:
         """Drop the oldest finished jobs (and their files) beyond ``keep``; called with the lock held."""

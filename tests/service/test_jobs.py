@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from ingest.ply import read_cloud_ply, read_ply_mesh
-from tests.service.test_server import ALPHA, BETA, call, running_server
+from tests.service.test_server import ALPHA, BETA, call, running_server, server_process
 
 pytestmark = pytest.mark.timeout(300)
 RADIUS = 0.2
@@ -164,3 +164,66 @@ def test_running_jobs_can_be_cancelled_and_too_many_are_refused(server: str, sph
     status, job = call("POST", f"{server}/sessions/{sphere}/resample", token=ALPHA, body={"target": 50})
     assert status == 202, (job, call("GET", f"{server}/jobs", token=ALPHA)[1])  # the queue is free again
     assert finish(server, job)[0]["state"] == "done"
+
+
+def wait_stopped(server: str, session: str) -> dict[str, Any]:
+    deadline = time.monotonic() + 120
+    while (status := call("GET", f"{server}/sessions/{session}", token=ALPHA)[1])["state"] != "stopped":
+        assert time.monotonic() < deadline, status
+        time.sleep(0.2)
+    return dict(status)
+
+
+def wait_running(server: str, job: dict[str, Any]) -> None:
+    deadline = time.monotonic() + 60
+    while (info := call("GET", f"{server}{job['status_url']}", token=ALPHA)[1])["state"] != "running":
+        assert info["state"] == "queued" and time.monotonic() < deadline, (info["state"], info["error"])
+        time.sleep(0.1)
+
+
+def test_jobs_outlive_a_restart_and_those_cut_short_say_so(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    env = {"SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}", "SCANFUSE_DATA_DIR": str(data)}
+    slow = {"resolution": 256, "iterations": 5000}
+    with server_process(tmp_path / "first.log", env, "--no-default-session") as (process, first):
+        body = {"source": {"kind": "synthetic", "scene": "sphere", "frames": 8}}
+        status, created = call("POST", f"{first}/sessions", token=ALPHA, body=body)
+        assert status == 201, created
+        session = created["id"]
+        wait_stopped(first, session)
+        status, done = call("POST", f"{first}/sessions/{session}/resample", token=ALPHA, body={"target": 100})
+        assert status == 202, done
+        done_info, _ = finish(first, done)
+        assert done_info["state"] == "done", done_info
+        result = call("GET", f"{first}{done['result_url']}", token=ALPHA)[1]
+        status, killed = call("POST", f"{first}/sessions/{session}/reconstruct", token=ALPHA, body=slow)
+        assert status == 202, killed
+        wait_running(first, killed)
+        process.kill()  # kill -9: the running job's record still says running
+        process.wait(timeout=20)
+    (data / "jobs" / "0123456789ab").mkdir()
+    (data / "jobs" / "0123456789ab" / "job.json").write_text("{not json")
+    (data / "jobs" / "README.txt").write_text("not ours")
+
+    with running_server(tmp_path / "second.log", env, "--no-default-session") as second:
+        jobs = {j["id"]: j for j in call("GET", f"{second}/jobs", token=ALPHA)[1]}
+        assert set(jobs) == {done["id"], killed["id"]}
+        assert jobs[done["id"]]["state"] == "done" and jobs[done["id"]]["summary"] == done_info["summary"]
+        assert call("GET", f"{second}{done['result_url']}", token=ALPHA)[1] == result  # the same file, served
+        assert jobs[killed["id"]]["state"] == "failed" and "server stopped" in jobs[killed["id"]]["error"]
+        status, answer = call("GET", f"{second}{killed['result_url']}", token=ALPHA)
+        assert status == 410 and "submit it again" in answer["detail"]
+        assert call("GET", f"{second}/jobs", token=BETA)[1] == []  # still private to its station
+        assert wait_stopped(second, session)["frames_integrated"] == 8  # the restored scan, fused again
+        status, stopped = call("POST", f"{second}/sessions/{session}/reconstruct", token=ALPHA, body=slow)
+        assert status == 202, stopped
+        wait_running(second, stopped)
+    assert not (data / "jobs" / "0123456789ab").exists()  # a folder without a readable record: removed
+    assert (data / "jobs" / "README.txt").read_text() == "not ours"  # what is not a job folder is left alone
+
+    with running_server(tmp_path / "third.log", env, "--no-default-session") as third:  # after a graceful stop
+        info = call("GET", f"{third}{stopped['status_url']}", token=ALPHA)[1]
+        assert info["state"] == "failed" and "server stopped" in info["error"], info
+        assert call("GET", f"{third}{done['result_url']}", token=ALPHA)[1] == result
+        assert call("DELETE", f"{third}{done['status_url']}", token=ALPHA)[0] == 200  # forgotten with its files
+    assert not (data / "jobs" / done["id"]).exists()
