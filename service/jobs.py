@@ -14,6 +14,7 @@ comes back failed, saying so, to be submitted again.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -143,10 +144,10 @@ class Job:
             state=str(record["state"]),
             progress=float(record["progress"]),
             created=float(record["created"]),
-            started=record["started"],
-            finished=record["finished"],
-            error=record["error"],
-            error_kind=record["error_kind"],
+            started=None if record["started"] is None else float(record["started"]),
+            finished=None if record["finished"] is None else float(record["finished"]),
+            error=None if record["error"] is None else str(record["error"]),
+            error_kind=None if record["error_kind"] is None else str(record["error_kind"]),
             result=result,
         )
 
@@ -201,7 +202,7 @@ class JobManager:
         with self._lock:
             if job.state == "queued":
                 job.state, job.finished = "cancelled", time.time()
-                self._save(job)
+                self._save_or_log(job)
             elif job.state != "running":
                 self._jobs.pop(job.id, None)
                 shutil.rmtree(job.folder, ignore_errors=True)
@@ -219,7 +220,7 @@ class JobManager:
             if job.state != "queued":  # cancelled while queued
                 return
             job.state, job.started = "running", time.time()
-            self._save(job)
+            self._save_or_log(job)
 
         def progress(fraction: float) -> None:
             if job.cancel_requested.is_set() or self._closing.is_set():
@@ -249,10 +250,14 @@ class JobManager:
             job.state, job.error, job.error_kind, job.finished = state, error, error_kind, time.time()
         if state != "done":  # its files go; its record stays (when kept) to say how it ended
             shutil.rmtree(job.folder, ignore_errors=True)
+        self._save_or_log(job)
+
+    def _save_or_log(self, job: Job) -> None:
+        """:meth:`_save` where a full or read-only data dir must not stop the job's course (it is logged)."""
         try:
             self._save(job)
         except OSError as exc:
-            logger.error("job %s: cannot record that it is %s: %s", job.id, state, exc)
+            logger.error("job %s: cannot record that it is %s: %s", job.id, job.state, exc)
 
     def _save(self, job: Job) -> None:
         """Write ``job.json`` in the job's folder (atomically), when jobs are kept in a data dir."""
@@ -273,23 +278,24 @@ class JobManager:
                 continue
             try:
                 job = Job.from_record(json.loads((entry / RECORD).read_text()), entry)
-            except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:  # JSONDecodeError: ValueError
                 logger.warning("jobs: %s has no readable record (%s); removed", entry, exc)
                 shutil.rmtree(entry, ignore_errors=True)
                 continue
             if job.state in ("queued", "running"):
                 for path in entry.iterdir():  # what it had written so far is of no use
                     if path.is_dir():
-                        shutil.rmtree(path)
+                        shutil.rmtree(path, ignore_errors=True)
                     elif path.name != RECORD:
-                        path.unlink()
+                        with contextlib.suppress(OSError):
+                            path.unlink()
                 job.state, job.error, job.error_kind, job.finished = "failed", STOPPED, "restart", time.time()
-                self._save(job)
+                self._save_or_log(job)
             elif job.state == "done" and job.result is not None and job.result.path is not None:
                 if not job.result.path.is_file():
                     job.state, job.error, job.error_kind = "failed", "its result file is missing", "internal"
                     job.result = None
-                    self._save(job)
+                    self._save_or_log(job)
             self._jobs[job.id] = job
         with self._lock:
             self._forget_oldest()
