@@ -61,7 +61,8 @@ PHASES = (
     ("fits", 0.1),
     ("F_P on grid + g", 0.3),
     ("initial contour + flow", 0.9),
-    ("marching cubes", 1.0),
+    ("marching cubes", 0.95),
+    ("vertex projection", 1.0),
 )
 
 

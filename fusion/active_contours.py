@@ -32,8 +32,9 @@ from scipy import ndimage
 
 from fusion._validation import as_points, as_positive_float, as_positive_int
 from fusion.grids import grid_points
-from fusion.local_fits import DEFAULT_CUTOFF, LocalFits, analyze
+from fusion.local_fits import DEFAULT_CUTOFF, LocalFits, analyze, estimate_spacing
 from fusion.maps import likelihood_map
+from fusion.reconstruction import wls_project
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -46,6 +47,9 @@ REFERENCE_SHARE = 0.25
 _MAX_CLOSING = 16
 # Convergence is checked over this much time (voxels at unit speed), so that slow fronts count as moving.
 _CHECK_TIME = 10.0
+# Least kernel width (voxels) of the final vertex projection: on the merged bunny scans the Chamfer distance to
+# bun_zipper was lowest for 0.33-0.66 voxel at R = 64 and 128 (benchmarks/reconstruct_bunny.py).
+PROJECTION_WIDTH = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -323,6 +327,7 @@ def reconstruct_mesh(
     initial: InsideFunction | None = None,
     balloon: float = 0.0,
     iterations: int = 300,
+    project: bool = True,
     progress: Callable[[float], None] | None = None,
 ) -> tuple[FloatArray, IntArray]:
     """A watertight triangle mesh from a 3D point cloud (N, 3) by geodesic active contours (Sec. 6.3).
@@ -333,7 +338,12 @@ def reconstruct_mesh(
     and F_P on the cells within reach of the samples (Eqs. 3, 5, 11); the geodesic flow from ``initial`` (default:
     :func:`initial_contour`, a closed shell just outside the samples; ``balloon`` 0 = pure geodesic flow, which
     spans holes in the data with minimal surfaces); the largest inside component; marching cubes
-    (skimage.measure.marching_cubes) of its phi, closed at the grid border.
+    (skimage.measure.marching_cubes) of its phi, closed at the grid border; with ``project``, each vertex then
+    moved onto the weighted least-squares surface of all the input points (:func:`wls_project`, [AA03]), which
+    takes the mesh from the grid's accuracy (about 0.4 of a cell) towards the data's. Its kernel width is half a
+    voxel, or the samples' median spacing eta (Eq. 11) where they are sparser, so that
+    each kernel holds enough samples for a plane. Vertices with no input point within reach (where the flow
+    spanned a hole) stay; the connectivity, and so the watertightness, is unchanged.
 
     ``progress`` is called with the fraction done in [0, 1]. Returns (vertices (V, 3), faces (F, 3)), every edge
     shared by exactly two faces.
@@ -363,9 +373,22 @@ def reconstruct_mesh(
     phi = np.where(inside, level.phi, np.maximum(np.abs(level.phi), 0.5))
     phi = np.pad(phi, 1, constant_values=1.0)
     vertices, faces, _, _ = measure.marching_cubes(phi, level=0.0)  # type: ignore[no-untyped-call]
-    report(1.0)
     world: FloatArray = grid[0, 0, 0] + (vertices - 1.0) * voxel
+    if project:
+        report(0.95)
+        width = max(PROJECTION_WIDTH * voxel, _median_spacing(pts, k=k))
+        world = wls_project(world, pts, kernel_width=width, cutoff=cutoff)
+    report(1.0)
     return world, faces.astype(np.int64)
+
+
+def _median_spacing(points: FloatArray, *, k: int, sample: int = 5000) -> float:
+    """The median sample spacing eta_i (that of Eq. 11, :func:`estimate_spacing`) over at most ``sample``
+    evenly strided points of the cloud."""
+    from scipy.spatial import cKDTree
+
+    probes = points[:: max(1, len(points) // sample)]
+    return float(np.median(estimate_spacing(probes, k=k, tree=cKDTree(points))))
 
 
 def thin_to_grid(points: ArrayLike, *, origin: ArrayLike, voxel: float) -> FloatArray:

@@ -160,3 +160,25 @@ def test_reconstructions_name_bad_input(rng: np.random.Generator) -> None:
         reconstruct_curve(noisy_curve(), initial=lambda x: x[..., 0])
     with pytest.raises(ValueError, match="all coincide"):
         reconstruct_mesh(np.zeros((20, 3)))
+
+
+def test_projecting_the_vertices_onto_the_data_brings_the_mesh_to_it(rng: np.random.Generator) -> None:
+    from ingest.ply import read_ply_points
+    from ingest.sample_data import sample_path
+
+    d = rng.normal(size=(4000, 3))
+    sphere = d / np.linalg.norm(d, axis=1)[:, None] + rng.normal(scale=0.01, size=(4000, 3))
+    on_grid, grid_faces = reconstruct_mesh(sphere, resolution=40, project=False)
+    projected, faces = reconstruct_mesh(sphere, resolution=40)
+    np.testing.assert_array_equal(faces, grid_faces)  # the same connectivity: still watertight
+    error = {
+        name: np.median(np.abs(np.linalg.norm(v, axis=1) - 1.0)) for name, v in (("grid", on_grid), ("p", projected))
+    }
+    assert error["p"] < 0.8 * error["grid"], error  # the samples' own noise (0.01) bounds it here
+
+    scan = read_ply_points(sample_path("bunny/bun000-every20th.ply"))
+    on_grid, grid_faces = reconstruct_mesh(scan, resolution=48, project=False)
+    projected, faces = reconstruct_mesh(scan, resolution=48)
+    before = np.median(distance_to_mesh(scan, on_grid, grid_faces))
+    after = np.median(distance_to_mesh(scan, projected, faces))
+    assert after < 0.5 * before, (after, before)
