@@ -48,7 +48,7 @@ _MAX_CLOSING = 16
 # Convergence is checked over this much time (voxels at unit speed), so that slow fronts count as moving.
 _CHECK_TIME = 10.0
 # Least kernel width (voxels) of the final vertex projection: on the merged bunny scans the Chamfer distance to
-# bun_zipper was lowest for 0.33-0.66 voxel at R = 64 and 128 (benchmarks/reconstruct_bunny.py).
+# bun_zipper (as benchmarks/reconstruct_bunny.py measures it) was lowest for 0.33-0.66 voxel at R = 64 and 128.
 PROJECTION_WIDTH = 0.5
 
 
@@ -341,9 +341,9 @@ def reconstruct_mesh(
     (skimage.measure.marching_cubes) of its phi, closed at the grid border; with ``project``, each vertex then
     moved onto the weighted least-squares surface of all the input points (:func:`wls_project`, [AA03]), which
     takes the mesh from the grid's accuracy (about 0.4 of a cell) towards the data's. Its kernel width is half a
-    voxel, or the samples' median spacing eta (Eq. 11) where they are sparser, so that
-    each kernel holds enough samples for a plane. Vertices with no input point within reach (where the flow
-    spanned a hole) stay; the connectivity, and so the watertightness, is unchanged.
+    voxel, or the samples' median spacing eta (Eq. 11) where they are sparser, so that each kernel holds enough
+    samples for a plane. Vertices with no input point within reach (where the flow spanned a hole) stay; the
+    connectivity, and so the watertightness, is unchanged.
 
     ``progress`` is called with the fraction done in [0, 1]. Returns (vertices (V, 3), faces (F, 3)), every edge
     shared by exactly two faces.

@@ -729,9 +729,9 @@ window.scanfuse = {
   camera: () => ({ position: camera.position.toArray(), target: controls.target.toArray(), moving: !!camAnimation }),
   selectRegion,
   regionIds: () => regionList().map((r) => r.id),
-  // the share of the view's pixels that are not background (rendered and read in one task: the drawing
-  // buffer is not preserved, for speed)
   webgl: renderer.webgl !== false,
+  // the share of the view's pixels that are not background (rendered and read in one task: the drawing
+  // buffer is not preserved, for speed); 0 without WebGL
   litFraction: () => {
     if (renderer.webgl === false) return 0;
     renderer.render(scene, camera);
