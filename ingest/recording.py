@@ -538,12 +538,17 @@ def write_recording(
         shutil.rmtree(staging, ignore_errors=True)
 
 
+def is_recording(path: str | Path) -> bool:
+    """Whether ``path`` is a scanfuse recording folder (it holds the depth stream)."""
+    return (Path(path) / DEPTH_STREAM).is_file()
+
+
 def relocate_recording(source: str | Path, out: str | Path, transform: ArrayLike, *, link: bool = True) -> Path:
     """A copy of a recording folder whose poses are ``transform`` (4x4, rigid, world_new <- world) applied to
     its own: the same frames seen from another place, e.g. copies of one recording spread over a site for a
     scale-out benchmark. The streams are symbolic links (``link``) or copies; poses.txt is rewritten."""
     source, out = Path(source), Path(out)
-    if not (source / DEPTH_STREAM).is_file():
+    if not is_recording(source):
         raise RecordingError(f"{source}: not a recording folder (no {DEPTH_STREAM})")
     if not (source / POSES).is_file():
         raise RecordingError(f"{source}: has no {POSES} to move")

@@ -155,6 +155,7 @@ def load_scan(path: Path, *, voxel: float, sigma_mm: float | None) -> tuple[NDAr
     no covariances (isotropic)."""
     from ingest import open_source
     from ingest.ply import read_cloud_ply
+    from ingest.recording import is_recording
     from service.pipeline import ScanSession, replay
 
     if path.suffix.lower() == ".ply":
@@ -164,7 +165,7 @@ def load_scan(path: Path, *, voxel: float, sigma_mm: float | None) -> tuple[NDAr
         if sigma_mm is None:
             raise ValueError(f"{path}: the PLY has no covariances; state its noise with --sigma-mm")
         return cloud.points, np.tile(np.eye(3) * (sigma_mm * 1e-3) ** 2, (len(cloud.points), 1, 1))
-    kind = "recording" if (path.is_file() or (path / "depth.mcap").is_file()) else "dataset"
+    kind = "recording" if (path.is_file() or is_recording(path)) else "dataset"
     session = ScanSession(voxel_size=voxel)
     replay(open_source(kind, path=path), session)
     snapshot = session.snapshot()

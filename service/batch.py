@@ -49,6 +49,7 @@ from fusion.cell_tables import (
 )
 from fusion.local_fits import DEFAULT_CUTOFF
 from fusion.reconstruction import integrate_scan
+from ingest.recording import is_recording
 from service.applications import load_scan
 
 FORMAT = "scanfuse-batch/1"
@@ -593,12 +594,12 @@ def iter_sources(paths: Iterable[Path]) -> list[Path]:
     """The scans named on the command line, in order; a folder of recordings stands for its recordings."""
     scans: list[Path] = []
     for path in paths:
-        if path.is_dir() and not (path / "depth.mcap").is_file() and _holds_recordings(path):
-            scans.extend(sorted(p for p in path.iterdir() if (p / "depth.mcap").is_file() or p.suffix == ".ply"))
+        if path.is_dir() and not is_recording(path) and _holds_recordings(path):
+            scans.extend(sorted(p for p in path.iterdir() if is_recording(p) or p.suffix == ".ply"))
         else:
             scans.append(path)
     return scans
 
 
 def _holds_recordings(folder: Path) -> bool:
-    return any((p / "depth.mcap").is_file() for p in folder.iterdir() if p.is_dir())
+    return any(is_recording(p) for p in folder.iterdir() if p.is_dir())

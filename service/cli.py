@@ -323,6 +323,7 @@ def _replay(args: argparse.Namespace) -> int:
     from fusion.regions import low_confidence_regions
     from ingest import Frame, IngestError, open_source
     from ingest.ply import write_snapshot_ply
+    from ingest.recording import is_recording
     from ingest.sample_data import DEFAULT_RECORDING, sample_path
     from service.outputs import cloud_summary, region_to_dict
     from service.pipeline import ScanSession, replay
@@ -337,7 +338,7 @@ def _replay(args: argparse.Namespace) -> int:
         return 2
     start = time.perf_counter()
     try:
-        kind = "recording" if (source.is_file() or (source / "depth.mcap").is_file()) else "dataset"
+        kind = "recording" if (source.is_file() or is_recording(source)) else "dataset"
         frames: Iterable[Frame] = open_source(kind, path=source)
         total = len(frames) if isinstance(frames, Sized) else getattr(frames, "frame_count", None)
         if args.frames is not None:
@@ -449,11 +450,7 @@ def _batch(args: argparse.Namespace) -> int:
                     f"done: fits of {maps.cells} cells and {maps.samples} map samples in {maps.tiles} tiles, "
                     f"{maps.seconds:.1f} s -> {maps.out.resolve()}\n"
                 )
-    except BatchError as exc:
-        bar.close()
-        sys.stderr.write(f"{name}: {exc}\n")
-        return 1
-    except OSError as exc:
+    except (BatchError, OSError) as exc:
         bar.close()
         sys.stderr.write(f"{name}: {exc}\n")
         return 1
