@@ -16,7 +16,7 @@ HEADER = 14  # bytes the harness reads before the pixels: width, height, stride 
 
 def _message(data: bytes) -> Any:
     """An ImgFrame with the fuzzed geometry and pixel bytes, and intrinsics that fit the declared size."""
-    from service.journal import img_frame_message_class
+    from ingest.frame_codecs import img_frame_message_class
 
     message = img_frame_message_class()()
     width, height, stride = (int.from_bytes(data[i : i + 4], "little", signed=True) for i in (0, 4, 8))
@@ -49,8 +49,8 @@ def seeds() -> list[bytes]:
     """Real frames' RAW16 pixels with their geometry, packed and with a padded stride."""
     import numpy as np
 
+    from ingest.frame_codecs import img_frame_message_class
     from ingest.images import metres_to_depth_units
-    from service.journal import img_frame_message_class
 
     raw16 = img_frame_message_class()().fb.DESCRIPTOR.fields_by_name["type"].enum_type.values_by_name["RAW16"].number
     out = []

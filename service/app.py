@@ -39,13 +39,12 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from fusion import cloud_maps, cloud_maps_on_plane
-from ingest import DepthFrame, IngestError, LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise
-from ingest.images import decode_depth_png, depth_units_to_metres
+from ingest import IngestError
+from ingest.frame_codecs import MAX_SEQ, MAX_TIMESTAMP_S, decode_img_frame, decode_png_frame, sensor_noise_model
 from ingest.sources.synthetic import MAX_FRAMES as SYNTHETIC_MAX_FRAMES
 from service.applications import compare_surface, reconstruct_points, resample_snapshot
 from service.deadlines import BodyLimits
 from service.jobs import Job, JobManager, JobNotFound, JobResult, JobsBusy, Progress, Work
-from service.journal import MAX_SEQ, MAX_TIMESTAMP_S
 from service.live import (
     CLOSE_BAD_REQUEST,
     CLOSE_NOT_FOUND,
@@ -389,18 +388,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if len(body) > settings.server.max_frame_bytes:
             raise HTTPException(413, f"frame of {len(body)} bytes exceeds {settings.server.max_frame_bytes}")
         pose_matrix = _parse_pose(pose)
-        noise: NoiseModel
-        if sensor == "stereo":
-            noise = StereoNoise(baseline_m=baseline_m, sigma_disparity_px=sigma_disparity_px)
-        elif sensor == "laser":
-            noise = LaserNoise(sigma_axial_m=sigma_m, sigma_lateral_m=sigma_m)
-        else:
-            noise = StructuredLightNoise()
+        noise = sensor_noise_model(
+            sensor, baseline_m=baseline_m, sigma_disparity_px=sigma_disparity_px, sigma_m=sigma_m
+        )
         sensor_id = f"{session.station}-{sensor}"
         try:
             if content_type == PROTOBUF:
                 frame = await run_in_threadpool(
-                    _imgframe_to_frame,
+                    decode_img_frame,
                     body,
                     noise=noise,
                     sensor_id=sensor_id,
@@ -416,10 +411,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             else:
                 if fx is None or fy is None or cx is None or cy is None:
                     raise HTTPException(422, "PNG frames need the intrinsics fx, fy, cx and cy (pixels)")
-                raw = await run_in_threadpool(decode_depth_png, body, name="the frame")
-                frame = DepthFrame(
-                    depth=depth_units_to_metres(raw, metres_per_unit=1.0 / depth_scale),
-                    K=np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
+                frame = await run_in_threadpool(
+                    decode_png_frame,
+                    body,
+                    fx=fx,
+                    fy=fy,
+                    cx=cx,
+                    cy=cy,
+                    depth_scale=depth_scale,
                     pose=pose_matrix,
                     timestamp=0.0 if timestamp is None else timestamp,
                     seq=session.frames_received if seq is None else seq,
@@ -731,24 +730,6 @@ def _openapi_with_links(app: FastAPI) -> dict[str, Any]:
                 responses["202"]["links"] = job_links
     app.openapi_schema = schema
     return schema
-
-
-def _imgframe_to_frame(
-    body: bytes, *, noise: NoiseModel, sensor_id: str, unit_m: float, pose: np.ndarray | None
-) -> DepthFrame:
-    """A DepthFrame from DepthAI's serialized ImgFrame protobuf; ValueError naming what is wrong."""
-    from google.protobuf.message import DecodeError
-
-    from ingest.recording import depth_frame_from_message
-    from service.journal import img_frame_message_class
-
-    try:
-        message = img_frame_message_class().FromString(body)
-    except DecodeError as exc:
-        raise ValueError(f"the frame is not a serialized dai.proto.img_frame.ImgFrame: {exc}") from None
-    return depth_frame_from_message(
-        message, noise=noise, sensor_id=sensor_id, unit_m=unit_m, pose=pose, where="the ImgFrame"
-    )
 
 
 def _page() -> HTMLResponse:

@@ -24,15 +24,11 @@ from __future__ import annotations
 import errno
 import json
 import logging
-import math
 import os
 import resource
 import shutil
-import tempfile
 import time
 import zlib
-from dataclasses import dataclass
-from functools import lru_cache
 from io import FileIO
 from pathlib import Path
 from typing import Any
@@ -40,7 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ingest import DepthFrame, IngestError, noise_model_from_dict
+from ingest import DepthFrame, IngestError
+from ingest.frame_codecs import JOURNAL_UNIT_M, check_stamps, encode_img_frame_raw, img_frame_schema
 from ingest.images import metres_to_depth_units
 from ingest.recording import (
     CALIBRATION,
@@ -56,91 +53,6 @@ from ingest.recording import (
 logger = logging.getLogger("scanfuse.journal")
 SESSION_FILE = "session.json"
 FRAMES_FILE = "frames.jsonl"
-_UNIT_M = 0.001
-
-
-@dataclass(frozen=True)
-class _Schema:
-    data: bytes
-    message_class: Any
-    raw16: int
-
-
-@lru_cache(maxsize=1)
-def _img_frame_schema() -> _Schema:
-    """DepthAI's ImgFrame protobuf schema, as its RecordMessage node writes it (one frame, host-only)."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-    from mcap.reader import make_reader
-
-    from ingest.depthai_io import calibration_for_intrinsics
-    from ingest.recording import write_recording
-
-    K = np.array([[10.0, 0, 4], [0, 10.0, 3], [0, 0, 1]])
-    frame = DepthFrame(
-        depth=np.ones((6, 8), np.float32), K=K, pose=None, timestamp=0.0, seq=0, sensor_id="schema",
-        noise=noise_model_from_dict({"kind": "structured_light"}),
-    )  # fmt: skip
-    with tempfile.TemporaryDirectory() as folder:
-        calibration = calibration_for_intrinsics(K=K, width=8, height=6, board="schema")
-        write_recording([frame], Path(folder) / "r", calibration=calibration, manifest=Manifest())
-        with open(Path(folder) / "r" / DEPTH_STREAM, "rb") as fh:
-            summary = make_reader(fh).get_summary()
-    if summary is None:
-        raise RuntimeError("DepthAI's RecordMessage wrote an MCAP without a summary")
-    schema = next(s for s in summary.schemas.values() if s.name == IMG_FRAME_SCHEMA)
-    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    for file in files.file:
-        pool.Add(file)
-    descriptor = pool.FindMessageTypeByName(IMG_FRAME_SCHEMA)
-    message_class = message_factory.GetMessageClass(descriptor)
-    raw16 = descriptor.fields_by_name["fb"].message_type.fields_by_name["type"].enum_type.values_by_name["RAW16"].number
-    return _Schema(data=schema.data, message_class=message_class, raw16=raw16)
-
-
-MAX_TIMESTAMP_S = 1e10  # seconds; the MCAP stores unsigned 64-bit nanoseconds
-MAX_SEQ = 2**32 - 1  # the ImgFrame's sequence number is a uint32
-
-
-def img_frame_message_class() -> Any:
-    """The protobuf class of DepthAI's ImgFrame messages (from the installed depthai's own schema)."""
-    return _img_frame_schema().message_class
-
-
-def check_stamps(frame: DepthFrame) -> None:
-    """ValueError unless the frame's timestamp is in [0, MAX_TIMESTAMP_S] s and its seq in [0, MAX_SEQ]: the MCAP
-    stores times as unsigned 64-bit nanoseconds and sequence numbers as uint32, and a value outside them would
-    break the journal on disk."""
-    if not (math.isfinite(frame.timestamp) and 0 <= frame.timestamp <= MAX_TIMESTAMP_S):
-        raise ValueError(f"the frame's timestamp {frame.timestamp!r} s is outside 0..{MAX_TIMESTAMP_S:g} s")
-    if not 0 <= frame.seq <= MAX_SEQ:
-        raise ValueError(f"the frame's sequence number {frame.seq} is outside 0..{MAX_SEQ}")
-
-
-def _encode(frame: DepthFrame) -> bytes:
-    """The frame as a DepthAI ImgFrame protobuf message (RAW16 millimetres, intrinsics in its transformation)."""
-    return _encode_raw(frame)[0]
-
-
-def _encode_raw(frame: DepthFrame) -> tuple[bytes, NDArray[np.uint16]]:
-    """``_encode``'s message and the RAW16 depth it holds."""
-    schema = _img_frame_schema()
-    message = schema.message_class()
-    raw = metres_to_depth_units(frame.depth, metres_per_unit=_UNIT_M)
-    height, width = raw.shape
-    message.fb.type = schema.raw16
-    message.fb.width, message.fb.height, message.fb.stride, message.fb.bytesPP = width, height, 2 * width, 2
-    message.data = np.ascontiguousarray(raw).tobytes()
-    nanoseconds = round(float(frame.timestamp) * 1e9)
-    for stamp in (message.ts, message.tsDevice):
-        stamp.sec, stamp.nsec = divmod(nanoseconds, 1_000_000_000)
-    message.sequenceNum = int(frame.seq)
-    t = message.transformation
-    for target, matrix in ((t.sourceIntrinsicMatrix, frame.K), (t.transformationMatrix, np.eye(3))):
-        for row in matrix:
-            target.arrays.add().values.extend(float(v) for v in row)
-    t.width, t.height, t.srcWidth, t.srcHeight = width, height, width, height
-    return bytes(message.SerializeToString()), raw
 
 
 class JournalError(RuntimeError):
@@ -249,7 +161,7 @@ class SessionJournal:
             )
         if self._writer is None:
             raise JournalError(f"{self.folder}: the journal is closed")
-        data, raw = _encode_raw(frame)
+        data, raw = encode_img_frame_raw(frame)
         stamp = round(frame.timestamp * 1e9)
         self._writer.add_message(self._channel, log_time=stamp, data=data, publish_time=stamp, sequence=frame.seq)
         pose = None if frame.pose is None else frame.pose.ravel().tolist()
@@ -351,7 +263,7 @@ class SessionJournal:
         self._sink = _Sink()
         writer = Writer(self._sink, use_chunking=False, compression=CompressionType.NONE)  # type: ignore[arg-type]
         writer.start(profile="protobuf", library="scanfuse")
-        schema_id = writer.register_schema(name=IMG_FRAME_SCHEMA, encoding="protobuf", data=_img_frame_schema().data)
+        schema_id = writer.register_schema(name=IMG_FRAME_SCHEMA, encoding="protobuf", data=img_frame_schema().data)
         self._channel = writer.register_channel(topic="img_frame", message_encoding="protobuf", schema_id=schema_id)
         if self._committed:  # header, schema and channel are in the file already: only count the messages
             for stamp, seq in self._committed:
@@ -404,7 +316,7 @@ def read_journal(folder: Path) -> list[DepthFrame]:
                 break
             record = records[len(out)]
             if record.get("depth_crc32") is not None and record["depth_crc32"] != _depth_crc(
-                metres_to_depth_units(frame.depth, metres_per_unit=_UNIT_M), frame.K, frame.seq
+                metres_to_depth_units(frame.depth, metres_per_unit=JOURNAL_UNIT_M), frame.K, frame.seq
             ):
                 logger.warning(
                     "%s: frame %d (#%s) differs from its record in %s: damaged; kept the %d frames before it",

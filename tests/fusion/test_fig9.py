@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fusion.reconstruction import distance_to_mesh, fuse_scans, merge_scans, wls_project
-from tests.conftest import random_rotation
+from tests.utils.geometry import random_rotation
 
 ROOT = Path(__file__).resolve().parents[2]
 SCANNER_VARIANCE = 4e-8  # (0.2 mm)^2 per axis

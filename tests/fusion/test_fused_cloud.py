@@ -10,7 +10,7 @@ import pytest
 from fusion import CloudSnapshot, FusedCloud
 from ingest import frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from tests.conftest import random_rotation
+from tests.utils.geometry import random_rotation
 
 PLANE_Z = 0.005
 

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 import fusion
 from fusion.reference import reference_covariances, reference_spacing, reference_variation
-from tests.conftest import circle, random_rotation
+from tests.utils.geometry import circle, random_rotation
 
 
 def test_noise_free_plane_in_3d_has_zero_variation(rng: np.random.Generator) -> None:

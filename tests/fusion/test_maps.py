@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 import fusion
 from fusion.reference import reference_covariances, reference_maps
-from tests.conftest import circle, random_rotation
+from tests.utils.geometry import circle, random_rotation
 
 
 def test_likelihood_is_higher_on_a_sampled_circle_than_off_it(rng: np.random.Generator) -> None:

@@ -14,7 +14,7 @@ from fusion.regions import Region, low_confidence_regions
 from ingest.backprojection import PointSet, frame_to_points, pixel_rays
 from ingest.sources import open_source
 from ingest.sources.synthetic import add_noise, look_at, render
-from tests.conftest import random_rotation
+from tests.utils.geometry import random_rotation
 
 RADIUS = 0.2  # the synthetic sphere
 VOXEL = 0.01

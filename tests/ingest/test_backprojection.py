@@ -10,7 +10,7 @@ import pytest
 from ingest import DepthFrame, FrameError, StereoNoise, StructuredLightNoise, frame_to_points
 from ingest.backprojection import pixel_rays
 from ingest.noise import ray_aligned_covariances
-from tests.conftest import random_rotation
+from tests.utils.geometry import random_rotation
 
 STEREO = StereoNoise(baseline_m=0.075, sigma_disparity_px=0.1)
 

@@ -16,7 +16,7 @@ import pytest
 from ingest import DeviceDisconnectedError, StereoNoise
 from ingest.depthai_io import frames_from_queues, make_imgframe
 from ingest.images import depth_units_to_metres
-from tests.ingest.test_recording import K, raw_frames, record_with_depthai, stereo_calibration
+from tests.utils.recordings import K, raw_frames, record_with_depthai, stereo_calibration
 
 pytestmark = pytest.mark.timeout(60)
 NOISE = StereoNoise(baseline_m=0.075, sigma_disparity_px=0.1)

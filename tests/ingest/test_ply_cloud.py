@@ -14,7 +14,7 @@ from ingest.ply import (
     write_ply_points,
     write_snapshot_ply,
 )
-from tests.conftest import random_rotation
+from tests.utils.geometry import random_rotation
 
 
 def _cloud(rng: np.random.Generator, n: int = 50) -> dict[str, np.ndarray]:

@@ -7,57 +7,11 @@ out/reliability/RELIABILITY.md, so that `make test` never changes a tracked file
 
 from __future__ import annotations
 
-import datetime
-import os
-import platform
 from collections.abc import Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-FULL = os.environ.get("SCANFUSE_RELIABILITY", "reduced").strip().lower() == "full"
-
-
-def sized(full: int, reduced: int) -> int:
-    """``full`` in the full run, ``reduced`` otherwise (trial counts, durations, stations)."""
-    return full if FULL else reduced
-
-
-@dataclass
-class Report:
-    """Rows of the reliability table: what was tried, how much of it, what happened, what was lost."""
-
-    rows: list[tuple[str, str, str, str, str]] = field(default_factory=list)
-
-    def add(self, area: str, check: str, *, amount: str, result: str, lost: str = "nothing") -> None:
-        """One row; ``area`` is load, faults or hostile input; ``lost`` what was lost (must be nothing acknowledged)."""
-        self.rows.append((area, check, amount, result, lost))
-
-    def markdown(self) -> str:
-        cpu = "unknown CPU"
-        try:
-            for line in Path("/proc/cpuinfo").read_text().splitlines():
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-        except OSError:
-            pass
-        lines = [
-            "# Reliability",
-            "",
-            f"{'Full' if FULL else 'Reduced'} run of `tests/reliability/` on {datetime.date.today()}, {cpu}, "
-            f"{os.cpu_count()} cores, Python {platform.python_version()}. `make reliability` runs the full suite and "
-            "rewrites this file; `make test` runs the reduced one (out/reliability/RELIABILITY.md).",
-            "",
-            "| area | check | amount | result | lost |",
-            "| --- | --- | --- | --- | --- |",
-        ]
-        order = {"load": 0, "faults": 1, "hostile input": 2}
-        for row in sorted(self.rows, key=lambda r: order.get(r[0], 3)):
-            lines.append("| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |")
-        return "\n".join(lines) + "\n"
+from tests.utils.reliability import FULL, ROOT, Report
 
 
 @pytest.fixture(scope="session")

@@ -36,9 +36,18 @@ from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.journal import FRAMES_FILE, SessionJournal, read_journal
 from service.pipeline import ScanSession
 from service.sessions import SessionManager
-from tests.reliability.conftest import Report, sized
-from tests.service.test_durability import as_the_server_sees_it, launch_server, start_server, wait_until_up
-from tests.service.test_server import ALPHA, call, frame_query, free_port, png16
+from tests.utils.reliability import Report, sized
+from tests.utils.server import (
+    ALPHA,
+    as_the_server_sees_it,
+    call,
+    frame_query,
+    free_port,
+    launch_server,
+    png16,
+    start_server,
+    wait_until_up,
+)
 
 POINTS = {"min_depth_m": 0.1, "max_depth_m": 8.0}  # the server's defaults
 SAMPLE = sample_path(DEFAULT_RECORDING)

@@ -28,8 +28,8 @@ import pytest
 
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from tests.reliability.conftest import FULL, ROOT, Report, sized
-from tests.service.test_server import ALPHA, BETA, call, frame_query, png16, running_server
+from tests.utils.reliability import FULL, ROOT, Report, sized
+from tests.utils.server import ALPHA, BETA, call, frame_query, png16, running_server
 
 pytestmark = pytest.mark.timeout(1800 if FULL else 300)
 GAMMA_WRONG = "gamma-token-9999"
@@ -384,12 +384,14 @@ def test_the_found_bugs_answer_422_over_http(server: str, frames: list[Any]) -> 
         content_type="image/png",
     )  # fmt: skip
     assert status == 422 and "seq" in json.dumps(answer), answer  # uint32 in the MCAP (a 500, and a broken journal)
-    from service.journal import _encode  # an ImgFrame carries its own stamps: a negative one is refused the same
+    from ingest.frame_codecs import (
+        encode_img_frame,  # an ImgFrame carries its own stamps: a negative one is refused the same
+    )
 
     frame = fuzz_module("png").sample_frames(1)[0]
     negative = dataclasses.replace(frame, timestamp=-5.0)
     status, answer = call(
-        "POST", f"{server}/sessions/{created['id']}/frames", token=ALPHA, body=_encode(negative),
+        "POST", f"{server}/sessions/{created['id']}/frames", token=ALPHA, body=encode_img_frame(negative),
         content_type="application/x-protobuf",
     )  # fmt: skip
     assert status == 422 and "timestamp" in answer["detail"], answer

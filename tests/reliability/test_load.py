@@ -22,8 +22,8 @@ from websockets.sync.client import connect
 
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from tests.reliability.conftest import FULL, Report, sized
-from tests.service.test_server import ALPHA, BETA, call, frame_query, png16, server_process
+from tests.utils.reliability import FULL, Report, sized
+from tests.utils.server import ALPHA, BETA, call, frame_query, png16, server_process
 
 STATIONS = 4
 VIEWERS = 20

@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -15,61 +11,20 @@ import numpy as np
 import pytest
 
 from ingest import DepthFrame, StructuredLightNoise, open_source
-from ingest.images import depth_units_to_metres
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
-from tests.service.test_server import ALPHA, BETA, call, frame_query, free_port, png16
+from tests.utils.server import (
+    ALPHA,
+    BETA,
+    as_the_server_sees_it,
+    call,
+    frame_query,
+    free_port,
+    png16,
+    start_server,
+)
 
 pytestmark = pytest.mark.timeout(300)
-
-
-def launch_server(data_dir: Path, port: int, log: Any, *, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-    """`scanfuse serve` on ``port`` over ``data_dir``, not yet answering (see ``wait_until_up``)."""
-    script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
-    assert script is not None
-    full_env = {
-        **os.environ,
-        "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
-        "SCANFUSE_DATA_DIR": str(data_dir),
-        "SCANFUSE_SERVER__QUEUE_SIZE": "64",
-        **(env or {}),
-    }
-    return subprocess.Popen(
-        [script, "serve", "--port", str(port), "--no-default-session"],
-        env=full_env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-
-
-def wait_until_up(process: subprocess.Popen[bytes], port: int, timeout_s: float = 60.0) -> None:
-    """Return once /health answers; kill the server and raise if it exits or does not come up in time."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and process.poll() is None:
-        try:
-            if call("GET", f"http://127.0.0.1:{port}/health")[0] == 200:
-                return
-        except OSError:
-            time.sleep(0.1)
-    process.kill()
-    raise RuntimeError("scanfuse serve did not come up")
-
-
-def start_server(data_dir: Path, port: int, log: Any, **options: Any) -> subprocess.Popen[bytes]:
-    process = launch_server(data_dir, port, log, **options)
-    wait_until_up(process, port)
-    return process
-
-
-def as_the_server_sees_it(frame: DepthFrame) -> DepthFrame:
-    """The frame the push route builds from our PNG and query (pose through its text form)."""
-    query = dict(item.split("=", 1) for item in frame_query(frame).split("&"))
-    pose = np.array([float(v) for v in query["pose"].split(",")]).reshape(4, 4)
-    raw = np.where(np.isfinite(frame.depth), np.round(frame.depth * 1000), 65535).astype(np.uint16)
-    return DepthFrame(
-        depth=depth_units_to_metres(raw, metres_per_unit=1.0 / 1000.0), K=frame.K, pose=pose,
-        timestamp=frame.timestamp, seq=frame.seq, sensor_id="x", noise=StructuredLightNoise(),
-    )  # fmt: skip
 
 
 def test_kill_9_then_restart_restores_every_acknowledged_frame(tmp_path: Path) -> None:

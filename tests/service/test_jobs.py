@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from ingest.ply import read_cloud_ply, read_ply_mesh
-from tests.service.test_server import ALPHA, BETA, call, running_server, server_process
+from tests.utils.server import ALPHA, BETA, call, running_server, server_process
 
 pytestmark = pytest.mark.timeout(300)
 RADIUS = 0.2

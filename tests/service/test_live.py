@@ -17,7 +17,7 @@ from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.live import LiveHubs, LiveOptions, stream
 from service.sessions import SessionManager
-from tests.service.test_server import ALPHA, BETA, call, frame_query, png16, running_server
+from tests.utils.server import ALPHA, BETA, call, frame_query, png16, running_server
 
 pytestmark = pytest.mark.timeout(120)
 

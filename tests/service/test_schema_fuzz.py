@@ -8,13 +8,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tests.service.test_server import ALPHA, server  # noqa: F401 - the module-scoped server fixture
+from tests.utils.server import ALPHA
 
 schemathesis = pytest.importorskip("schemathesis", reason="schemathesis is a dev dependency (pip install -e '.[dev]')")
 pytestmark = pytest.mark.timeout(900)
 
 
-def test_no_generated_request_gives_a_server_error(server: str) -> None:  # noqa: F811
+def test_no_generated_request_gives_a_server_error(server: str) -> None:
     from schemathesis.checks import not_a_server_error
 
     schema = schemathesis.openapi.from_url(f"{server}/openapi.json")

@@ -7,15 +7,11 @@ import itertools
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,108 +20,9 @@ from PIL import Image
 
 from ingest import frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
+from tests.utils.server import ALPHA, BETA, call, frame_query, free_port, png16
 
 pytestmark = pytest.mark.timeout(240)
-ALPHA, BETA = "alpha-token-0001", "beta-token-0002"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextmanager
-def running_server(log_path: Path, env: dict[str, str], *args: str) -> Iterator[str]:
-    """A real `scanfuse serve --port <free port> *args` with ``env`` added to the environment, from when /health
-    answers until the block ends; yields its base URL. Its output goes to ``log_path``."""
-    with server_process(log_path, env, *args) as (_, base):
-        yield base
-
-
-@contextmanager
-def server_process(log_path: Path, env: dict[str, str], *args: str) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
-    """:func:`running_server`, yielding the process too (its pid, to watch its memory)."""
-    port = free_port()
-    script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
-    assert script is not None
-    with log_path.open("w") as log:
-        command = [script, "serve", "--port", str(port), *args]
-        process = subprocess.Popen(command, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT)
-        base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if call("GET", f"{base}/health")[0] == 200:
-                    break
-            except OSError:
-                pass
-            if process.poll() is not None or time.monotonic() > deadline:
-                process.kill()
-                raise RuntimeError(f"scanfuse serve did not come up: {log_path.read_text()}")
-            time.sleep(0.2)
-        try:
-            yield process, base
-        finally:
-            process.terminate()
-            process.wait(timeout=20)
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    env = {
-        "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
-        "SCANFUSE_SERVER__MAX_FRAME_BYTES": "2000000",
-        "SCANFUSE_DATA_DIR": str(tmp_path_factory.mktemp("data")),
-    }
-    with running_server(tmp_path_factory.mktemp("server") / "serve.log", env, "--no-default-session") as base:
-        yield base
-
-
-def call(
-    method: str,
-    url: str,
-    *,
-    token: str | None = None,
-    body: bytes | dict[str, Any] | None = None,
-    content_type: str | None = None,
-) -> tuple[int, Any]:
-    headers = {}
-    data = None
-    if isinstance(body, dict):
-        data, headers["Content-Type"] = json.dumps(body).encode(), "application/json"
-    elif body is not None:
-        data = body
-    if content_type is not None:
-        headers["Content-Type"] = content_type
-    if token is not None:
-        headers["Authorization"] = f"Bearer {token}"
-    request = urllib.request.Request(url, data=data, method=method, headers=headers)
-    try:
-        with urllib.request.urlopen(request, timeout=60) as response:
-            raw = response.read()
-            status = response.status
-    except urllib.error.HTTPError as error:
-        raw, status = error.read(), error.code
-    try:
-        return status, json.loads(raw) if raw else None
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return status, raw
-
-
-def png16(depth_m: np.ndarray) -> bytes:
-    raw = np.where(np.isfinite(depth_m), np.round(depth_m * 1000), 65535).astype(np.uint16)
-    buffer = io.BytesIO()
-    Image.fromarray(raw).save(buffer, format="PNG")
-    return buffer.getvalue()
-
-
-def frame_query(frame: Any, **extra: str) -> str:
-    K = frame.K
-    pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())
-    query = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1000, "pose": pose}
-    query.update({"timestamp": frame.timestamp, "seq": frame.seq, **extra})
-    return "&".join(f"{k}={v}" for k, v in query.items())
 
 
 @pytest.fixture(scope="module")
