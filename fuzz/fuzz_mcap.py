@@ -1,5 +1,5 @@
 """Fuzz the MCAP readers: ``ingest.recording.RecordingReader`` (a recording folder whose depth.mcap is the
-input) and ``service.journal.read_journal`` (a session journal whose depth.mcap is the input). The reader
+input) and ``service.storage.journal.read_journal`` (a session journal whose depth.mcap is the input). The reader
 may refuse with IngestError / ValueError; read_journal must never raise (it keeps what precedes damage)."""
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def _folders() -> dict[str, Path]:
     if not _FOLDERS:
         from ingest.recording import DEPTH_STREAM
         from ingest.sample_data import DEFAULT_RECORDING, sample_path
-        from service.journal import SessionJournal
+        from service.storage.journal import SessionJournal
 
         root = Path(tempfile.mkdtemp(prefix="scanfuse-fuzz-mcap-"))
         recording = root / "recording"
@@ -38,7 +38,7 @@ def _folders() -> dict[str, Path]:
 def one_input(data: bytes) -> None:
     from ingest import IngestError
     from ingest.recording import DEPTH_STREAM, RecordingReader
-    from service.journal import read_journal
+    from service.storage.journal import read_journal
 
     folders = _folders()
     (folders["recording"] / DEPTH_STREAM).write_bytes(data)
@@ -68,4 +68,9 @@ def seeds() -> list[bytes]:
 
 
 if __name__ == "__main__":
-    main("mcap", one_input, seeds, instrument=["ingest.recording", "service.journal", "mcap"])
+    main(
+        "mcap",
+        one_input,
+        seeds,
+        instrument=["ingest.recording", "service.storage.journal", "service.storage.frame_records", "mcap"],
+    )

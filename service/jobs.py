@@ -6,7 +6,8 @@ cores); at most ``max_pending`` wait or run at once (beyond: ``JobsBusy``, HTTP 
 job's folder (``$SCANFUSE_DATA_DIR/jobs/<id>/``, or a temporary folder without a data dir) or small JSON
 documents; the oldest finished jobs beyond ``keep`` are forgotten with their files.
 
-With a data dir each job's folder holds its record (``job.json``, replaced atomically at each change of state),
+With a data dir each job's folder holds its record (``job.json``, replaced atomically at each change of state,
+``service.storage.records``),
 so a restarted server still lists its jobs and serves the results of finished ones. A job that was queued or
 running when the server stopped cannot be resumed (its input, the session's cloud at the time, is gone): it
 comes back failed, saying so, to be submitted again.
@@ -14,13 +15,9 @@ comes back failed, saying so, to be submitted again.
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
-import os
 import re
 import secrets
-import shutil
 import tempfile
 import threading
 import time
@@ -30,11 +27,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from service.registry import StationRegistry
+from service.storage.records import JOB_FILE, clear_job_outputs, load_job, remove_folder, save_job
+
 logger = logging.getLogger("scanfuse.jobs")
 
 JOB_STATES = ("queued", "running", "done", "failed", "cancelled")
 Progress = Callable[[float], None]
-RECORD = "job.json"
+RECORD = JOB_FILE
 JOB_ID = re.compile(r"[0-9a-f]{12}")
 
 
@@ -163,37 +163,33 @@ class JobManager:
         self.max_pending = max_pending
         self.keep = keep
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="job")
-        self._lock = threading.Lock()
-        self._jobs: dict[str, Job] = {}
+        self._jobs: StationRegistry[Job] = StationRegistry(JobNotFound)
+        self._lock = self._jobs.lock  # also guards each job's state
         self._closing = threading.Event()
         if not self._own_folder:
             self._restore()
 
     def submit(self, *, station: str, session_id: str, kind: str, params: dict[str, Any], work: Work) -> Job:
         with self._lock:
-            pending = sum(j.state in ("queued", "running") for j in self._jobs.values())
+            pending = sum(j.state in ("queued", "running") for j in self._jobs.by_id.values())
             if pending >= self.max_pending:
                 raise JobsBusy(f"{pending} jobs are waiting or running (at most {self.max_pending}); retry later")
             job_id = secrets.token_hex(6)
-            while job_id in self._jobs:
+            while job_id in self._jobs.by_id:
                 job_id = secrets.token_hex(6)
             job = Job(job_id, station, session_id, kind, params, folder=self.folder / job_id)
             self._save(job)  # before it is listed: an unwritable data dir refuses the job (OSError)
-            self._jobs[job_id] = job
+            self._jobs.add(job)
             self._forget_oldest()
         self._pool.submit(self._run, job, work)
         return job
 
     def get(self, job_id: str, *, station: str) -> Job:
-        with self._lock:
-            job = self._jobs.get(job_id)
-        if job is None or job.station != station:
-            raise JobNotFound(job_id)
-        return job
+        """The job, if ``station`` submitted it (JobNotFound otherwise)."""
+        return self._jobs.get(job_id, station=station)
 
     def list(self, *, station: str) -> list[Job]:
-        with self._lock:
-            return [j for j in self._jobs.values() if j.station == station]
+        return self._jobs.list(station=station)
 
     def cancel(self, job_id: str, *, station: str) -> Job:
         """Cancel a queued or running job (it stops at its next progress report); forget a finished one."""
@@ -204,8 +200,8 @@ class JobManager:
                 job.state, job.finished = "cancelled", time.time()
                 self._save_or_log(job)
             elif job.state != "running":
-                self._jobs.pop(job.id, None)
-                shutil.rmtree(job.folder, ignore_errors=True)
+                self._jobs.remove(job.id)
+                remove_folder(job.folder)
         return job
 
     def close(self) -> None:
@@ -213,7 +209,7 @@ class JobManager:
         self._closing.set()
         self._pool.shutdown(wait=True, cancel_futures=True)
         if self._own_folder:
-            shutil.rmtree(self.folder, ignore_errors=True)
+            remove_folder(self.folder)
 
     def _run(self, job: Job, work: Work) -> None:
         with self._lock:
@@ -249,7 +245,7 @@ class JobManager:
         with self._lock:
             job.state, job.error, job.error_kind, job.finished = state, error, error_kind, time.time()
         if state != "done":  # its files go; its record stays (when kept) to say how it ended
-            shutil.rmtree(job.folder, ignore_errors=True)
+            remove_folder(job.folder)
         self._save_or_log(job)
 
     def _save_or_log(self, job: Job) -> None:
@@ -263,10 +259,7 @@ class JobManager:
         """Write ``job.json`` in the job's folder (atomically), when jobs are kept in a data dir."""
         if self._own_folder:
             return
-        job.folder.mkdir(parents=True, exist_ok=True)
-        partial = job.folder / f".{RECORD}.partial"
-        partial.write_text(json.dumps(job.record()))
-        os.replace(partial, job.folder / RECORD)
+        save_job(job.folder, job.record())
 
     def _restore(self) -> None:
         """Load the jobs recorded in the data dir; those that had not ended fail, saying the server stopped."""
@@ -277,18 +270,13 @@ class JobManager:
                 logger.warning("jobs: %s is not a job folder; left alone", entry)
                 continue
             try:
-                job = Job.from_record(json.loads((entry / RECORD).read_text()), entry)
+                job = Job.from_record(load_job(entry), entry)
             except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:  # JSONDecodeError: ValueError
                 logger.warning("jobs: %s has no readable record (%s); removed", entry, exc)
-                shutil.rmtree(entry, ignore_errors=True)
+                remove_folder(entry)
                 continue
             if job.state in ("queued", "running"):
-                for path in entry.iterdir():  # what it had written so far is of no use
-                    if path.is_dir():
-                        shutil.rmtree(path, ignore_errors=True)
-                    elif path.name != RECORD:
-                        with contextlib.suppress(OSError):
-                            path.unlink()
+                clear_job_outputs(entry)  # what it had written so far is of no use
                 job.state, job.error, job.error_kind, job.finished = "failed", STOPPED, "restart", time.time()
                 self._save_or_log(job)
             elif job.state == "done" and job.result is not None and job.result.path is not None:
@@ -296,17 +284,19 @@ class JobManager:
                     job.state, job.error, job.error_kind = "failed", "its result file is missing", "internal"
                     job.result = None
                     self._save_or_log(job)
-            self._jobs[job.id] = job
+            self._jobs.add(job)
         with self._lock:
             self._forget_oldest()
-        if self._jobs:
-            logger.info("jobs: %d restored from %s", len(self._jobs), self.folder)
+            restored = len(self._jobs.by_id)
+        if restored:
+            logger.info("jobs: %d restored from %s", restored, self.folder)
 
     def _forget_oldest(self) -> None:
         """Drop the oldest finished jobs (and their files) beyond ``keep``; called with the lock held."""
         finished = sorted(
-            (j for j in self._jobs.values() if j.state in ("done", "failed", "cancelled")), key=lambda j: j.created
+            (j for j in self._jobs.by_id.values() if j.state in ("done", "failed", "cancelled")),
+            key=lambda j: j.created,
         )
-        for job in finished[: max(0, len(self._jobs) - self.keep)]:
-            del self._jobs[job.id]
-            shutil.rmtree(job.folder, ignore_errors=True)
+        for job in finished[: max(0, len(self._jobs.by_id) - self.keep)]:
+            self._jobs.remove(job.id)
+            remove_folder(job.folder)

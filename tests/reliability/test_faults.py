@@ -27,15 +27,16 @@ import pytest
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-import service.sessions
+import service.sessions.session
 from ingest import DepthFrame, DeviceNotFoundError, IngestError, StereoNoise, register_source
 from ingest.depthai_io import depth_frame_from_imgframe, frames_from_queues, make_imgframe
 from ingest.images import metres_to_depth_units
 from ingest.recording import DEPTH_STREAM, RecordingReader
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from service.journal import FRAMES_FILE, SessionJournal, read_journal
 from service.pipeline import ScanSession
 from service.sessions import SessionManager
+from service.storage.frame_records import FRAMES_FILE
+from service.storage.journal import SessionJournal, read_journal
 from tests.utils.reliability import Report, sized
 from tests.utils.server import (
     ALPHA,
@@ -664,7 +665,7 @@ def test_an_oak_that_disconnects_mid_stream_is_reported_keeps_its_data_and_resum
     away for a random while, and comes back. Checked: the status says "reconnecting" with the cause, the fused
     data stays as it was, frames fuse again once the device is back, the disconnects are counted, and every frame
     delivered is processed exactly once. Then a stop while reconnecting must stop it."""
-    monkeypatch.setattr(service.sessions, "RECONNECT_DELAY_S", 0.05)
+    monkeypatch.setattr(service.sessions.session, "RECONNECT_DELAY_S", 0.05)
     trials = sized(20, 3)
     OAK.reset()
     manager = SessionManager(queue_size=8, region_options={}, points_options=POINTS)

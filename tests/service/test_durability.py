@@ -77,7 +77,7 @@ def test_kill_9_then_restart_restores_every_acknowledged_frame(tmp_path: Path) -
 
 
 def test_a_torn_last_write_is_dropped_and_the_rest_restored(tmp_path: Path) -> None:
-    from service.journal import SessionJournal, read_journal
+    from service.storage.journal import SessionJournal, read_journal
 
     frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:3]]
     journal = SessionJournal(tmp_path / "s")

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-import service.sessions
+import service.sessions.session
 from ingest import DepthFrame, DeviceDisconnectedError, register_source
 from ingest.sources.synthetic import open_synthetic
 from service.sessions import SessionBusy, SessionManager
@@ -31,7 +31,7 @@ def manager() -> SessionManager:
 
 
 def test_a_camera_that_drops_out_is_reconnected(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(service.sessions, "RECONNECT_DELAY_S", 0.05)
+    monkeypatch.setattr(service.sessions.session, "RECONNECT_DELAY_S", 0.05)
     OPENED.clear()
     session = manager().create(station="s", source={"kind": "camera-that-drops-out"}, voxel_size=0.01, fidelity=True)
     session.wait(30)

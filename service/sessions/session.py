@@ -1,16 +1,16 @@
-"""Scan sessions of the server: one fusion worker thread per session, fed through a bounded queue.
+"""One scan session of the server: its fusion state, fed by a worker thread through a bounded queue.
 
-HTTP-free: the routes in ``service.app`` translate these errors into status codes.
+A push session's worker fuses the frames the station pushes (journaled first, ``service.storage.journal``);
+a source session's worker reads its source to the end, reopening a live camera that goes away. HTTP-free: the
+routes translate these errors into status codes.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import queue
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,21 +18,12 @@ from typing import Any
 
 from fusion import CloudSnapshot, Region, low_confidence_regions
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
-from service.journal import (
-    JournalError,
-    JournalFull,
-    SessionJournal,
-    compact_journal,
-    load_sessions,
-    read_journal,
-    remove_session,
-    save_session,
-)
 from service.pipeline import ScanSession
+from service.storage.journal import JournalError, SessionJournal
+from service.storage.records import save_session
 
 _STOP = object()
 RECONNECT_DELAY_S = 3.0
-REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
 logger = logging.getLogger("scanfuse.sessions")
 
 
@@ -46,17 +37,6 @@ class SessionBusy(RuntimeError):
 
 class SessionClosed(RuntimeError):
     """The session no longer accepts frames."""
-
-
-__all__ = [
-    "JournalError",
-    "JournalFull",
-    "Session",
-    "SessionBusy",
-    "SessionClosed",
-    "SessionManager",
-    "SessionNotFound",
-]
 
 
 @dataclass
@@ -194,7 +174,7 @@ class Session:
                 time.sleep(RECONNECT_DELAY_S)
                 if self.state != "reconnecting":  # stopped or deleted while waiting
                     break
-                frames = open_source(str(self.source["kind"]), **_source_options(self.source))
+                frames = open_source(str(self.source["kind"]), **source_options(self.source))
             except (IngestError, ValueError, RuntimeError) as exc:
                 self.state, self.error = "failed", str(exc)
                 break
@@ -270,152 +250,9 @@ class Session:
         }
 
 
-def _source_options(source: dict[str, Any]) -> dict[str, Any]:
+def source_options(source: dict[str, Any]) -> dict[str, Any]:
     """open_source's options for a session source (kind, and the session's own keys, removed)."""
     options = {k: v for k, v in source.items() if k not in ("kind", "max_frames")}
     if source.get("kind") != "recording":
         options.pop("loop", None)  # only recordings loop
     return options
-
-
-class SessionManager:
-    """All sessions of the server, by id; each visible only to the station that created it.
-
-    With a ``data_dir``, sessions are saved under ``data_dir/sessions/<id>/`` and pushed frames journaled
-    before they are acknowledged; ``restore()`` brings every saved session back to the same fused state.
-    """
-
-    def __init__(
-        self,
-        *,
-        queue_size: int,
-        region_options: dict[str, Any],
-        points_options: dict[str, Any],
-        data_dir: Path | None = None,
-    ) -> None:
-        self._sessions: dict[str, Session] = {}
-        self._lock = threading.Lock()
-        self.queue_size = queue_size
-        self.region_options = region_options
-        self.points_options = points_options
-        self.root = None if data_dir is None else data_dir / "sessions"
-
-    def create(
-        self,
-        *,
-        station: str,
-        source: dict[str, Any],
-        voxel_size: float,
-        fidelity: bool,
-        persist: bool = True,
-        session_id: str | None = None,
-        restored: list[DepthFrame] | None = None,
-        replay_frames: int | None = None,
-    ) -> Session:
-        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``:
-        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read."""
-        kind = source.get("kind")
-        frames: Iterable[Frame] | None = None
-        if kind != "push":
-            frames = open_source(str(kind), **_source_options(source))  # errors here are the client's
-            if source.get("max_frames") is not None:
-                frames = itertools.islice(frames, int(source["max_frames"]))
-            if replay_frames is not None:
-                frames = itertools.islice(frames, replay_frames)
-        session = Session(
-            id=session_id or uuid.uuid4().hex[:12],
-            station=station,
-            source=dict(source),
-            scan=ScanSession(voxel_size=voxel_size, fidelity=fidelity, points_options=self.points_options),
-            queue_size=self.queue_size,
-            region_options=self.region_options,
-            parameters={"voxel_size": voxel_size, "fidelity": fidelity},
-            replay_frames=replay_frames,
-        )
-        if persist and self.root is not None:
-            session.folder = self.root / session.id
-            session.save()
-            if kind == "push":
-                session.journal = (
-                    compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
-                )
-                if session.journal.pending_rewrite:  # no room to rewrite it yet: the next push tries again
-                    session.error = "the restored journal awaits room on the data disk to be rewritten"
-        with self._lock:
-            self._sessions[session.id] = session
-        session.start(frames, restored=restored)
-        return session
-
-    def restore(self) -> list[Session]:
-        """Bring back every saved session: push sessions replay their journal; stopped sessions of a replayable
-        source (recording, dataset, synthetic) fuse again the frames they had read; others restart."""
-        if self.root is None:
-            return []
-        restored = []
-        for folder, data in load_sessions(self.root):
-            try:
-                source = data["source"]
-                frames = read_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
-                replay = data.get("frames_read") if data.get("state") in ("stopped", "stopping") else None
-                if source.get("kind") not in REPLAYABLE or not (isinstance(replay, int) and replay >= 0):
-                    replay = None
-                session = self.create(
-                    station=data["station"],
-                    source=source,
-                    voxel_size=float(data["voxel_size"]),
-                    fidelity=bool(data["fidelity"]),
-                    session_id=data["id"],
-                    restored=frames,
-                    replay_frames=replay,
-                )
-            except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
-                # a damaged session.json or an unusable source: the other sessions still come back
-                logger.warning("%s: cannot restore this session: %s: %s", folder, type(exc).__name__, exc)
-                continue
-            if data.get("state") in ("stopped", "stopping") and replay is None:
-                session.stop()
-            restored.append(session)
-        return restored
-
-    def get(self, session_id: str, *, station: str) -> Session:
-        with self._lock:
-            session = self._sessions.get(session_id)
-        if session is None or session.station != station:
-            raise SessionNotFound(session_id)
-        return session
-
-    def list(self, *, station: str) -> list[Session]:
-        with self._lock:
-            return [s for s in self._sessions.values() if s.station == station]
-
-    def stop(self, session_id: str, *, station: str) -> Session:
-        session = self.get(session_id, station=station)
-        session.stop()
-        session.save()
-        return session
-
-    def delete(self, session_id: str, *, station: str) -> None:
-        session = self.get(session_id, station=station)
-        session.stop()
-        session.state = "deleted"
-        with self._lock:
-            self._sessions.pop(session_id, None)
-        session.wait(5.0)
-        if session.journal is not None:
-            session.journal.close()
-        folder = session.forget_folder()  # before its worker (if still busy) records its end
-        if folder is not None:
-            remove_session(folder)
-
-    def close(self) -> None:
-        """Clean shutdown: stop the workers (queued frames are fused), finish the journals."""
-        with self._lock:
-            sessions = list(self._sessions.values())
-        for session in sessions:
-            state = session.state
-            session.stop()
-            session.wait(10.0)
-            if session.journal is not None:
-                session.journal.close()
-            session.state = state  # a running session comes back running after a restart
-            session.save()

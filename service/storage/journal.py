@@ -1,13 +1,13 @@
-"""Durable sessions: every accepted frame is on disk, in the recording format, before it is acknowledged.
+"""A push session's journal: every accepted frame is on disk, in the recording format, before it is acknowledged.
 
-A session folder ``<data_dir>/sessions/<id>/`` holds ``session.json`` (owner, source, fusion parameters,
-state) and, for push sessions, a scanfuse recording (``ingest.recording``) that grows frame by frame:
+A session folder ``<data_dir>/sessions/<id>/`` holds ``session.json`` (``service.storage.records``) and, for
+push sessions, a scanfuse recording (``ingest.recording``) that grows frame by frame:
 
 - ``depth.mcap``: one DepthAI ``dai.proto.img_frame.ImgFrame`` message per frame (the schema DepthAI's own
   RecordMessage writes, taken from the installed depthai), unchunked, flushed and fsync'ed per frame;
 - ``calibration.json`` and ``scanfuse-recording.json`` (sensor, noise model), written with the first frame;
 - ``poses.txt`` (TUM format) for the frames that came with a pose, and ``frames.jsonl`` with each frame's
-  pose (or null) and noise model, which a restore uses to rebuild the frames exactly.
+  pose (or null), which a restore uses to rebuild the frames exactly (``service.storage.frame_records``).
 
 A crash can leave the last write torn: restore keeps the frames present in both the MCAP and frames.jsonl
 and drops the rest with a warning. Each frames.jsonl record carries a CRC-32 of itself and of its frame's depth,
@@ -27,18 +27,14 @@ import logging
 import os
 import resource
 import shutil
-import time
-import zlib
 from io import FileIO
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from ingest import DepthFrame, IngestError
-from ingest.frame_codecs import JOURNAL_UNIT_M, check_stamps, encode_img_frame_raw, img_frame_schema
-from ingest.images import metres_to_depth_units
+from ingest.frame_codecs import check_stamps, encode_img_frame_raw, img_frame_schema
 from ingest.recording import (
     CALIBRATION,
     DEPTH_STREAM,
@@ -49,10 +45,10 @@ from ingest.recording import (
     RecordingReader,
     format_tum_trajectory,
 )
+from service.storage.files import fsync_folder, write_all, write_atomic
+from service.storage.frame_records import FRAMES_FILE, frame_record_line, matches_record, read_frame_records
 
 logger = logging.getLogger("scanfuse.journal")
-SESSION_FILE = "session.json"
-FRAMES_FILE = "frames.jsonl"
 
 
 class JournalError(RuntimeError):
@@ -138,7 +134,7 @@ class SessionJournal:
                 self._append(frame)
             for name in (CALIBRATION, MANIFEST, FRAMES_FILE, POSES, DEPTH_STREAM):  # any mix of old and new is valid
                 os.replace(staging / name, final / name)
-            _fsync_folder(final)
+            fsync_folder(final)
         except (JournalError, OSError) as exc:
             self._close_files()
             self._reset()
@@ -164,16 +160,15 @@ class SessionJournal:
         data, raw = encode_img_frame_raw(frame)
         stamp = round(frame.timestamp * 1e9)
         self._writer.add_message(self._channel, log_time=stamp, data=data, publish_time=stamp, sequence=frame.seq)
-        pose = None if frame.pose is None else frame.pose.ravel().tolist()
-        record = _sealed({"seq": int(frame.seq), "timestamp": float(frame.timestamp), "pose": pose,
-                          "depth_crc32": _depth_crc(raw, frame.K, frame.seq)})  # fmt: skip
         poses = b""
         if self._sizes[POSES] == 0:
             poses += b"# timestamp tx ty tz qx qy qz qw  (camera to world, written by scanfuse serve)\n"
         if frame.pose is not None:
             poses += (format_tum_trajectory([frame.timestamp], [frame.pose]).splitlines()[1] + "\n").encode()
         try:
-            self._commit({DEPTH_STREAM: self._sink.take(), FRAMES_FILE: (record + "\n").encode(), POSES: poses}, frame)
+            self._commit(
+                {DEPTH_STREAM: self._sink.take(), FRAMES_FILE: frame_record_line(frame, raw), POSES: poses}, frame
+            )
         except JournalError:
             if self.count == 0:  # not even the first frame is stored: start over with the next one
                 self._close_files()
@@ -193,7 +188,7 @@ class SessionJournal:
                 if limit != resource.RLIM_INFINITY and self._sizes[name] + len(data) > limit:
                     # refused here, not by the kernel: its SIGXFSZ would kill the server (DepthAI handles it)
                     raise OSError(errno.EFBIG, os.strerror(errno.EFBIG))
-                _write_all(self._files[name], data)
+                write_all(self._files[name], data)
                 self._sizes[name] += len(data)
             for name, data in parts.items():
                 if data:
@@ -244,12 +239,12 @@ class SessionJournal:
         )
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            _write_atomic(self.folder / CALIBRATION, json.dumps(calibration.eepromToJson(), indent=4) + "\n")
-            _write_atomic(self.folder / MANIFEST, manifest.to_json())
+            write_atomic(self.folder / CALIBRATION, json.dumps(calibration.eepromToJson(), indent=4) + "\n")
+            write_atomic(self.folder / MANIFEST, manifest.to_json())
             for name in (DEPTH_STREAM, FRAMES_FILE, POSES):  # kept open for the session
                 self._files[name] = open(self.folder / name, "wb", buffering=0)
                 self._sizes[name] = 0
-            _fsync_folder(self.folder)
+            fsync_folder(self.folder)
         except OSError as exc:
             self._close_files()
             raise self._write_error(exc, 0, f"the first frame's files (frame #{frame.seq})") from None
@@ -291,7 +286,7 @@ class SessionJournal:
             summary = self._sink.take()
             before = dict(self._sizes)
             try:
-                _write_all(self._files[DEPTH_STREAM], summary)
+                write_all(self._files[DEPTH_STREAM], summary)
                 os.fsync(self._files[DEPTH_STREAM].fileno())
             except OSError as exc:
                 self._roll_back(before)
@@ -306,7 +301,7 @@ def read_journal(folder: Path) -> list[DepthFrame]:
     for damaged files (an unreadable session comes back empty, with a warning)."""
     if not (folder / DEPTH_STREAM).is_file():
         return []
-    records = _read_records(folder)
+    records = read_frame_records(folder)
     out: list[DepthFrame] = []
     extra = False
     try:
@@ -315,9 +310,7 @@ def read_journal(folder: Path) -> list[DepthFrame]:
                 extra = True
                 break
             record = records[len(out)]
-            if record.get("depth_crc32") is not None and record["depth_crc32"] != _depth_crc(
-                metres_to_depth_units(frame.depth, metres_per_unit=JOURNAL_UNIT_M), frame.K, frame.seq
-            ):
+            if not matches_record(frame, record):
                 logger.warning(
                     "%s: frame %d (#%s) differs from its record in %s: damaged; kept the %d frames before it",
                     folder, len(out), frame.seq, FRAMES_FILE, len(out),
@@ -346,59 +339,6 @@ def read_journal(folder: Path) -> list[DepthFrame]:
     return out
 
 
-def _read_records(folder: Path) -> list[dict[str, Any]]:
-    """The records of frames.jsonl up to the first torn, corrupt or unsealed one (warned)."""
-    try:
-        data = (folder / FRAMES_FILE).read_bytes()
-    except OSError as exc:
-        logger.warning("%s/%s: cannot read the frame records (%s)", folder, FRAMES_FILE, exc)
-        return []
-    records: list[dict[str, Any]] = []
-    lines = data.split(b"\n")
-    for number, line in enumerate(lines, start=1):
-        if number == len(lines) and not line:
-            break  # the end of the last complete line
-        problem = "" if number < len(lines) else "no line end (a torn write)"
-        record = None if problem else _record(line)
-        if record is None:
-            logger.warning(
-                "%s/%s:%d: %s; kept the %d records before it",
-                folder, FRAMES_FILE, number, problem or "a damaged record", len(records),
-            )  # fmt: skip
-            break
-        sealed = "crc32" in record
-        if records and sealed != ("crc32" in records[0]):
-            logger.warning(
-                "%s/%s:%d: a damaged record; kept the %d before it", folder, FRAMES_FILE, number, len(records)
-            )
-            break
-        records.append(record)
-    return records
-
-
-def _record(line: bytes) -> dict[str, Any] | None:
-    """One frames.jsonl record, or None when it is not one (damaged, or its checksum does not match)."""
-    try:
-        record = json.loads(line.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-        return None
-    if not isinstance(record, dict):
-        return None
-    check = record.get("crc32")
-    if check is not None:
-        body = {k: v for k, v in record.items() if k != "crc32"}
-        if check != zlib.crc32(json.dumps(body, sort_keys=True).encode()):
-            return None
-    pose, stamp = record.get("pose"), record.get("timestamp")
-    if not isinstance(record.get("seq"), int) or isinstance(stamp, bool) or not isinstance(stamp, (int, float)):
-        return None
-    if pose is not None and not (
-        isinstance(pose, list) and len(pose) == 16 and all(isinstance(v, (int, float)) for v in pose)
-    ):
-        return None
-    return record
-
-
 def compact_journal(folder: Path, frames: list[DepthFrame]) -> SessionJournal:
     """A journal in ``folder`` holding exactly ``frames`` (after a restore), ready for appends: the frames are
     rewritten beside the old files, which they replace once complete (a crash meanwhile keeps the old ones).
@@ -409,67 +349,3 @@ def compact_journal(folder: Path, frames: list[DepthFrame]) -> SessionJournal:
     except JournalError as exc:
         logger.warning("%s: the restored journal is not rewritten yet: %s", folder, exc)
     return journal
-
-
-def save_session(folder: Path, data: dict[str, Any]) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    _write_atomic(folder / SESSION_FILE, json.dumps({**data, "saved": time.time()}, indent=2) + "\n")
-
-
-def load_sessions(root: Path) -> list[tuple[Path, dict[str, Any]]]:
-    """(folder, session.json) of every saved session under ``root``; unreadable ones are skipped with a warning."""
-    out = []
-    for path in sorted(root.glob(f"*/{SESSION_FILE}")):
-        try:
-            out.append((path.parent, json.loads(path.read_text())))
-        except (OSError, json.JSONDecodeError) as exc:
-            logger.warning("%s: cannot restore this session: %s", path, exc)
-    return out
-
-
-def remove_session(folder: Path) -> None:
-    shutil.rmtree(folder, ignore_errors=True)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError:
-        tmp.unlink(missing_ok=True)  # a full disk must not keep the half-written copy
-        raise
-
-
-def _write_all(handle: FileIO, data: bytes) -> None:
-    """Write all of ``data`` (a raw file writes what fits and reports the rest as an OSError)."""
-    view = memoryview(data)
-    while view:
-        written = handle.write(view)
-        if not written:
-            raise OSError(errno.EIO, "the file took no bytes")
-        view = view[written:]
-
-
-def _fsync_folder(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _depth_crc(raw: NDArray[np.uint16], K: NDArray[np.float64], seq: int) -> int:
-    """Checksum of what a frame's MCAP message holds that restores it: depth codes, intrinsics, sequence number."""
-    crc = zlib.crc32(np.ascontiguousarray(raw, dtype=np.uint16).tobytes())
-    crc = zlib.crc32(np.ascontiguousarray(K, dtype=np.float64).tobytes(), crc)
-    return zlib.crc32(str(int(seq)).encode(), crc)
-
-
-def _sealed(record: dict[str, Any]) -> str:
-    """A frames.jsonl line: the record with the CRC-32 of its own JSON, so damage to it is seen."""
-    body = json.dumps(record, sort_keys=True)
-    return json.dumps({**record, "crc32": zlib.crc32(body.encode())}, sort_keys=True)

@@ -1,0 +1,154 @@
+"""All scan sessions of the server, by id and station; with a data dir, saved and brought back after a restart."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import uuid
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from ingest import DepthFrame, Frame, IngestError, open_source
+from service.pipeline import ScanSession
+from service.registry import StationRegistry
+from service.sessions.session import Session, SessionNotFound, source_options
+from service.storage.journal import SessionJournal, compact_journal, read_journal
+from service.storage.records import load_sessions, remove_folder
+
+REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
+logger = logging.getLogger("scanfuse.sessions")
+
+
+class SessionManager:
+    """All sessions of the server, by id; each visible only to the station that created it.
+
+    With a ``data_dir``, sessions are saved under ``data_dir/sessions/<id>/`` and pushed frames journaled
+    before they are acknowledged; ``restore()`` brings every saved session back to the same fused state.
+    """
+
+    def __init__(
+        self,
+        *,
+        queue_size: int,
+        region_options: dict[str, Any],
+        points_options: dict[str, Any],
+        data_dir: Path | None = None,
+    ) -> None:
+        self._sessions: StationRegistry[Session] = StationRegistry(SessionNotFound)
+        self.queue_size = queue_size
+        self.region_options = region_options
+        self.points_options = points_options
+        self.root = None if data_dir is None else data_dir / "sessions"
+
+    def create(
+        self,
+        *,
+        station: str,
+        source: dict[str, Any],
+        voxel_size: float,
+        fidelity: bool,
+        persist: bool = True,
+        session_id: str | None = None,
+        restored: list[DepthFrame] | None = None,
+        replay_frames: int | None = None,
+    ) -> Session:
+        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``:
+        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read."""
+        kind = source.get("kind")
+        frames: Iterable[Frame] | None = None
+        if kind != "push":
+            frames = open_source(str(kind), **source_options(source))  # errors here are the client's
+            if source.get("max_frames") is not None:
+                frames = itertools.islice(frames, int(source["max_frames"]))
+            if replay_frames is not None:
+                frames = itertools.islice(frames, replay_frames)
+        session = Session(
+            id=session_id or uuid.uuid4().hex[:12],
+            station=station,
+            source=dict(source),
+            scan=ScanSession(voxel_size=voxel_size, fidelity=fidelity, points_options=self.points_options),
+            queue_size=self.queue_size,
+            region_options=self.region_options,
+            parameters={"voxel_size": voxel_size, "fidelity": fidelity},
+            replay_frames=replay_frames,
+        )
+        if persist and self.root is not None:
+            session.folder = self.root / session.id
+            session.save()
+            if kind == "push":
+                session.journal = (
+                    compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
+                )
+                if session.journal.pending_rewrite:  # no room to rewrite it yet: the next push tries again
+                    session.error = "the restored journal awaits room on the data disk to be rewritten"
+        self._sessions.add(session)
+        session.start(frames, restored=restored)
+        return session
+
+    def restore(self) -> list[Session]:
+        """Bring back every saved session: push sessions replay their journal; stopped sessions of a replayable
+        source (recording, dataset, synthetic) fuse again the frames they had read; others restart."""
+        if self.root is None:
+            return []
+        restored = []
+        for folder, data in load_sessions(self.root):
+            try:
+                source = data["source"]
+                frames = read_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
+                replay = data.get("frames_read") if data.get("state") in ("stopped", "stopping") else None
+                if source.get("kind") not in REPLAYABLE or not (isinstance(replay, int) and replay >= 0):
+                    replay = None
+                session = self.create(
+                    station=data["station"],
+                    source=source,
+                    voxel_size=float(data["voxel_size"]),
+                    fidelity=bool(data["fidelity"]),
+                    session_id=data["id"],
+                    restored=frames,
+                    replay_frames=replay,
+                )
+            except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
+                # a damaged session.json or an unusable source: the other sessions still come back
+                logger.warning("%s: cannot restore this session: %s: %s", folder, type(exc).__name__, exc)
+                continue
+            if data.get("state") in ("stopped", "stopping") and replay is None:
+                session.stop()
+            restored.append(session)
+        return restored
+
+    def get(self, session_id: str, *, station: str) -> Session:
+        """The session, if ``station`` created it (SessionNotFound otherwise)."""
+        return self._sessions.get(session_id, station=station)
+
+    def list(self, *, station: str) -> list[Session]:
+        return self._sessions.list(station=station)
+
+    def stop(self, session_id: str, *, station: str) -> Session:
+        session = self.get(session_id, station=station)
+        session.stop()
+        session.save()
+        return session
+
+    def delete(self, session_id: str, *, station: str) -> None:
+        session = self.get(session_id, station=station)
+        session.stop()
+        session.state = "deleted"
+        self._sessions.remove(session_id)
+        session.wait(5.0)
+        if session.journal is not None:
+            session.journal.close()
+        folder = session.forget_folder()  # before its worker (if still busy) records its end
+        if folder is not None:
+            remove_folder(folder)
+
+    def close(self) -> None:
+        """Clean shutdown: stop the workers (queued frames are fused), finish the journals."""
+        for session in self._sessions.all():
+            state = session.state
+            session.stop()
+            session.wait(10.0)
+            if session.journal is not None:
+                session.journal.close()
+            session.state = state  # a running session comes back running after a restart
+            session.save()
