@@ -152,8 +152,8 @@ class Job:
         )
 
 
-class JobManager:
-    """The jobs of one app."""
+class JobManager(StationRegistry[Job]):
+    """The jobs of one app, by id; each visible only to the station that submitted it (``get``, ``list``)."""
 
     def __init__(self, *, folder: Path | None, workers: int = 1, max_pending: int = 8, keep: int = 32) -> None:
         if workers < 1 or max_pending < 1 or keep < 1:
@@ -163,33 +163,25 @@ class JobManager:
         self.max_pending = max_pending
         self.keep = keep
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="job")
-        self._jobs: StationRegistry[Job] = StationRegistry(JobNotFound)
-        self._lock = self._jobs.lock  # also guards each job's state
+        super().__init__(JobNotFound)  # its lock also guards each job's state
         self._closing = threading.Event()
         if not self._own_folder:
             self._restore()
 
     def submit(self, *, station: str, session_id: str, kind: str, params: dict[str, Any], work: Work) -> Job:
         with self._lock:
-            pending = sum(j.state in ("queued", "running") for j in self._jobs.by_id.values())
+            pending = sum(j.state in ("queued", "running") for j in self._by_id.values())
             if pending >= self.max_pending:
                 raise JobsBusy(f"{pending} jobs are waiting or running (at most {self.max_pending}); retry later")
             job_id = secrets.token_hex(6)
-            while job_id in self._jobs.by_id:
+            while job_id in self._by_id:
                 job_id = secrets.token_hex(6)
             job = Job(job_id, station, session_id, kind, params, folder=self.folder / job_id)
             self._save(job)  # before it is listed: an unwritable data dir refuses the job (OSError)
-            self._jobs.add(job)
+            self._add(job)
             self._forget_oldest()
         self._pool.submit(self._run, job, work)
         return job
-
-    def get(self, job_id: str, *, station: str) -> Job:
-        """The job, if ``station`` submitted it (JobNotFound otherwise)."""
-        return self._jobs.get(job_id, station=station)
-
-    def list(self, *, station: str) -> list[Job]:
-        return self._jobs.list(station=station)
 
     def cancel(self, job_id: str, *, station: str) -> Job:
         """Cancel a queued or running job (it stops at its next progress report); forget a finished one."""
@@ -200,7 +192,7 @@ class JobManager:
                 job.state, job.finished = "cancelled", time.time()
                 self._save_or_log(job)
             elif job.state != "running":
-                self._jobs.remove(job.id)
+                self._remove(job.id)
                 remove_folder(job.folder)
         return job
 
@@ -284,19 +276,19 @@ class JobManager:
                     job.state, job.error, job.error_kind = "failed", "its result file is missing", "internal"
                     job.result = None
                     self._save_or_log(job)
-            self._jobs.add(job)
+            self._add(job)
         with self._lock:
             self._forget_oldest()
-            restored = len(self._jobs.by_id)
+            restored = len(self._by_id)
         if restored:
             logger.info("jobs: %d restored from %s", restored, self.folder)
 
     def _forget_oldest(self) -> None:
         """Drop the oldest finished jobs (and their files) beyond ``keep``; called with the lock held."""
         finished = sorted(
-            (j for j in self._jobs.by_id.values() if j.state in ("done", "failed", "cancelled")),
+            (j for j in self._by_id.values() if j.state in ("done", "failed", "cancelled")),
             key=lambda j: j.created,
         )
-        for job in finished[: max(0, len(self._jobs.by_id) - self.keep)]:
-            self._jobs.remove(job.id)
+        for job in finished[: max(0, len(self._by_id) - self.keep)]:
+            self._remove(job.id)
             remove_folder(job.folder)

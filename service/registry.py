@@ -19,34 +19,39 @@ T = TypeVar("T", bound=Owned)
 
 
 class StationRegistry(Generic[T]):
-    """Items by id under one lock. ``lock`` is reentrant, so that a manager holding it for a change of its own
-    (a count and an insert, a state and a removal) can call these methods inside."""
+    """Items by id under one lock; the base of the session and job managers, whose ``get`` and ``list`` these are.
+
+    ``_lock`` is reentrant, so that a subclass holding it for a change of its own (a count and an insert, a
+    state and a removal) can call these methods inside.
+    """
 
     def __init__(self, not_found: Callable[[str], Exception]) -> None:
-        self.lock = threading.RLock()
-        self.by_id: dict[str, T] = {}  # read and changed with ``lock`` held
+        self._lock = threading.RLock()
+        self._by_id: dict[str, T] = {}  # read and changed with ``_lock`` held
         self._not_found = not_found
 
     def get(self, item_id: str, *, station: str) -> T:
         """The item, if ``station`` owns it; otherwise the ``not_found`` error (another station's looks absent)."""
-        with self.lock:
-            item = self.by_id.get(item_id)
+        with self._lock:
+            item = self._by_id.get(item_id)
         if item is None or item.station != station:
             raise self._not_found(item_id)
         return item
 
     def all(self) -> list[T]:
-        with self.lock:
-            return list(self.by_id.values())
+        """Every station's items."""
+        with self._lock:
+            return list(self._by_id.values())
 
-    def add(self, item: T) -> None:
-        with self.lock:
-            self.by_id[item.id] = item
+    def _add(self, item: T) -> None:
+        with self._lock:
+            self._by_id[item.id] = item
 
-    def remove(self, item_id: str) -> None:
-        with self.lock:
-            self.by_id.pop(item_id, None)
+    def _remove(self, item_id: str) -> None:
+        with self._lock:
+            self._by_id.pop(item_id, None)
 
     def list(self, *, station: str) -> list[T]:  # last: the name shadows ``list`` in the annotations below it
-        with self.lock:
-            return [item for item in self.by_id.values() if item.station == station]
+        """The items ``station`` owns."""
+        with self._lock:
+            return [item for item in self._by_id.values() if item.station == station]

@@ -20,8 +20,8 @@ REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same
 logger = logging.getLogger("scanfuse.sessions")
 
 
-class SessionManager:
-    """All sessions of the server, by id; each visible only to the station that created it.
+class SessionManager(StationRegistry[Session]):
+    """All sessions of the server, by id; each visible only to the station that created it (``get``, ``list``).
 
     With a ``data_dir``, sessions are saved under ``data_dir/sessions/<id>/`` and pushed frames journaled
     before they are acknowledged; ``restore()`` brings every saved session back to the same fused state.
@@ -35,7 +35,7 @@ class SessionManager:
         points_options: dict[str, Any],
         data_dir: Path | None = None,
     ) -> None:
-        self._sessions: StationRegistry[Session] = StationRegistry(SessionNotFound)
+        super().__init__(SessionNotFound)
         self.queue_size = queue_size
         self.region_options = region_options
         self.points_options = points_options
@@ -82,7 +82,7 @@ class SessionManager:
                 )
                 if session.journal.pending_rewrite:  # no room to rewrite it yet: the next push tries again
                     session.error = "the restored journal awaits room on the data disk to be rewritten"
-        self._sessions.add(session)
+        self._add(session)
         session.start(frames, restored=restored)
         return session
 
@@ -117,13 +117,6 @@ class SessionManager:
             restored.append(session)
         return restored
 
-    def get(self, session_id: str, *, station: str) -> Session:
-        """The session, if ``station`` created it (SessionNotFound otherwise)."""
-        return self._sessions.get(session_id, station=station)
-
-    def list(self, *, station: str) -> list[Session]:
-        return self._sessions.list(station=station)
-
     def stop(self, session_id: str, *, station: str) -> Session:
         session = self.get(session_id, station=station)
         session.stop()
@@ -134,7 +127,7 @@ class SessionManager:
         session = self.get(session_id, station=station)
         session.stop()
         session.state = "deleted"
-        self._sessions.remove(session_id)
+        self._remove(session_id)
         session.wait(5.0)
         if session.journal is not None:
             session.journal.close()
@@ -144,7 +137,7 @@ class SessionManager:
 
     def close(self) -> None:
         """Clean shutdown: stop the workers (queued frames are fused), finish the journals."""
-        for session in self._sessions.all():
+        for session in self.all():
             state = session.state
             session.stop()
             session.wait(10.0)

@@ -1,4 +1,4 @@
-"""StationRegistry, which holds sessions and jobs: each station sees its own items only."""
+"""StationRegistry, the base of the session and job managers: each station sees its own items only."""
 
 from __future__ import annotations
 
@@ -20,34 +20,47 @@ class Missing(KeyError):
     pass
 
 
+class Items(StationRegistry[Item]):
+    """A manager in miniature: at most ``limit`` items per station, counted and added under the lock."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(Missing)
+        self.limit = limit
+
+    def add(self, item: Item) -> bool:
+        with self._lock:
+            if len(self.list(station=item.station)) >= self.limit:
+                return False
+            self._add(item)
+            return True
+
+    def forget(self, item_id: str) -> None:
+        self._remove(item_id)
+
+
 def test_an_item_is_visible_to_its_station_only() -> None:
-    registry: StationRegistry[Item] = StationRegistry(Missing)
+    items = Items(limit=8)
     mine, theirs = Item("1", "alpha"), Item("2", "beta")
-    registry.add(mine)
-    registry.add(theirs)
-    assert registry.get("1", station="alpha") is mine
+    assert items.add(mine) and items.add(theirs)
+    assert items.get("1", station="alpha") is mine
     with pytest.raises(Missing, match="'2'"):
-        registry.get("2", station="alpha")  # another station's looks absent
+        items.get("2", station="alpha")  # another station's looks absent
     with pytest.raises(Missing):
-        registry.get("3", station="alpha")
-    assert registry.list(station="alpha") == [mine] and registry.list(station="gamma") == []
-    registry.remove("1")
-    registry.remove("1")  # removing twice is no error
-    assert registry.all() == [theirs]
+        items.get("3", station="alpha")
+    assert items.list(station="alpha") == [mine] and items.list(station="gamma") == []
+    items.forget("1")
+    items.forget("1")  # forgetting twice is no error
+    assert items.all() == [theirs]
 
 
 def test_its_lock_can_be_held_around_its_own_calls() -> None:
     """A manager counts and inserts under the lock; the calls inside must not wait for themselves."""
-    registry: StationRegistry[Item] = StationRegistry(Missing)
-    finished = threading.Event()
-
-    def count_then_add() -> None:
-        with registry.lock:
-            if len(registry.list(station="alpha")) < 1:
-                registry.add(Item("1", "alpha"))
-        finished.set()
-
-    worker = threading.Thread(target=count_then_add, daemon=True)
+    items = Items(limit=1)
+    results: list[bool] = []
+    worker = threading.Thread(
+        target=lambda: results.extend(items.add(Item(str(i), "alpha")) for i in range(3)), daemon=True
+    )
     worker.start()
-    assert finished.wait(10.0)
-    assert [item.id for item in registry.all()] == ["1"]
+    worker.join(10.0)
+    assert results == [True, False, False]
+    assert [item.id for item in items.all()] == ["0"]
