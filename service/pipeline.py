@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion import CloudSnapshot, FusedCloud
-from ingest import Frame, frame_to_points
+from fusion import CloudSnapshot, FusedCloud, register_frame
+from ingest import Frame, PointSet, frame_to_points
 
 
 @dataclass(frozen=True)
@@ -35,15 +35,44 @@ class FrameOutcome:
 
 @dataclass
 class SessionSummary:
+    """What a session has done so far: every frame offered, the rejected ones among them, the points fused."""
+
     frames: int = 0
     frames_rejected: int = 0
     points: int = 0
     seconds: float = 0.0
     rejected: list[FrameOutcome] = field(default_factory=list)
 
+    @property
+    def frames_integrated(self) -> int:
+        return self.frames - self.frames_rejected
+
+    def count(self, outcome: FrameOutcome) -> None:
+        self.frames += 1
+        self.seconds += outcome.seconds
+        if outcome.accepted:
+            self.points += outcome.points
+        else:
+            self.frames_rejected += 1
+            self.rejected.append(outcome)
+
+
+@dataclass(frozen=True)
+class _Placement:
+    """Where a frame's points went: fused (``accepted``) or not, and why; ICP's fit when it was registered."""
+
+    accepted: bool
+    reason: str = ""
+    fitness: float | None = None
+    rmse: float | None = None
+
 
 class ScanSession:
-    """Fuses a stream of frames; one per scanning session. Not thread-safe for writers; snapshots are."""
+    """Fuses a stream of frames; one per scanning session. Not thread-safe for writers; snapshots are.
+
+    ``_pose`` is the camera pose (4, 4) of the last frame registered without a pose of its own: the first such
+    frame defines the world frame (identity), each later one starts ICP from the pose before it.
+    """
 
     def __init__(
         self,
@@ -62,47 +91,42 @@ class ScanSession:
     def add_frame(self, frame: Frame) -> FrameOutcome:
         """Fuse one frame (registering it first when it has no pose); the outcome says whether it was fused."""
         start = time.perf_counter()
-        cloud_points = frame_to_points(frame, **self.points_options)
-        accepted, reason, fitness, rmse = True, "", None, None
-        if len(cloud_points) == 0:
-            accepted, reason = False, "no valid pixels in the frame"
-        elif cloud_points.in_world:
-            self.cloud.integrate(cloud_points.points, cloud_points.covariances, viewpoint=cloud_points.viewpoint)
-        elif self.cloud.cells == 0:  # the first frame without a pose defines the world frame
-            self._pose = np.eye(4)
-            self.cloud.integrate(cloud_points.points, cloud_points.covariances, pose=self._pose)
-        else:
-            from fusion.registration import register_frame
-
-            initial = self._pose if self._pose is not None else np.eye(4)
-            result = register_frame(
-                self.cloud.snapshot(), cloud_points.points, initial_pose=initial, **self.registration_options
-            )
-            accepted, reason, fitness, rmse = result.accepted, result.reason, result.fitness, result.rmse
-            if accepted:
-                self._pose = result.pose
-                self.cloud.integrate(cloud_points.points, cloud_points.covariances, pose=result.pose)
+        points = frame_to_points(frame, **self.points_options)
+        placement = self._place(points)
         outcome = FrameOutcome(
-            seq=cloud_points.seq,
-            timestamp=cloud_points.timestamp,
-            points=len(cloud_points),
-            accepted=accepted,
-            reason=reason,
-            fitness=fitness,
-            rmse=rmse,
+            seq=points.seq,
+            timestamp=points.timestamp,
+            points=len(points),
+            accepted=placement.accepted,
+            reason=placement.reason,
+            fitness=placement.fitness,
+            rmse=placement.rmse,
             seconds=time.perf_counter() - start,
         )
-        self.summary.frames += 1
-        self.summary.seconds += outcome.seconds
-        if outcome.accepted:
-            self.summary.points += outcome.points
-        else:
-            self.summary.frames_rejected += 1
-            self.summary.rejected.append(outcome)
+        self.summary.count(outcome)
         return outcome
 
     def snapshot(self) -> CloudSnapshot:
         return self.cloud.snapshot()
+
+    def _place(self, points: PointSet) -> _Placement:
+        """Fuse ``points`` where they belong: as they are (already in the world frame), at the world's origin
+        (the first frame without a pose) or where ICP registers them against the cloud (or nowhere)."""
+        if len(points) == 0:
+            return _Placement(accepted=False, reason="no valid pixels in the frame")
+        if points.in_world:
+            self.cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint)
+            return _Placement(accepted=True)
+        if self.cloud.cells == 0:
+            self._pose = np.eye(4)
+            self.cloud.integrate(points.points, points.covariances, pose=self._pose)
+            return _Placement(accepted=True)
+        initial = self._pose if self._pose is not None else np.eye(4)
+        result = register_frame(self.cloud.snapshot(), points.points, initial_pose=initial, **self.registration_options)
+        if result.accepted:
+            self._pose = result.pose
+            self.cloud.integrate(points.points, points.covariances, pose=result.pose)
+        return _Placement(result.accepted, result.reason, result.fitness, result.rmse)
 
 
 def replay(

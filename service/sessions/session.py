@@ -203,7 +203,7 @@ class Session:
             "accepted": accepted,
             "reason": reason,
             "latency_s": time.monotonic() - received,
-            "frames_integrated": summary.frames - summary.frames_rejected,
+            "frames_integrated": summary.frames_integrated,
             "frames_rejected": summary.frames_rejected,
             "points": summary.points,
             "queue_depth": self.queue_depth,
