@@ -194,7 +194,7 @@ def _open_frames(source: Path) -> _Source:
         raise ValueError(f"{source}: no such session folder or recording")
     if source.is_dir() and (source / SESSION_FILE).is_file():
         if not (source / DEPTH_STREAM).is_file() or not (source / FRAMES_FILE).is_file():
-            raise ValueError(f"{source}: this session keeps no frames of its own{_source_hint(source)}")
+            raise ValueError(f"{source}: {_why_no_frames(source)}")
         # read_journal pairs each frame with its own record, so unstamped pushed frames keep their poses
         frames = read_journal(source)
         if not frames:
@@ -209,15 +209,19 @@ def _open_frames(source: Path) -> _Source:
     return _Source(source, "recording", frames_, total)
 
 
-def _source_hint(folder: Path) -> str:
-    """'; export its source <path>' when session.json names the recording or dataset the session replayed."""
+def _why_no_frames(folder: Path) -> str:
+    """Why a session folder holds no journal: a push session that has no frames yet, or a session that
+    replayed a source (named in its session.json), which is what to export instead."""
     try:
-        recorded = json.loads((folder / SESSION_FILE).read_text()).get("source") or {}
+        source = json.loads((folder / SESSION_FILE).read_text()).get("source")
     except (OSError, ValueError, AttributeError):
-        return ""
-    path = recorded.get("path") if isinstance(recorded, dict) else None
-    kind = recorded.get("kind") if isinstance(recorded, dict) else None
-    return f" (it replayed the {kind} {path}: export that)" if path else ""
+        source = None
+    kind, path = (source.get("kind"), source.get("path")) if isinstance(source, dict) else (None, None)
+    if kind == "push":
+        return "the push session has no frames yet"
+    if path:
+        return f"the session replayed the {kind} {path}, which keeps its frames: export that"
+    return f"the session keeps no frames of its own (its source: {kind or 'unknown'})"
 
 
 def nanoseconds(seconds: float, *, where: str) -> int:
@@ -239,33 +243,26 @@ def depth_millimetres(depth: NDArray[np.float32]) -> NDArray[np.uint16]:
     return raw
 
 
+def _image_header(frame: DepthFrame, stamp_ns: int) -> dict[str, Any]:
+    """The fields a camera's image and its calibration share: time, camera frame, size in pixels."""
+    height, width = frame.shape
+    return {"timestamp": _timestamp(stamp_ns), "frame_id": CAMERA_FRAME, "width": width, "height": height}
+
+
 def depth_image(frame: DepthFrame, *, stamp_ns: int) -> RawImage:
     """The frame's depth as a foxglove.RawImage (16UC1 little-endian millimetres) in the camera frame."""
-    height, width = frame.shape
     data = depth_millimetres(frame.depth).astype("<u2").tobytes()
-    return RawImage(
-        timestamp=_timestamp(stamp_ns),
-        frame_id=CAMERA_FRAME,
-        width=width,
-        height=height,
-        encoding=DEPTH_ENCODING,
-        step=2 * width,
-        data=data,
-    )
+    return RawImage(**_image_header(frame, stamp_ns), encoding=DEPTH_ENCODING, step=2 * frame.shape[1], data=data)
 
 
 def camera_calibration(frame: DepthFrame, *, stamp_ns: int) -> CameraCalibration:
     """The frame's pinhole intrinsics as a foxglove.CameraCalibration: K, P = [K | 0], R = I, and the
     frame's OpenCV distortion as plumb_bob (up to 5 coefficients; none: zeros) or rational_polynomial (8)."""
-    height, width = frame.shape
     coefficients = [] if frame.distortion is None else [float(v) for v in frame.distortion[:8]]
     model, length = ("plumb_bob", 5) if len(coefficients) <= 5 else ("rational_polynomial", 8)
     projection = np.hstack([frame.K, np.zeros((3, 1))])
     return CameraCalibration(
-        timestamp=_timestamp(stamp_ns),
-        frame_id=CAMERA_FRAME,
-        width=width,
-        height=height,
+        **_image_header(frame, stamp_ns),
         distortion_model=model,
         D=coefficients + [0.0] * (length - len(coefficients)),
         K=frame.K.ravel().tolist(),
