@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import tarfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -257,3 +258,17 @@ def test_a_recording_that_breaks_mid_way_leaves_the_previous_file_untouched(
     assert calls  # it failed after writing frames, not before
     assert out.read_bytes() == b"the previous export"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["damaged", "scan.mcap"]
+
+
+def test_a_packed_recording_exports_like_its_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SCANFUSE_INGEST__STRIDE", "4")
+    source = sample_path(DEFAULT_RECORDING)
+    packed = tmp_path / "redkitchen.tar"
+    with tarfile.open(packed, "w") as tar:  # as DepthAI packs its recordings: the files in one folder
+        tar.add(source, arcname="redkitchen")
+    summary = export_foxglove(packed, tmp_path / "packed.mcap", voxel_size_m=0.2)
+    assert summary["kind"] == "recording" and summary["frames"] == summary["frames_with_pose"] == 45
+    images = read_back(tmp_path / "packed.mcap")["/camera/depth"]
+    for (stamp_ns, raw), (log_time, image) in zip(recorded_frames(source / "depth.mcap"), images, strict=True):
+        assert log_time == stamp_ns
+        assert_depth(image, raw)
