@@ -1,6 +1,7 @@
 """``scanfuse export``: a session folder or a recording as an MCAP file in Foxglove's well-known schemas.
 
-Foxglove (and Rerun, which reads the same schemas) opens the file as it is. Topics, all protobuf:
+Foxglove opens the file as it is; so does Rerun (0.46 maps the images, calibrations, transforms and the cloud to
+its own types and keeps the scene cubes as raw messages). Topics, all protobuf:
 
     /camera/depth        foxglove.RawImage           one per frame: 16UC1 millimetres, 0 = no measurement
     /camera/calibration  foxglove.CameraCalibration  one per frame: K, P = [K | 0], no rectification
@@ -9,7 +10,10 @@ Foxglove (and Rerun, which reads the same schemas) opens the file as it is. Topi
     /fused/regions       foxglove.SceneUpdate        once, at the same time: one cube per low-confidence region
 
 Each frame's messages carry its timestamp (as the message's timestamp and as the MCAP log time). The cloud is
-fused the way ``scanfuse replay`` fuses it (``service.pipeline.ScanSession``, settings from ``SCANFUSE_*``).
+fused the way ``scanfuse replay`` fuses it (``service.pipeline.ScanSession``, settings from ``SCANFUSE_*``);
+frames without a pose are registered for the cloud but get no transform. A session folder is read with
+``service.journal.read_journal``, which pairs each frame with its own record (pose), so frames pushed without
+a timestamp (all stamped 0) keep their own poses.
 """
 
 from __future__ import annotations
