@@ -12,7 +12,7 @@ its own types and keeps the scene cubes as raw messages). Topics, all protobuf:
 Each frame's messages carry its timestamp (as the message's timestamp and as the MCAP log time). The cloud is
 fused the way ``scanfuse replay`` fuses it (``service.pipeline.ScanSession``, settings from ``SCANFUSE_*``);
 frames without a pose are registered for the cloud but get no transform. A session folder is read with
-``service.journal.read_journal``, which pairs each frame with its own record (pose), so frames pushed without
+``service.storage.journal.read_journal``, which pairs each frame with its own record (pose), so frames pushed without
 a timestamp (all stamped 0) keep their own poses.
 """
 
@@ -52,10 +52,12 @@ from fusion import CloudSnapshot, Region, low_confidence_regions
 from ingest import DepthFrame, Frame, open_source
 from ingest.images import SATURATED_CODE, metres_to_depth_units
 from ingest.recording import DEPTH_STREAM, is_recording
-from service.journal import FRAMES_FILE, SESSION_FILE, read_journal
 from service.outputs import region_to_dict
 from service.pipeline import ScanSession
 from service.settings import Settings, points_options
+from service.storage.frame_records import FRAMES_FILE
+from service.storage.journal import read_journal
+from service.storage.records import SESSION_FILE
 
 DEPTH_TOPIC = "/camera/depth"
 CALIBRATION_TOPIC = "/camera/calibration"
