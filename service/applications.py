@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -15,29 +15,34 @@ from scipy.spatial import cKDTree
 
 import fusion
 from fusion import CloudSnapshot, snapshot_fits
+from fusion.local_fits import DEFAULT_CUTOFF
 from ingest.ply import write_cloud_ply, write_ply_mesh
 
 Progress = Callable[[float], None]
 
 
-def resample_cloud(
+def resample_points(
     points: NDArray[np.float64],
     *,
     target: int | None,
     max_variation: float | None,
     up: bool,
     scale: float,
+    k: int = 8,
+    cutoff: float = DEFAULT_CUTOFF,
     progress: Progress | None = None,
-) -> fusion.ResamplingResult | None:
+) -> tuple[NDArray[np.float64], fusion.LocalFits]:
     """Down- or up-sample (N, 3) points (Sec. 6.1): towards ``target`` (up when it exceeds N) or the error bound
-    ``max_variation`` (``up`` chooses). None when ``target`` equals N (nothing to do)."""
+    ``max_variation`` (``up`` chooses). Returns the (M, 3) points and their fits (Eq. 11's ``scale``, ``k``
+    neighbours, kernels cut at ``cutoff`` sigma); a ``target`` of N keeps the points as they are."""
     if target is None and max_variation is None:
         raise ValueError("give a target number of points or a max_variation bound")
     if target == len(points):
-        return None
+        return points, fusion.analyze(points, scale=scale, k=k, cutoff=cutoff)
     direction_up = up if target is None else target > len(points)
     run = fusion.upsample if direction_up else fusion.downsample
-    return run(points, target=target, max_variation=max_variation, scale=scale, progress=progress)
+    result = run(points, target=target, max_variation=max_variation, scale=scale, k=k, cutoff=cutoff, progress=progress)
+    return result.points, result.fits
 
 
 def write_resampled_cloud(
@@ -81,11 +86,9 @@ def resample_snapshot(
     points = np.asarray(snapshot.positions, dtype=np.float64)
     if len(points) < 10:
         raise ValueError(f"the cloud has {len(points)} cells: too few to re-sample (fuse some frames first)")
-    result = resample_cloud(points, target=target, max_variation=max_variation, up=up, scale=scale, progress=progress)
-    if result is None:
-        kept, fits = points, fusion.analyze(points, scale=scale)
-    else:
-        kept, fits = result.points, result.fits
+    kept, fits = resample_points(
+        points, target=target, max_variation=max_variation, up=up, scale=scale, progress=progress
+    )
     write_resampled_cloud(
         path,
         source_points=points,
@@ -138,12 +141,14 @@ def reconstruct_points(
     resolution: int,
     scale: float,
     iterations: int,
+    k: int = 8,
+    cutoff: float = DEFAULT_CUTOFF,
     progress: Progress | None = None,
     comment: str = "",
 ) -> dict[str, Any]:
     """A watertight mesh by geodesic active contours (Sec. 6.3) written as PLY ``path``; returns its size."""
     vertices, faces = fusion.reconstruct_mesh(
-        points, resolution=resolution, scale=scale, iterations=iterations, progress=progress
+        points, resolution=resolution, scale=scale, k=k, cutoff=cutoff, iterations=iterations, progress=progress
     )
     write_ply_mesh(path, vertices, faces, comment=comment)
     return {"vertices": len(vertices), "triangles": len(faces), "resolution": resolution}
@@ -155,7 +160,6 @@ def load_scan(path: Path, *, voxel: float, sigma_mm: float | None) -> tuple[NDAr
     no covariances (isotropic)."""
     from ingest import open_source
     from ingest.ply import read_cloud_ply
-    from ingest.recording import is_recording
     from service.pipeline import ScanSession, replay
 
     if path.suffix.lower() == ".ply":
@@ -165,8 +169,15 @@ def load_scan(path: Path, *, voxel: float, sigma_mm: float | None) -> tuple[NDAr
         if sigma_mm is None:
             raise ValueError(f"{path}: the PLY has no covariances; state its noise with --sigma-mm")
         return cloud.points, np.tile(np.eye(3) * (sigma_mm * 1e-3) ** 2, (len(cloud.points), 1, 1))
-    kind = "recording" if (path.is_file() or is_recording(path)) else "dataset"
     session = ScanSession(voxel_size=voxel)
-    replay(open_source(kind, path=path), session)
+    replay(open_source(frame_source_kind(path), path=path), session)
     snapshot = session.snapshot()
     return np.asarray(snapshot.positions), snapshot.covariances
+
+
+def frame_source_kind(path: Path) -> Literal["recording", "dataset"]:
+    """The ingest source that reads ``path``: a file (a packed .tar) or a folder holding a recording is a
+    "recording"; any other folder is a "dataset" (ingest then detects its layout)."""
+    from ingest.recording import is_recording
+
+    return "recording" if (path.is_file() or is_recording(path)) else "dataset"

@@ -17,7 +17,13 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 class AnalysisSettings(BaseModel):
     """Parameters of the local fits (fusion.analyze)."""
 
-    scale: float = Field(1.0, gt=0, description="global scale sigma of Eq. 11 (sigma_i = scale * eta_i)")
+    scale: float = Field(
+        1.5,
+        gt=0,
+        description="global scale sigma of Eq. 11 (sigma_i = scale * eta_i): the default --scale of scanfuse "
+        "figures, resample and reconstruct (1.5, as their flags have always defaulted to; fusion.analyze's own "
+        "default is 1.0)",
+    )
     k: int = Field(8, ge=1, description="neighbours for the local spacing eta_i")
     cutoff: float = Field(3.0, gt=0, description="kernel truncation radius in units of sigma_i")
 
@@ -38,7 +44,11 @@ class FusionSettings(BaseModel):
     """The fused cloud (fusion.FusedCloud)."""
 
     voxel_size_m: float = Field(0.01, gt=0, description="cell size of the fused cloud, metres")
-    fidelity: bool = Field(True, description="weight observations by their confidence and noise (Sec. 6.2)")
+    fidelity: bool = Field(
+        True,
+        description="weight observations by their confidence and noise (Sec. 6.2); scanfuse replay, merge and "
+        "batch merge turn it off with --no-fidelity",
+    )
 
 
 class RegionSettings(BaseModel):
@@ -125,7 +135,8 @@ class Settings(BaseSettings):
 
 
 def analysis_options(settings: Settings) -> dict[str, Any]:
-    """Keyword arguments for fusion.analyze / fusion.scale_space."""
+    """Keyword arguments for fusion.analyze / fusion.scale_space and what runs them (the scale is separate:
+    commands take it from --scale, else ``settings.analysis.scale``)."""
     return {"k": settings.analysis.k, "cutoff": settings.analysis.cutoff}
 
 

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 import fusion
 from fusion import geodesic_flow, reconstruct_curve, reconstruct_mesh, stopping_function
 from fusion.reconstruction import distance_to_mesh
-from service.figures import active_contour_reconstruction, curve_point, noisy_curve
+from service.cli.paper_figures import active_contour_reconstruction, curve_point, noisy_curve
 
 
 def _disc(size: int, radius: float) -> np.ndarray:

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 import fusion
 from fusion import surface_likelihood, surface_quadrature
-from service.figures import curve_point, noisy_curve
+from service.cli.paper_figures import curve_point, noisy_curve
 
 
 def _closed_curve(count: int = 2000) -> np.ndarray:

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 import fusion
 from fusion import IncrementalFits, downsample, upsample
-from service.figures import curve_point, upsampling_steps
+from service.cli.paper_figures import curve_point, upsampling_steps
 
 
 def _sphere(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""``scanfuse figures``: PNG reproductions of the paper's Figures 3-8 and 10 from our own maps.
+"""The figures of ``scanfuse figures``: PNG reproductions of the paper's Figures 3-8 and 10 from our own maps.
 
 The 2D figures use a seeded synthetic closed curve with a narrow waist (two sheets that come close),
 uneven sampling and one noisy section, the situations the paper's figures illustrate. Figure 5 uses a
@@ -140,6 +140,13 @@ def _dots(ax: Any, pts: FloatArray, color: str = "k", size: float = 3.0) -> None
     ax.scatter(pts[:, 0], pts[:, 1], s=size, c=color, linewidths=0)
 
 
+def _points_panel(ax: Any, pts: FloatArray, title: str) -> None:
+    """A panel of the input points (M, 2) in black, at equal axis scales."""
+    _dots(ax, pts)
+    ax.set_title(title, fontsize=9)
+    ax.set_aspect("equal")
+
+
 def figure_likelihood_2d(path: Path, *, scale: float, k: int, cutoff: float) -> None:
     """Fig. 3: the 2D likelihood map, and the weighted fitting estimate F_i phi_i of one point."""
     pts, _ = paper_curve()
@@ -152,9 +159,7 @@ def figure_likelihood_2d(path: Path, *, scale: float, k: int, cutoff: float) -> 
     single = fusion.likelihood_map(one, zoom.reshape(-1, 2)).reshape(zoom.shape[:2])
     zoom_extent = [float(pts[i, 0] - half), float(pts[i, 0] + half), float(pts[i, 1] - half), float(pts[i, 1] + half)]
     with _figure(path, 3) as (_, axes):
-        _dots(axes[0], pts)
-        axes[0].set_title("point set", fontsize=9)
-        axes[0].set_aspect("equal")
+        _points_panel(axes[0], pts, "point set")
         _show(axes[1], maps.likelihood, extent, "likelihood map F_P (Eq. 5)")
         _dots(axes[1], pts, "w", 1.5)
         axes[1].plot(*pts[i], "ws", markerfacecolor="none", markersize=7)
@@ -201,9 +206,7 @@ def figure_noise(path: Path, *, scale: float, k: int, cutoff: float) -> None:
     maps_plain, extent = _grid_maps(plain, noisy)
     maps_aware, _ = _grid_maps(aware, noisy)
     with _figure(path, 3) as (_, axes):
-        _dots(axes[0], noisy)
-        axes[0].set_title(f"input with Gaussian noise (sd {sd})", fontsize=9)
-        axes[0].set_aspect("equal")
+        _points_panel(axes[0], noisy, f"input with Gaussian noise (sd {sd})")
         _show(axes[1], maps_plain.likelihood, extent, "likelihood, noise ignored (Eq. 5)")
         _show(axes[2], maps_aware.likelihood, extent, "expected likelihood with the noise model (Eq. 10)")
 
@@ -316,9 +319,7 @@ def figure_active_contour(path: Path, *, scale: float, k: int, cutoff: float) ->
     grid = result.grid
     extent = [float(grid[0, 0, 0]), float(grid[-1, -1, 0]), float(grid[0, 0, 1]), float(grid[-1, -1, 1])]
     with _figure(path, 3) as (_, axes):
-        _dots(axes[0], pts)
-        axes[0].set_title(f"noisy input, {len(pts)} points", fontsize=9)
-        axes[0].set_aspect("equal")
+        _points_panel(axes[0], pts, f"noisy input, {len(pts)} points")
         _show(axes[1], result.likelihood, extent, "likelihood map F_P (Eq. 5)")
         _show(axes[2], result.likelihood, extent, "geodesic active contour, from the circle in the middle")
         for phi in result.level_set.history:

@@ -1,0 +1,38 @@
+"""The ``scanfuse`` command line. Heavy modules are imported inside each command, so --help is fast."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+from service.cli import (
+    batch,
+    convert,
+    devices,
+    export,
+    figures,
+    inspect,
+    merge,
+    reconstruct,
+    record,
+    replay,
+    resample,
+    serve,
+)
+
+# one module per command, each with add_parser(commands) and the run(args) -> exit code it sets as `func`
+COMMANDS = (figures, devices, serve, replay, merge, batch, inspect, resample, reconstruct, record, convert, export)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command ``argv`` names (default: sys.argv[1:]); returns its exit code."""
+    parser = argparse.ArgumentParser(prog="scanfuse", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+    for command in COMMANDS:
+        command.add_parser(commands)
+    args = parser.parse_args(argv)
+    code: int = args.func(args)
+    return code
+
+
+__all__ = ["COMMANDS", "main"]
