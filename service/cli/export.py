@@ -11,20 +11,17 @@ from pathlib import Path
 from service.cli.common import Commands, fail
 
 NAME = "scanfuse export"
+SOURCE = "a session folder (<data_dir>/sessions/<id>), or a recording folder or .tar"
+VOXEL = "cell size of the fused cloud in metres (default 0.01, SCANFUSE_FUSION__VOXEL_SIZE_M)"
 
 
 def add_parser(commands: Commands) -> None:
     parser = commands.add_parser(
         "export", help="write a session folder or a recording as an MCAP file with Foxglove's schemas"
     )
-    parser.add_argument(
-        "source", type=Path, help="a session folder (<data_dir>/sessions/<id>), or a recording folder or .tar"
-    )
+    parser.add_argument("source", type=Path, help=SOURCE)
     parser.add_argument("out", type=Path, help="MCAP file to write (OUT.mcap)")
-    parser.add_argument(
-        "--voxel-size", type=float, default=None,
-        help="cell size of the fused cloud in metres (default 0.01, SCANFUSE_FUSION__VOXEL_SIZE_M)",
-    )  # fmt: skip
+    parser.add_argument("--voxel-size", type=float, default=None, help=VOXEL)
     parser.set_defaults(func=run)
 
 

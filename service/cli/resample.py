@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-from service.cli.common import Commands, add_scale_option, fail
+from service.cli.common import CloudInput, Commands, add_cloud_files, add_scale_option, fail, run_on_cloud
 
 NAME = "scanfuse resample"
 
@@ -16,8 +15,9 @@ def add_parser(commands: Commands) -> None:
     parser = commands.add_parser(
         "resample", help="re-sample a 3D cloud where the confidence says (Sec. 6.1): fewer or more points"
     )
-    parser.add_argument("input", type=Path, help="PLY cloud to read (x y z; other properties kept where known)")
-    parser.add_argument("output", type=Path, help="PLY cloud to write (scanfuse's cloud layout)")
+    add_cloud_files(
+        parser, reads="x y z; other properties kept where known", writes="PLY cloud to write (scanfuse's cloud layout)"
+    )
     parser.add_argument("--target", type=int, default=None, help="points to end with (below or above the input's)")
     parser.add_argument(
         "--max-variation", type=float, default=None,
@@ -29,45 +29,35 @@ def add_parser(commands: Commands) -> None:
     parser.set_defaults(func=run)
 
 
-def _bad_arguments(args: argparse.Namespace, scale: float) -> str | None:
+def _bad_arguments(args: argparse.Namespace) -> str | None:
     if args.target is None and args.max_variation is None:
         return "give --target N (points to end with) or --max-variation"
     if args.target is not None and args.target < 1:
         return f"--target must be a positive number of points, got {args.target}"
     if args.max_variation is not None and not 0 < args.max_variation <= 1 / 3:
         return f"--max-variation must lie in (0, 1/3], got {args.max_variation}"
-    if not scale > 0:
-        return f"--scale must be positive, got {scale}"
     return None
 
 
 def run(args: argparse.Namespace) -> int:
-    from ingest import IngestError
-    from ingest.ply import read_cloud_ply
-    from service.applications import resample_points, write_resampled_cloud
-    from service.cli.progress import Progress
-    from service.settings import Settings, analysis_options
+    return run_on_cloud(NAME, args, bad_arguments=_bad_arguments, work=_resample)
 
-    settings = Settings()
-    scale = settings.analysis.scale if args.scale is None else args.scale
-    problem = _bad_arguments(args, scale)
-    if problem is not None:
-        return fail(NAME, problem, 2)
-    start = time.perf_counter()
-    try:
-        cloud = read_cloud_ply(args.input)
-    except IngestError as exc:
-        return fail(NAME, str(exc))
+
+def _resample(args: argparse.Namespace, job: CloudInput) -> int:
+    from service.applications import resample_points, write_resampled_cloud
+
+    cloud, scale, start = job.cloud, job.scale, job.start
     count = len(cloud)
     sys.stdout.write(f"{NAME}: {args.input} ({count} points) -> {args.output}\n")
     try:
-        with Progress(NAME) as progress:
-            points, fits = resample_points(
-                cloud.points, target=args.target, max_variation=args.max_variation, up=args.up, scale=scale,
-                progress=progress.fraction, **analysis_options(settings),
-            )  # fmt: skip
+        points, fits = resample_points(
+            cloud.points, target=args.target, max_variation=args.max_variation, up=args.up, scale=scale,
+            progress=job.progress.fraction, **job.analysis,
+        )  # fmt: skip
     except ValueError as exc:
         return fail(NAME, f"{args.input}: {exc}")
+    finally:
+        job.progress.close()
     try:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         write_resampled_cloud(
