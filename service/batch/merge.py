@@ -42,9 +42,9 @@ def batch_merge(
     overwrite: bool = False,
     progress: Progress | None = None,
 ) -> MergeResult:
-    """Merge scans into a tiled cell store at ``out`` (see module); equal to ``scanfuse merge`` of ``sources``
-    in that order. Nothing is left at ``out`` when a scan fails; an existing store is replaced only with
-    ``overwrite``."""
+    """Merge scans into a tiled cell store at ``out`` (see :mod:`service.batch`); equal to ``scanfuse merge`` of
+    ``sources`` in that order. Nothing is left at ``out`` when a scan fails; an existing store is replaced only
+    with ``overwrite``."""
     start = time.perf_counter()
     _check_inputs(sources, voxel_size=voxel_size, tile_cells=tile_cells)
     import zarr

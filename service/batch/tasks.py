@@ -55,7 +55,7 @@ def map_tile(
     out: str, tile: Tile, maps: str | None = None, *, index: dict[str, Any], occupied: frozenset[Tile]
 ) -> dict[str, Any]:
     """Fits of one tile's cells and its chunk of the map volumes (written into the Zarr group ``maps``, by
-    default the store's maps.zarr), from the tile and its halo of the store ``out`` (see module)."""
+    default the store's maps.zarr), from the tile and its halo of the store ``out`` (see :mod:`service.batch`)."""
     import zarr
 
     limit_threads()
