@@ -1,4 +1,5 @@
-"""What several commands share: the sub-parser type, error lines, the merge options."""
+"""What several commands share: the sub-parser type, error lines, options, and the frame of the commands that
+read a PLY cloud (resample, reconstruct)."""
 
 from __future__ import annotations
 
@@ -47,7 +48,7 @@ def add_scale_option(parser: argparse.ArgumentParser, meaning: str = "global sca
 
 @dataclass(frozen=True)
 class CloudInput:
-    """The input cloud of scanfuse resample / reconstruct, with the settings and the scale they run with."""
+    """The input cloud of scanfuse resample / reconstruct, with the analysis settings and the scale they run with."""
 
     scale: float  # --scale, else SCANFUSE_ANALYSIS__SCALE
     analysis: dict[str, Any]  # the other SCANFUSE_ANALYSIS__ settings (k, cutoff) as keyword arguments

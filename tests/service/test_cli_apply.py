@@ -21,10 +21,11 @@ pytestmark = pytest.mark.timeout(200)
 BUNNY = sample_path("bunny/bun000-every20th.ply")
 
 
-def scanfuse(*args: str) -> subprocess.CompletedProcess[str]:
+def scanfuse(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
     assert script is not None
-    return subprocess.run([script, *args], capture_output=True, text=True, timeout=180, check=False)
+    environment = {**os.environ, **(env or {})}
+    return subprocess.run([script, *args], capture_output=True, text=True, timeout=180, check=False, env=environment)
 
 
 def _watertight(faces: np.ndarray) -> bool:
@@ -38,6 +39,8 @@ def test_resample_down_keeps_a_subset_of_the_scan_with_its_confidence(tmp_path: 
     run = scanfuse("resample", str(BUNNY), str(out), "--target", "700")
     assert run.returncode == 0, run.stderr
     assert "2013 -> 700 points" in run.stdout and "100%" in run.stderr  # progress on stderr
+    lines = run.stderr.splitlines()  # off a terminal the bar is plain lines, the last one at 100%
+    assert "\r" not in run.stderr and any(line.startswith("scanfuse resample: 100% (") for line in lines)
     cloud = read_cloud_ply(out)
     scan = read_ply_points(BUNNY)
     assert len(cloud) == 700
@@ -46,6 +49,16 @@ def test_resample_down_keeps_a_subset_of_the_scan_with_its_confidence(tmp_path: 
     assert cloud.confidence is not None
     np.testing.assert_allclose(cloud.confidence, fits.confidence, atol=1e-3)
     assert cloud.normals is not None and np.allclose(np.linalg.norm(cloud.normals, axis=1), 1.0, atol=1e-5)
+
+
+def test_resample_takes_its_default_scale_from_the_settings(tmp_path: Path) -> None:
+    out = tmp_path / "down.ply"
+    run = scanfuse("resample", str(BUNNY), str(out), "--target", "700", env={"SCANFUSE_ANALYSIS__SCALE": "2.5"})
+    assert run.returncode == 0, run.stderr
+    cloud = read_cloud_ply(out)
+    assert cloud.confidence is not None
+    np.testing.assert_allclose(cloud.confidence, fusion.analyze(cloud.points, scale=2.5).confidence, atol=1e-3)
+    assert np.abs(cloud.confidence - fusion.analyze(cloud.points, scale=1.5).confidence).max() > 0.01
 
 
 def test_resample_up_adds_points_on_the_surface(tmp_path: Path) -> None:
