@@ -272,3 +272,32 @@ def test_a_packed_recording_exports_like_its_folder(tmp_path: Path, monkeypatch:
     for (stamp_ns, raw), (log_time, image) in zip(recorded_frames(source / "depth.mcap"), images, strict=True):
         assert log_time == stamp_ns
         assert_depth(image, raw)
+
+
+def test_scanfuse_export_writes_the_same_file_as_the_function_and_refuses_bad_arguments(
+    recording: Exported, tmp_path: Path
+) -> None:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
+    assert script is not None
+    out = tmp_path / "cli.mcap"
+    env = {**os.environ, "SCANFUSE_INGEST__STRIDE": str(STRIDE)}
+    command = [script, "export", str(sample_path(DEFAULT_RECORDING)), str(out), "--voxel-size", str(VOXEL_M)]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=280)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout[done.stdout.index("{") :])
+    for key in ("frames", "frames_with_pose", "points", "cells", "regions", "topics"):
+        assert summary[key] == recording.summary[key], key
+    assert {topic: len(m) for topic, m in read_back(out).items()} == recording.summary["topics"]
+
+    bad = subprocess.run([*command[:4], "--voxel-size", "0"], env=env, capture_output=True, text=True, timeout=60)
+    missing = subprocess.run(
+        [script, "export", str(tmp_path / "nothing"), str(tmp_path / "x.mcap")], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "--voxel-size must be positive" in bad.stderr
+    assert missing.returncode == 1 and "no such session or recording" in missing.stderr
+    assert not (tmp_path / "x.mcap").exists()
