@@ -69,7 +69,7 @@ def test_layout_is_binary_little_endian_with_the_documented_properties(
     props = [line.split()[1:] for line in header if line.startswith("property")]
     assert [name for _, name in props] == "x y z nx ny nz confidence fidelity count cxx cxy cxz cyy cyz czz".split()
     assert [kind for kind, _ in props] == [kind for _, kind in CLOUD_PROPERTIES]
-    assert dict((name, kind) for kind, name in props)["count"] == "uint"
+    assert dict((name, kind) for kind, name in props)["count"] == "int"  # Open3D skips uint properties
     assert len(data) - data.index(b"end_header\n") - len(b"end_header\n") == 3 * (14 * 4 + 4)
 
 
