@@ -212,7 +212,10 @@ def write_ply_points(target: PlyTarget, points: NDArray[np.float64], *, comment:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
     header = _preamble("ascii", comment)
     header += [f"element vertex {len(pts)}", "property float x", "property float y", "property float z"]
-    body = "".join(f"{x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in pts)  # round-trips float32 exactly
+    # The float32 values, in 9 digits: enough to read back the same float32. (Formatting the float64 values
+    # instead would round twice, and a reader's float32 would then differ from float32(value) by one ulp.)
+    values = pts.astype(np.float32).tolist()
+    body = "".join(f"{x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in values)
     _write_ply(target, header, body.encode("ascii"))
 
 
