@@ -48,6 +48,12 @@ def test_binary_little_endian(tmp_path: Path, rng: np.random.Generator) -> None:
             b"end_header\n1 two 3\n",
             "malformed vertex data",
         ),
+        (
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+            b"property float x\nproperty float z\nend_header\n" + bytes(16),
+            "vertex property 'x' is declared twice",
+        ),
+        (b"", "not a PLY file"),
     ],
 )
 def test_bad_ply_files_raise_ply_error(tmp_path: Path, content: bytes, message: str) -> None:
@@ -73,3 +79,33 @@ def test_shipped_sample_reads_without_shared_data() -> None:
     pts = read_ply_points(sample_path("bunny/bun000-every20th.ply"))
     assert pts.shape == (2013, 3)
     assert np.ptp(pts, axis=0).max() == pytest.approx(0.155, abs=0.01)  # the bunny is ~15 cm across
+
+
+def test_header_is_found_past_the_first_block_and_without_a_final_newline(tmp_path: Path) -> None:
+    """A header longer than one read (64 KiB of comments) and one that ends the file right after end_header."""
+    comments = "".join(f"comment {'c' * 70} {i}\n" for i in range(1200))  # ~90 KB
+    head = "format ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+    (tmp_path / "long.ply").write_text(f"ply\n{comments}{head}end_header\n1 2 3\n")
+    assert read_ply_points(tmp_path / "long.ply").tolist() == [[1.0, 2.0, 3.0]]
+    (tmp_path / "empty.ply").write_text(f"ply\n{head.replace('vertex 1', 'vertex 0')}end_header")
+    assert read_ply_points(tmp_path / "empty.ply").shape == (0, 3)
+
+
+def test_binary_columns_of_every_type_and_both_byte_orders(tmp_path: Path, rng: np.random.Generator) -> None:
+    """More rows than one conversion block, every PLY type, little- and big-endian, at an odd header length."""
+    types = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4", "double": "f8"}
+    n = 40_000
+    for order, fmt in (("<", "binary_little_endian"), (">", "binary_big_endian")):
+        record = np.dtype([(a, order + "f4") for a in "xyz"] + [(f"v_{t}", order + c) for t, c in types.items()])
+        rows = np.zeros(n, dtype=record)
+        for name in record.names:
+            info = np.iinfo(record[name]) if record[name].kind in "iu" else None
+            rows[name] = rng.integers(info.min, info.max, n, endpoint=True) if info else rng.normal(size=n)
+        header = f"ply\nformat {fmt} 1.0\ncomment odd\nelement vertex {n}\n"
+        header += "".join(f"property float {a}\n" for a in "xyz")
+        header += "".join(f"property {t} v_{t}\n" for t in types) + "end_header\n"
+        (tmp_path / "t.ply").write_bytes(header.encode("ascii") + rows.tobytes())
+        columns = read_ply_vertices(tmp_path / "t.ply")
+        assert list(columns) == list(record.names)
+        for name in record.names:
+            assert columns[name].dtype == np.float64 and np.array_equal(columns[name], rows[name].astype(np.float64))

@@ -188,3 +188,28 @@ def test_read_bunny_reference_mesh(shared_data: Path) -> None:
     vertices, faces = read_ply_mesh(shared_data / "stanford-bunny-scans" / "reconstruction" / "bun_zipper.ply")
     assert vertices.shape == (35947, 3) and faces.shape == (69451, 3)
     assert 0.1 < float(np.ptp(vertices, axis=0).max()) < 0.2  # metres: the bunny is ~0.15 m
+
+
+def test_older_files_with_a_uint32_count_still_read(tmp_path: Path, rng: np.random.Generator) -> None:
+    """Before Open3D could read it, count was written as uint32: those cloud.ply files must keep loading."""
+    names = [name for name, _ in CLOUD_PROPERTIES]
+    record = np.dtype([(name, "<u4" if name == "count" else "<f4") for name in names])
+    rows = np.zeros(6, dtype=record)
+    rows["x"], rows["cxx"], rows["cyy"], rows["czz"] = rng.random(6), 1e-6, 1e-6, 1e-6
+    rows["count"] = [0, 1, 7, 2**31, 2**32 - 2, 2**32 - 1]  # beyond int32, as uint32 allows
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 6\n"
+    header += "".join(f"property {'uint' if name == 'count' else 'float'} {name}\n" for name in names) + "end_header\n"
+    (tmp_path / "old.ply").write_bytes(header.encode("ascii") + rows.tobytes())
+    back = read_cloud_ply(tmp_path / "old.ply")
+    assert back.count is not None and back.count.tolist() == [0, 1, 7, 2**31, 2**32 - 2, 2**32 - 1]
+    assert np.array_equal(back.points[:, 0], rows["x"].astype(np.float64))
+
+
+def test_count_is_written_as_int32(tmp_path: Path, rng: np.random.Generator) -> None:
+    cloud = _cloud(rng, 2)
+    fields = {k: cloud[k] for k in list(cloud)[1:]}
+    write_cloud_ply(tmp_path / "c.ply", cloud["points"], **{**fields, "count": [0, 2**31 - 1]})
+    assert read_cloud_ply(tmp_path / "c.ply").count.tolist() == [0, 2**31 - 1]  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match=r"count must hold integers in \[0, 2\^31\)"):
+        write_cloud_ply(tmp_path / "d.ply", cloud["points"], **{**fields, "count": [0, 2**31]})
+    assert not (tmp_path / "d.ply").exists()
