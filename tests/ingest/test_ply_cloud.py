@@ -209,7 +209,8 @@ def test_count_is_written_as_int32(tmp_path: Path, rng: np.random.Generator) -> 
     cloud = _cloud(rng, 2)
     fields = {k: cloud[k] for k in list(cloud)[1:]}
     write_cloud_ply(tmp_path / "c.ply", cloud["points"], **{**fields, "count": [0, 2**31 - 1]})
-    assert read_cloud_ply(tmp_path / "c.ply").count.tolist() == [0, 2**31 - 1]  # type: ignore[union-attr]
+    back = read_cloud_ply(tmp_path / "c.ply")
+    assert back.count is not None and back.count.tolist() == [0, 2**31 - 1]
     with pytest.raises(ValueError, match=r"count must hold integers in \[0, 2\^31\)"):
         write_cloud_ply(tmp_path / "d.ply", cloud["points"], **{**fields, "count": [0, 2**31]})
     assert not (tmp_path / "d.ply").exists()
