@@ -28,6 +28,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -45,14 +46,16 @@ ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## PLY reader"
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    """The median time of ``repeats`` calls (the caller has called ``fn`` once: page cache, first calls)."""
-    out = []
+def median_ms(readers: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median milliseconds of ``repeats`` calls of each reader, taking turns (so a change in the machine's load
+    reaches all of them alike). The caller has called each once already: page cache, numpy's first calls."""
+    times: dict[str, list[float]] = {name: [] for name in readers}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return statistics.median(out)
+        for name, read in readers.items():
+            start = time.perf_counter()
+            read()
+            times[name].append(time.perf_counter() - start)
+    return {name: 1e3 * statistics.median(values) for name, values in times.items()}
 
 
 def plyfile_vertices(path: Path) -> dict[str, np.ndarray]:
@@ -138,7 +141,7 @@ def speed_table(args: argparse.Namespace, folder: Path) -> list[str]:
             for name, read in readers.items():
                 if not equal_columns(read(), ours_columns):
                     raise SystemExit(f"{name} reads {path} differently")
-        ms = {name: 1e3 * median_seconds(read, args.repeats) for name, read in readers.items()}
+        ms = median_ms(readers, args.repeats)
         data = path.read_bytes()
         fmt = data[: data.index(b"end_header")].split(b"format ", 1)[1].split()[0].decode()
         count = len(read_ply_vertices(path)["x"])
@@ -261,31 +264,45 @@ def main() -> None:
         speed = speed_table(args, folder)
         behaviour = behaviour_table(folder)
     load = os.getloadavg()[0]
+    command = f"benchmarks/bench_ply.py --repeats {args.repeats} --cells {args.cells} --shared {args.shared}"
+    prose = [
+        f"`{command}`, {machine()}, plyfile {_version('plyfile')}; load average {load:.1f} at the end (the "
+        "cores are shared with other work: read the ratios, not the absolute times). Medians of "
+        f"{args.repeats} reads of every vertex property into float64 columns (the mesh row: vertices and "
+        "triangles), the readers taking turns, files in the page cache.",
+    ]
+    notes = [
+        "The ASCII rows are where plyfile loses most: it reads every element of the file, and those with a list "
+        "property (the scan's 204,800-cell range grid after its vertices, the mesh's faces) row by row in "
+        "Python; ingest.ply stops after the vertex element and reads triangles with one loadtxt. Its ASCII code "
+        "is the same as before: the differences between the two scanfuse columns there are the machine's noise.",
+        "The binary cloud: ingest.ply now reads the body straight into a record array and converts it to float64 "
+        "a block of 16,384 rows at a time (the block stays in cache for all 15 columns); the reader before "
+        "converted each column in a pass over the whole body.",
+        "Kept: ingest.ply's own reader. plyfile stays a dev dependency: tests/ingest/test_ply_interop.py reads "
+        "every PLY scanfuse writes with it and with Open3D.",
+    ]
+    behaviour_intro = (
+        "Behaviour on the fuzz corpus (tests/reliability/corpus/ply) and damaged copies of three good files "
+        "(read_ply_mesh for the mesh, read_cloud_ply for the rest, against plyfile.PlyData.read; messages with "
+        "the path written as <file>):"
+    )
+    wrap = textwrap.TextWrapper(width=115, break_on_hyphens=False, break_long_words=False)
+    bullet = textwrap.TextWrapper(width=115, initial_indent="- ", subsequent_indent="  ", break_on_hyphens=False)
     body = "\n".join(
         [
             f"{SECTION} (issue 14) — {datetime.date.today().isoformat()}",
             "",
-            f"`benchmarks/bench_ply.py --repeats {args.repeats}`, {machine()}, plyfile "
-            f"{_version('plyfile')}; load average {load:.1f} at the end (the 2 cores are shared: read the ratios, "
-            f"not the absolute times). Medians of {args.repeats} reads of every vertex property into float64 columns "
-            "(the mesh row: vertices and triangles), files in the page cache.",
+            *(wrap.fill(p) for p in prose),
             "",
             *speed,
             "",
-            "- The ASCII rows are where plyfile loses most: it reads every element of the file, and those with a "
-            "list property (the scan's 204,800-cell range grid after its vertices, the mesh's faces) row by row in "
-            "Python; ingest.ply stops after the vertex element and reads triangles with one loadtxt.",
-            "- The binary cloud: ingest.ply reads the body straight into a record array and converts it to float64 "
-            "a block of 16,384 rows at a time (the block stays in cache for all 15 columns); the reader before "
-            "converted each column in a pass over the whole body.",
-            "- Kept: ingest.ply's own reader. plyfile stays a dev dependency: tests/ingest/test_ply_interop.py "
-            "reads every PLY scanfuse writes with it and with Open3D.",
+            *(bullet.fill(n) for n in notes),
             "",
-            "Behaviour on the fuzz corpus (tests/reliability/corpus/ply) and damaged copies of three good files "
-            "(read_ply_mesh for the mesh, read_cloud_ply for the rest, against plyfile.PlyData.read; messages with "
-            "the path written as <file>):",
+            wrap.fill(behaviour_intro),
             "",
-            *behaviour,
+            wrap.fill(behaviour[0]),
+            *behaviour[1:],
             "",
         ]
     )
