@@ -1,7 +1,7 @@
 """Benchmark of the PLY reader: ingest.ply against a plyfile-based reader, speed and behaviour on damaged files.
 
-    .venv/bin/python benchmarks/bench_ply.py [--repeats 5] [--shared ../shared/data] [--baseline REV]
-                                             [--write-docs docs/BENCHMARKS.md]
+    .venv/bin/python benchmarks/bench_ply.py [--repeats 15] [--slow-repeats 5] [--shared ../shared/data]
+                                             [--baseline REV] [--write-docs docs/BENCHMARKS.md]
 
 - Read time (median of the repeats, one process, files in the page cache) of every vertex property as float64
   columns: ``ingest.ply.read_ply_vertices`` now, the same function at git revision ``--baseline`` (the reader
@@ -31,6 +31,7 @@ import tempfile
 import textwrap
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -46,16 +47,23 @@ ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## PLY reader"
 
 
-def median_ms(readers: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median milliseconds of ``repeats`` calls of each reader, taking turns (so a change in the machine's load
-    reaches all of them alike). The caller has called each once already: page cache, numpy's first calls."""
+def median_ms(readers: dict[str, Callable[[], object]], repeats: dict[str, int]) -> dict[str, float]:
+    """Median milliseconds of ``repeats[name]`` calls of each reader, taking turns (so a change in the machine's
+    load reaches all of them alike). The caller has called each once already: page cache, numpy's first calls."""
     times: dict[str, list[float]] = {name: [] for name in readers}
-    for _ in range(repeats):
+    for turn in range(max(repeats.values())):
         for name, read in readers.items():
-            start = time.perf_counter()
-            read()
-            times[name].append(time.perf_counter() - start)
+            if turn < repeats[name]:
+                start = time.perf_counter()
+                read()
+                times[name].append(time.perf_counter() - start)
     return {name: 1e3 * statistics.median(values) for name, values in times.items()}
+
+
+def timed(read: Callable[[], Any]) -> tuple[Any, float]:
+    start = time.perf_counter()
+    result = read()
+    return result, time.perf_counter() - start
 
 
 def plyfile_vertices(path: Path) -> dict[str, np.ndarray]:
@@ -104,6 +112,10 @@ def equal_columns(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
     return list(a) == list(b) and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
 
 
+def equal_meshes(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+    return np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
 def speed_table(args: argparse.Namespace, folder: Path) -> list[str]:
     big = folder / "cloud.ply"
     write_big_cloud(big, args.cells)
@@ -123,25 +135,23 @@ def speed_table(args: argparse.Namespace, folder: Path) -> list[str]:
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for label, path, what in files:
-        readers: dict[str, Callable[[], Any]]
         if what == "mesh":
-            readers = {"ours": lambda p=path: read_ply_mesh(p), "plyfile": lambda p=path: plyfile_mesh(p)}
+            readers = {"ours": partial(read_ply_mesh, path), "plyfile": partial(plyfile_mesh, path)}
             if baseline:
-                readers["before"] = lambda p=path: baseline.read_ply_mesh(p)
-            ours = read_ply_mesh(path)
-            for name, read in readers.items():
-                other = read()
-                if not (np.array_equal(other[0], ours[0]) and np.array_equal(other[1], ours[1])):
-                    raise SystemExit(f"{name} reads {path} differently")
+                readers["before"] = partial(baseline.read_ply_mesh, path)
         else:
-            readers = {"ours": lambda p=path: read_ply_vertices(p), "plyfile": lambda p=path: plyfile_vertices(p)}
+            readers = {"ours": partial(read_ply_vertices, path), "plyfile": partial(plyfile_vertices, path)}
             if baseline:
-                readers["before"] = lambda p=path: baseline.read_ply_vertices(p)
-            ours_columns = read_ply_vertices(path)
-            for name, read in readers.items():
-                if not equal_columns(read(), ours_columns):
-                    raise SystemExit(f"{name} reads {path} differently")
-        ms = median_ms(readers, args.repeats)
+                readers["before"] = partial(baseline.read_ply_vertices, path)
+        reference = readers["ours"]()
+        repeats = {}
+        for name, read in readers.items():  # each reads what ours reads; the first call is the warm-up
+            result, seconds = timed(read)
+            same = equal_meshes(result, reference) if what == "mesh" else equal_columns(result, reference)
+            if not same:
+                raise SystemExit(f"{name} reads {path} differently")
+            repeats[name] = args.slow_repeats if seconds > 1.0 else args.repeats
+        ms = median_ms(readers, repeats)
         data = path.read_bytes()
         fmt = data[: data.index(b"end_header")].split(b"format ", 1)[1].split()[0].decode()
         count = len(read_ply_vertices(path)["x"])
@@ -253,7 +263,8 @@ def write_docs(path: Path, body: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=15, help="reads per reader and file (median)")
+    parser.add_argument("--slow-repeats", type=int, default=5, help="reads where one takes over a second")
     parser.add_argument("--cells", type=int, default=300_000)
     parser.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--baseline", default="38361df", help="git revision of the reader to compare ('' for none)")
@@ -264,12 +275,16 @@ def main() -> None:
         speed = speed_table(args, folder)
         behaviour = behaviour_table(folder)
     load = os.getloadavg()[0]
-    command = f"benchmarks/bench_ply.py --repeats {args.repeats} --cells {args.cells} --shared {args.shared}"
+    command = (
+        f"benchmarks/bench_ply.py --repeats {args.repeats} --slow-repeats {args.slow_repeats} --cells {args.cells} "
+        f"--shared {args.shared}"
+    )
     prose = [
         f"`{command}`, {machine()}, plyfile {_version('plyfile')}; load average {load:.1f} at the end (the "
         "cores are shared with other work: read the ratios, not the absolute times). Medians of "
-        f"{args.repeats} reads of every vertex property into float64 columns (the mesh row: vertices and "
-        "triangles), the readers taking turns, files in the page cache.",
+        f"{args.repeats} reads ({args.slow_repeats} where one read takes over a second) of every vertex property "
+        "into float64 columns (the mesh row: vertices and triangles), the readers taking turns, files in the page "
+        "cache.",
     ]
     notes = [
         "The ASCII rows are where plyfile loses most: it reads every element of the file, and those with a list "
