@@ -119,6 +119,9 @@ def test_cloud_of_random_arrays_to_a_path_and_a_stream(
     stream.write(b"prefix")  # the writer starts at the stream's position and leaves the stream open
     write_cloud_ply(stream, points, comment="interop\nsecond line", **fields)
     assert stream.getvalue() == b"prefix" + (tmp_path / "c.ply").read_bytes()
+    with open(tmp_path / "f.ply", "wb") as file:  # an open file is a stream too
+        write_cloud_ply(file, points, comment="interop\nsecond line", **fields)
+    assert (tmp_path / "f.ply").read_bytes() == (tmp_path / "c.ply").read_bytes()
     expected = expected_columns(points, **fields)
     assert_cloud_file(tmp_path / "c.ply", expected, capfd)
     assert plyfile.PlyData.read(tmp_path / "c.ply").comments[:2] == ["interop", "second line"]
