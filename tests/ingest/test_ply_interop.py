@@ -41,15 +41,10 @@ def expected_columns(
 
 
 def snapshot_columns(snapshot: Any, step: int = 1) -> dict[str, np.ndarray]:
+    """The expected columns of every ``step``-th cell of a fused cloud (fusion.CloudSnapshot)."""
     rows = slice(None, None, step)
-    return expected_columns(
-        snapshot.positions[rows],
-        normals=snapshot.normals[rows],
-        confidence=snapshot.confidence[rows],
-        fidelity=snapshot.fidelity[rows],
-        count=snapshot.count[rows],
-        covariances=snapshot.covariances[rows],
-    )
+    fields = {name: getattr(snapshot, name)[rows] for name in ("normals", "confidence", "fidelity", "count")}
+    return expected_columns(snapshot.positions[rows], covariances=snapshot.covariances[rows], **fields)
 
 
 def plyfile_columns(source: Path | io.BytesIO) -> dict[str, np.ndarray]:
