@@ -1,5 +1,5 @@
 """Reading the vertex element of PLY files (ASCII and binary), with errors that name the problem; writing
-clouds, meshes and points as PLY files that Open3D, plyfile, MeshLab and CloudCompare read.
+clouds, meshes and points as PLY files that other readers take whole (Open3D and plyfile are tested).
 
 Only the vertex element is read; it must be the first element of the file, as in scanner output and in
 the PLY files scanfuse writes. Other elements (faces, range grids) after it are ignored, except by
