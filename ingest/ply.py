@@ -472,7 +472,7 @@ def _group(path: Path, columns: dict[str, NDArray[np.float64]], names: tuple[str
 
 
 def _check_finite(path: Path, values: NDArray[np.float64], what: str) -> None:
-    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    bad = ~np.isfinite(values).all(axis=tuple(range(1, values.ndim)))  # per vertex; also for no vertices
     if bad.any():
         raise PlyError(f"{path}: {what} contains NaN or inf at vertex {int(np.flatnonzero(bad)[0])}")
 

@@ -214,3 +214,14 @@ def test_count_is_written_as_int32(tmp_path: Path, rng: np.random.Generator) -> 
     with pytest.raises(ValueError, match=r"count must hold integers in \[0, 2\^31\)"):
         write_cloud_ply(tmp_path / "d.ply", cloud["points"], **{**fields, "count": [0, 2**31]})
     assert not (tmp_path / "d.ply").exists()
+
+
+def test_an_empty_cloud_round_trips(tmp_path: Path) -> None:
+    """A session with no cells yet writes a cloud with no vertices; reading it back gives empty fields."""
+    none = np.zeros((0, 3))
+    write_cloud_ply(
+        tmp_path / "e.ply", none, normals=none, confidence=[], fidelity=[], count=[], covariances=np.zeros((0, 3, 3))
+    )
+    back = read_cloud_ply(tmp_path / "e.ply")
+    assert back.points.shape == (0, 3) and back.covariances is not None and back.covariances.shape == (0, 3, 3)
+    assert back.count is not None and back.count.shape == (0,)
