@@ -64,7 +64,7 @@ ENV PATH=/opt/venv/bin:$PATH \
 
 # Fail the build, not the first ICP, when a system library is missing: these imports load every wheel's
 # shared objects (open3d imports lazily in scanfuse, so nothing else would notice).
-RUN python -c "import depthai, open3d, numba.np.ufunc.omppool, service.app" \
+RUN python -c "import depthai, open3d, numba.np.ufunc.omppool, service.api" \
     && scanfuse --help > /dev/null
 
 USER 10001:10001

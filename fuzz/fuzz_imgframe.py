@@ -40,4 +40,4 @@ def seeds() -> list[bytes]:
 
 
 if __name__ == "__main__":
-    main("imgframe", one_input, seeds, instrument=["service.app", "ingest.recording", "ingest.frames"])
+    main("imgframe", one_input, seeds, instrument=["ingest.frame_codecs", "ingest.recording", "ingest.frames"])

@@ -632,7 +632,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from service.app import create_app
+    from service.api import create_app
     from service.settings import Settings, station_tokens
 
     settings = Settings()

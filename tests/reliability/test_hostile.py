@@ -610,7 +610,7 @@ def app_routes() -> tuple[list[tuple[str, str]], list[str], list[str]]:
     from fastapi.routing import APIRoute, APIWebSocketRoute
     from starlette.routing import Mount, Route, WebSocketRoute
 
-    from service.app import create_app
+    from service.api import create_app
     from service.settings import Settings
 
     app = create_app(Settings(data_dir=None, tokens=f"alpha={ALPHA}"))

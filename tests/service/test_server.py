@@ -166,7 +166,7 @@ def test_sessions_from_sources_and_bad_session_requests(server: str) -> None:
     assert call("GET", f"{server}/sessions/{created['id']}", token=BETA)[0] == 404
 
     for body, fragment in [
-        ({"source": {"kind": "recording"}}, "needs a path"),
+        ({"source": {"kind": "recording"}}, "recording.path: Field required"),
         ({"source": {"kind": "recording", "path": str(sample_path("bunny").parent / "gone")}}, "no such recording"),
         ({"source": {"kind": "lidar"}}, "kind"),
         ({"source": {"kind": "push"}, "voxel_size_m": -1}, "voxel_size_m"),

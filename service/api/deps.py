@@ -1,0 +1,134 @@
+"""What the routes depend on, as FastAPI dependencies: the app's state (settings, session and job managers, live
+hubs, metrics), the caller's station from its bearer token, the caller's session, and frame admission."""
+
+from __future__ import annotations
+
+import secrets
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, WebSocket
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from service.jobs import JobManager
+from service.live import LiveHubs, ServerMetrics
+from service.sessions import Session, SessionManager, SessionNotFound
+from service.settings import Settings
+
+LOCAL_STATION = "local"
+
+# documents the scheme in OpenAPI; the token itself is checked by current_station (auto_error would answer 403)
+bearer = HTTPBearer(auto_error=False, description="a station token (SCANFUSE_TOKENS); none needed without tokens")
+
+
+class FrameAdmission:
+    """Sheds load before any work: a frame is refused (429) while its session already has ``limit`` frames
+    queued or being received, so an overloaded server answers at once instead of reading, decoding and
+    journaling frames it would refuse anyway (which made every station wait seconds for its answer)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._lock = threading.Lock()
+        self._receiving: dict[str, int] = {}
+
+    def admit(self, session: Session) -> Iterator[None]:
+        """Hold one of ``session``'s places while the request is handled; 429 when none is free."""
+        with self._lock:
+            busy = self._receiving.get(session.id, 0) + session.queue_depth
+            if busy >= self.limit:
+                raise HTTPException(
+                    429,
+                    f"session {session.id} has {busy} frames waiting or arriving (at most {self.limit}); retry later",
+                    headers={"Retry-After": "1"},
+                )
+            self._receiving[session.id] = self._receiving.get(session.id, 0) + 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                left = self._receiving[session.id] - 1
+                if left:
+                    self._receiving[session.id] = left
+                else:
+                    del self._receiving[session.id]
+
+
+@dataclass
+class ApiState:
+    """Everything one app's routes share (``app.state.api``)."""
+
+    settings: Settings
+    tokens: dict[str, str]
+    manager: SessionManager
+    jobs: JobManager
+    hubs: LiveHubs
+    metrics: ServerMetrics
+    source_roots: list[Path]
+    admission: FrameAdmission = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.admission = FrameAdmission(self.settings.server.queue_size)
+
+
+def api_state(request: Request) -> ApiState:
+    state: ApiState = request.app.state.api
+    return state
+
+
+State = Annotated[ApiState, Depends(api_state)]
+
+
+def token_station(tokens: dict[str, str], token: str) -> str | None:
+    """The station of ``token`` (compared in constant time), or None."""
+    for known, name in tokens.items():
+        if secrets.compare_digest(known, token):
+            return name
+    return None
+
+
+def current_station(state: State, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
+    """The station a request's bearer token belongs to; 401 without a known token."""
+    if not state.tokens:
+        return LOCAL_STATION
+    if credentials is None or not credentials.credentials:
+        raise HTTPException(401, "missing bearer token", headers={"WWW-Authenticate": "Bearer"})
+    name = token_station(state.tokens, credentials.credentials)
+    if name is None:
+        raise HTTPException(401, "unknown token", headers={"WWW-Authenticate": "Bearer"})
+    return name
+
+
+def websocket_station(websocket: WebSocket) -> str | None:
+    """The station of a WebSocket's bearer header or ``token`` query parameter; None without a known one."""
+    tokens: dict[str, str] = websocket.app.state.api.tokens
+    if not tokens:
+        return LOCAL_STATION
+    scheme, _, token = websocket.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not token:
+        token = websocket.query_params.get("token", "")
+    return token_station(tokens, token) if token else None
+
+
+Station = Annotated[str, Depends(current_station)]
+
+
+def session_of(session_id: str, state: State, who: Station) -> Session:
+    """The caller's session ``session_id``; 404 when it does not exist or belongs to another station."""
+    try:
+        return state.manager.get(session_id, station=who)
+    except SessionNotFound:
+        raise HTTPException(404, f"no session {session_id!r}") from None
+
+
+SessionDep = Annotated[Session, Depends(session_of)]
+
+
+def admitted_frame(session: SessionDep, state: State) -> Iterator[None]:
+    """A place for one more frame of ``session`` (429 when its queue and the frames arriving fill it)."""
+    yield from state.admission.admit(session)
+
+
+Admitted = Annotated[None, Depends(admitted_frame)]

@@ -1,0 +1,11 @@
+"""One router per resource of the HTTP API; ``service.api.app`` includes them all."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from service.api.routes import cloud, frames, health, jobs, live, maps, metrics, page, regions, sessions
+
+ROUTERS: tuple[APIRouter, ...] = tuple(
+    module.router for module in (health, sessions, frames, cloud, regions, maps, jobs, live, metrics, page)
+)

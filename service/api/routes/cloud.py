@@ -1,0 +1,86 @@
+"""``GET /sessions/{id}/cloud``: the fused cloud as JSON, a binary PLY, or the live page's float32 rows."""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Query, Response
+from numpy.typing import NDArray
+
+from fusion import CloudSnapshot
+from service.api.deps import SessionDep
+from service.api.errors import error_responses
+from service.api.schemas import CloudJson
+
+BINARY = {"schema": {"type": "string", "format": "binary"}}
+BIN_HEADERS = {
+    "X-Cells": {"description": "format=bin: cells in the cloud", "schema": {"type": "string"}},
+    "X-Step": {"description": "format=bin: every n-th cell was kept", "schema": {"type": "string"}},
+    "X-Voxel-Size": {"description": "format=bin: the cell size, metres", "schema": {"type": "string"}},
+}
+
+router = APIRouter(tags=["cloud"])
+
+
+@router.get(
+    "/sessions/{session_id}/cloud",
+    response_model=CloudJson,
+    responses={
+        200: {
+            "description": "json: CloudJson; ply: a binary PLY cloud; bin: float32 rows x, y, z, confidence",
+            "content": {"application/octet-stream": BINARY},
+            "headers": BIN_HEADERS,
+        },
+        **error_responses(401, 404, 422),
+    },
+)
+def read_cloud(
+    session: SessionDep,
+    format: Literal["json", "ply", "bin"] = "json",
+    max_points: Annotated[int, Query(ge=1, le=5_000_000)] = 200_000,
+) -> CloudJson | Response:
+    """The fused cloud: positions, normals, confidence, count (every n-th cell beyond max_points).
+
+    ``format=bin`` (what the live page draws): little-endian float32 rows ``x, y, z, confidence`` (16 bytes a
+    cell), with the headers ``X-Cells`` (cells in the cloud), ``X-Step`` (every n-th was kept) and
+    ``X-Voxel-Size`` (metres)."""
+    snapshot = session.snapshot()
+    step = max(1, math.ceil(len(snapshot) / max_points))
+    if format == "bin":
+        rows = np.empty((len(snapshot.positions[::step]), 4), dtype="<f4")
+        rows[:, :3] = snapshot.positions[::step]
+        rows[:, 3] = snapshot.confidence[::step]
+        headers = {"X-Cells": str(len(snapshot)), "X-Step": str(step), "X-Voxel-Size": f"{snapshot.voxel_size:g}"}
+        return Response(rows.tobytes(), media_type="application/octet-stream", headers=headers)
+    if format == "ply":
+        return Response(cloud_ply(snapshot, np.arange(0, len(snapshot), step)), media_type="application/octet-stream")
+    return CloudJson(
+        cells=len(snapshot),
+        step=step,
+        positions=np.round(snapshot.positions[::step], 5).tolist(),
+        normals=np.round(snapshot.normals[::step].astype(np.float64), 4).tolist(),
+        confidence=np.round(snapshot.confidence[::step].astype(np.float64), 4).tolist(),
+        count=snapshot.count[::step].tolist(),
+    )
+
+
+def cloud_ply(snapshot: CloudSnapshot, index: NDArray[np.int64]) -> bytes:
+    """The cells ``index`` of ``snapshot`` as a binary PLY cloud (``ingest.ply.write_cloud_ply``'s layout)."""
+    from ingest.ply import write_cloud_ply
+
+    with tempfile.TemporaryDirectory() as folder:  # until ingest.ply writes into a stream
+        path = Path(folder) / "cloud.ply"
+        write_cloud_ply(
+            path,
+            snapshot.positions[index],
+            normals=snapshot.normals[index],
+            confidence=snapshot.confidence[index],
+            fidelity=snapshot.fidelity[index],
+            count=snapshot.count[index],
+            covariances=snapshot.covariances[index],
+        )
+        return path.read_bytes()

@@ -1,0 +1,168 @@
+"""``POST /sessions/{id}/frames``: one depth frame pushed by the station, as a 16-bit PNG or DepthAI's ImgFrame
+protobuf (decoded by ``ingest.frame_codecs``), journaled before the answer and fused in the background."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, Request
+from numpy.typing import NDArray
+from starlette.concurrency import run_in_threadpool
+
+from ingest import DepthFrame, IngestError, NoiseModel
+from ingest.frame_codecs import MAX_SEQ, MAX_TIMESTAMP_S, decode_img_frame, decode_png_frame, sensor_noise_model
+from service.api.deps import Admitted, SessionDep, State
+from service.api.errors import BODY_ERRORS, error_responses
+from service.api.params import MATRIX4, parse_pose
+from service.api.schemas import FrameAccepted
+from service.sessions import JournalError, JournalFull, SessionBusy, SessionClosed
+
+PROTOBUF = "application/x-protobuf"
+Pose = NDArray[np.float64] | None
+FRAME_BODY = {
+    "required": True,
+    "content": {
+        "image/png": {"schema": {"type": "string", "format": "binary"}},
+        PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
+    },
+}
+
+router = APIRouter(tags=["frames"])
+
+
+@dataclasses.dataclass(frozen=True)
+class PngIntrinsics:
+    """The query's pinhole intrinsics (pixels) and depth units of a PNG frame, any of them missing."""
+
+    fx: float | None
+    fy: float | None
+    cx: float | None
+    cy: float | None
+    depth_scale: float
+
+
+@router.post(
+    "/sessions/{session_id}/frames",
+    status_code=202,
+    response_model=FrameAccepted,
+    openapi_extra={"requestBody": FRAME_BODY},
+    responses=error_responses(401, 404, 409, 415, 429, 500, 507, *BODY_ERRORS),
+)
+async def push_frame(
+    request: Request,
+    session: SessionDep,
+    state: State,
+    _admitted: Admitted,
+    fx: Annotated[float | None, Query(gt=0, description="PNG frames: focal length x, pixels")] = None,
+    fy: Annotated[float | None, Query(gt=0, description="PNG frames: focal length y, pixels")] = None,
+    cx: Annotated[float | None, Query(ge=0, description="PNG frames: principal point x, pixels")] = None,
+    cy: Annotated[float | None, Query(ge=0, description="PNG frames: principal point y, pixels")] = None,
+    depth_scale: Annotated[float, Query(gt=0, description="depth units per metre (1000 for mm)")] = 1000.0,
+    pose: Annotated[
+        str | None,
+        Query(
+            description="16 comma-separated numbers, row-major camera-to-world (a rigid transform)",
+            json_schema_extra={"pattern": MATRIX4},
+        ),
+    ] = None,
+    timestamp: Annotated[
+        float | None,
+        Query(ge=0, le=MAX_TIMESTAMP_S, allow_inf_nan=False, description="seconds (ImgFrame: its own timestamp)"),
+    ] = None,
+    seq: Annotated[int | None, Query(ge=0, le=MAX_SEQ, description="sequence number (ImgFrame: its own)")] = None,
+    sensor: Literal["stereo", "structured_light", "laser"] = "structured_light",
+    baseline_m: Annotated[float, Query(gt=0)] = 0.075,
+    sigma_disparity_px: Annotated[float, Query(gt=0)] = 0.1,
+    sigma_m: Annotated[float, Query(gt=0, description="laser: sigma along and across the ray")] = 0.0005,
+) -> FrameAccepted:
+    """One depth frame, in either form:
+
+    - ``Content-Type: image/png``: a 16-bit single-channel PNG with ``fx fy cx cy`` (pixels) and
+      ``depth_scale`` (units per metre);
+    - ``Content-Type: application/x-protobuf``: DepthAI's serialized ``dai.proto.img_frame.ImgFrame``
+      (RAW16, as in DepthAI's MCAP recordings), carrying its own intrinsics, timestamp and sequence number.
+
+    Both take an optional ``pose`` and the sensor's noise parameters. Answered 202 once the frame is written
+    to the session's recording on disk (fsync), before fusion."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip()
+    if content_type not in ("image/png", PROTOBUF):
+        raise HTTPException(415, f"frames must be sent as image/png or {PROTOBUF}, not {content_type!r}")
+    body = await request.body()
+    limit = state.settings.server.max_frame_bytes
+    if len(body) > limit:
+        raise HTTPException(413, f"frame of {len(body)} bytes exceeds {limit}")
+    pose_matrix = parse_pose(pose)
+    noise = sensor_noise_model(sensor, baseline_m=baseline_m, sigma_disparity_px=sigma_disparity_px, sigma_m=sigma_m)
+    sensor_id = f"{session.station}-{sensor}"
+    try:
+        if content_type == PROTOBUF:
+            frame = await _decode_img_frame(body, sensor_id, noise, depth_scale, pose_matrix, timestamp, seq)
+        else:
+            png = PngIntrinsics(fx, fy, cx, cy, depth_scale)
+            seq = session.frames_received if seq is None else seq
+            frame = await _decode_png(
+                body, sensor_id, noise, png, pose_matrix, 0.0 if timestamp is None else timestamp, seq
+            )
+        await run_in_threadpool(session.push, frame)  # journal + fsync: off the event loop
+    except (IngestError, ValueError) as exc:
+        raise HTTPException(422, str(exc)) from None
+    except SessionBusy as exc:
+        raise HTTPException(429, str(exc), headers={"Retry-After": "1"}) from None
+    except SessionClosed as exc:
+        raise HTTPException(409, str(exc)) from None
+    except JournalFull as exc:  # the data disk is full: nothing stored, send it again later
+        raise HTTPException(507, str(exc)) from None
+    except JournalError as exc:
+        raise HTTPException(500, str(exc)) from None
+    return FrameAccepted(accepted=True, seq=frame.seq, queue_depth=session.queue_depth)
+
+
+async def _decode_img_frame(
+    body: bytes,
+    sensor_id: str,
+    noise: NoiseModel,
+    depth_scale: float,
+    pose: Pose,
+    timestamp: float | None,
+    seq: int | None,
+) -> DepthFrame:
+    """An ImgFrame's depth frame; ``seq`` and ``timestamp``, when given, replace the frame's own."""
+    frame = await run_in_threadpool(
+        decode_img_frame,
+        body,
+        noise=noise,
+        sensor_id=sensor_id,
+        unit_m=1.0 / depth_scale,
+        pose=pose,
+    )
+    if seq is not None or timestamp is not None:
+        frame = dataclasses.replace(
+            frame,
+            seq=frame.seq if seq is None else seq,
+            timestamp=frame.timestamp if timestamp is None else timestamp,
+        )
+    return frame
+
+
+async def _decode_png(
+    body: bytes, sensor_id: str, noise: NoiseModel, png: PngIntrinsics, pose: Pose, timestamp: float, seq: int
+) -> DepthFrame:
+    """A 16-bit PNG's depth frame with the query's intrinsics; 422 when any of fx, fy, cx, cy is missing."""
+    if png.fx is None or png.fy is None or png.cx is None or png.cy is None:
+        raise HTTPException(422, "PNG frames need the intrinsics fx, fy, cx and cy (pixels)")
+    return await run_in_threadpool(
+        decode_png_frame,
+        body,
+        fx=png.fx,
+        fy=png.fy,
+        cx=png.cx,
+        cy=png.cy,
+        depth_scale=png.depth_scale,
+        pose=pose,
+        timestamp=timestamp,
+        seq=seq,
+        sensor_id=sensor_id,
+        noise=noise,
+    )

@@ -1,0 +1,296 @@
+"""Pydantic models of every request and response body of the HTTP API (they make its OpenAPI document)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    JsonValue,
+    Tag,
+    model_validator,
+)
+
+from ingest.sources.synthetic import MAX_FRAMES as SYNTHETIC_MAX_FRAMES
+from ingest.sources.synthetic import SCENE_NAMES
+
+SessionState = Literal["running", "stopping", "stopped", "failed"]
+JobState = Literal["queued", "running", "done", "failed", "cancelled"]
+MapKind = Literal["likelihood", "confidence"]
+Vector3 = tuple[float, float, float]
+NO_NUL = "^[^\\x00]+$"  # a path: any characters but NUL
+
+# --- errors ---------------------------------------------------------------------------------------------------
+
+
+class ValidationIssue(BaseModel):
+    """One field that failed validation: where (``["body", "source", "kind"]``), what, and pydantic's type."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: a sentence; request validation failures (422) add one issue per field."""
+
+    detail: str
+    errors: list[ValidationIssue] | None = Field(None, description="request validation (422): the fields at fault")
+
+
+# --- sessions -------------------------------------------------------------------------------------------------
+
+
+def _is_none(value: object) -> bool:
+    return value is None  # an option not given is left out of the answer, as the session records it
+
+
+class _Source(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # an option another kind takes is an error, not silently ignored
+
+    max_frames: int | None = Field(None, ge=1, exclude_if=_is_none, description="stop after this many frames")
+
+
+class PushSource(BaseModel):
+    """Frames pushed by the station (``POST /sessions/{id}/frames``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["push"] = "push"
+
+
+class RecordingSource(_Source):
+    """A DepthAI recording folder under the allowed source folders."""
+
+    kind: Literal["recording"]
+    path: str = Field(..., min_length=1, pattern=NO_NUL, description="recording folder")
+    loop: bool = Field(False, description="start again at the end")
+
+
+class DatasetSource(_Source):
+    """A depth dataset folder (TUM RGB-D, ...) under the allowed source folders."""
+
+    kind: Literal["dataset"]
+    path: str = Field(..., min_length=1, pattern=NO_NUL, description="dataset folder")
+
+
+class SyntheticSource(_Source):
+    """An analytic scene seen from an orbit, with seeded sensor noise."""
+
+    kind: Literal["synthetic"]
+    scene: Literal[SCENE_NAMES] = Field("sphere", description="the scene")  # type: ignore[valid-type]
+    frames: int = Field(8, ge=1, le=SYNTHETIC_MAX_FRAMES, description="number of frames")
+
+
+class OakSource(_Source):
+    """A live OAK camera (reopened when it comes back)."""
+
+    kind: Literal["oak"]
+    device_id: str | None = Field(
+        None, exclude_if=_is_none, description="device id or IP (default: the first one found)"
+    )
+
+
+def _source_kind(value: Any) -> str | None:
+    """The tag of a source body; a body without ``kind`` is a push source."""
+    if isinstance(value, dict):
+        kind = value.get("kind", "push")
+        return kind if isinstance(kind, str) else None
+    return getattr(value, "kind", None)
+
+
+SourceSpec = Annotated[
+    Annotated[PushSource, Tag("push")]
+    | Annotated[RecordingSource, Tag("recording")]
+    | Annotated[DatasetSource, Tag("dataset")]
+    | Annotated[SyntheticSource, Tag("synthetic")]
+    | Annotated[OakSource, Tag("oak")],
+    Discriminator(
+        _source_kind,
+        custom_error_type="source_kind",
+        custom_error_message="source kind must be push, recording, dataset, synthetic or oak",
+    ),
+]
+
+
+class SessionCreate(BaseModel):
+    source: SourceSpec = Field(default_factory=PushSource)
+    voxel_size_m: float | None = Field(None, gt=0, le=1, description="cell size of the fused cloud")
+    fidelity: bool | None = Field(None, description="fidelity weights (Sec. 6.2)")
+
+
+class SessionCreated(BaseModel):
+    id: str
+
+
+class SourceOption(BaseModel):
+    label: str
+    source: SourceSpec
+
+
+class SessionSource(BaseModel):
+    """What a session fuses, as it was started (paths resolved)."""
+
+    kind: Literal["push", "recording", "dataset", "synthetic", "oak"]
+    path: str | None = Field(None, exclude_if=_is_none)
+    loop: bool | None = Field(None, exclude_if=_is_none)
+    scene: str | None = Field(None, exclude_if=_is_none)
+    frames: int | None = Field(None, exclude_if=_is_none)
+    device_id: str | None = Field(None, exclude_if=_is_none)
+    max_frames: int | None = Field(None, exclude_if=_is_none)
+
+
+class SessionStatus(BaseModel):
+    id: str
+    station: str
+    state: SessionState
+    error: str | None
+    source: SessionSource
+    frames_received: int
+    disconnects: int
+    frames_integrated: int
+    frames_rejected: int
+    points: int = Field(..., description="points of the fused frames")
+    cells: int = Field(..., description="cells of the fused cloud")
+    voxel_size_m: float
+    mean_confidence: float | None
+    queue_depth: int
+
+
+class FrameAccepted(BaseModel):
+    accepted: Literal[True]
+    seq: int
+    queue_depth: int
+
+
+# --- cloud, regions, maps -------------------------------------------------------------------------------------
+
+
+class CloudJson(BaseModel):
+    """Every ``step``-th cell of the fused cloud."""
+
+    cells: int = Field(..., description="cells in the cloud")
+    step: int = Field(..., description="every step-th cell was kept")
+    positions: list[Vector3]
+    normals: list[Vector3]
+    confidence: list[float]
+    count: list[int]
+
+
+class NextView(BaseModel):
+    position: Vector3
+    target: Vector3
+
+
+class RegionOut(BaseModel):
+    """A low-confidence region (metres); the suggested view looks from ``next_view.position`` at its target."""
+
+    id: int
+    kind: str
+    centroid: Vector3
+    bbox_min: Vector3
+    bbox_max: Vector3
+    point_count: int
+    area_m2: float
+    mean_confidence: float
+    normal: Vector3
+    next_view: NextView
+    gain: float
+
+
+class MapSlice(BaseModel):
+    kind: MapKind
+    shape: tuple[int, int] = Field(..., description="rows, columns")
+    values: list[list[float]]
+
+
+class QueryPoints(BaseModel):
+    points: list[Vector3] = Field(..., max_length=100_000)
+
+
+class MapValues(BaseModel):
+    kind: MapKind
+    values: list[float] = Field(..., description="one value per queried point")
+
+
+# --- jobs -----------------------------------------------------------------------------------------------------
+
+
+class ResampleRequest(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "anyOf": [
+                {"required": ["target"], "properties": {"target": {"type": "integer"}}},
+                {"required": ["max_variation"], "properties": {"max_variation": {"type": "number"}}},
+            ]
+        }
+    )
+
+    target: int | None = Field(None, ge=1, le=20_000_000, description="points to end with (below or above now)")
+    max_variation: float | None = Field(
+        None, gt=0, le=1 / 3, description="error bound on lambda_i: remove while none rises above it (up: insert)"
+    )
+    up: bool = Field(False, description="with max_variation alone: insert points instead of removing them")
+    scale: float = Field(1.5, gt=0, le=10, description="global scale of Eq. 11")
+
+    @model_validator(mode="after")
+    def _target_or_bound(self) -> ResampleRequest:
+        if self.target is None and self.max_variation is None:
+            raise ValueError("give target (points to end with) or max_variation (an error bound)")
+        return self
+
+
+# a vertex index: within the largest vertex list (an unbounded int overflowed int64: a 500)
+FaceIndex = Annotated[int, Field(ge=0, lt=1_000_000)]
+
+
+class CompareRequest(BaseModel):
+    """A triangle mesh (vertices + faces) or surface samples (vertices + weights, their areas): one of the two.
+    Faces must index the vertices and weights be one per vertex (checked by the route: JSON Schema cannot)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "oneOf": [
+                {"required": ["faces"], "properties": {"faces": {"type": "array"}, "weights": {"type": "null"}}},
+                {"required": ["weights"], "properties": {"weights": {"type": "array"}, "faces": {"type": "null"}}},
+            ]
+        }
+    )
+
+    vertices: list[Vector3] = Field(
+        ..., min_length=1, max_length=1_000_000, description="mesh vertices, or surface samples with weights"
+    )
+    faces: list[tuple[FaceIndex, FaceIndex, FaceIndex]] | None = Field(
+        None, min_length=1, max_length=2_000_000, description="triangles"
+    )
+    weights: list[Annotated[float, Field(ge=0)]] | None = Field(
+        None, max_length=1_000_000, description="samples' areas (no faces)"
+    )
+
+
+class ReconstructRequest(BaseModel):
+    resolution: int = Field(128, ge=8, le=512, description="grid cells along the cloud's longest side")
+    scale: float = Field(1.5, gt=0, le=10, description="kernel width in voxels (Eq. 11)")
+    iterations: int = Field(300, ge=1, le=5000, description="at most this many level-set steps")
+
+
+class JobStatus(BaseModel):
+    id: str
+    kind: Literal["resample", "compare", "reconstruct"]
+    session: str = Field(..., description="the session whose cloud it computes on")
+    state: JobState
+    progress: float = Field(..., ge=0, le=1)
+    params: dict[str, JsonValue]
+    created: float = Field(..., description="Unix time")
+    seconds: float | None = Field(..., description="run time so far, or in all")
+    error: str | None
+    summary: dict[str, JsonValue] | None = Field(..., description="the result's headline numbers, once done")
+    status_url: str
+    result_url: str
+
+
+class HealthStatus(BaseModel):
+    status: Literal["ok"]

@@ -1,0 +1,64 @@
+"""Live session updates over WebSocket and the server's Prometheus metrics.
+
+``WS /sessions/{id}/live`` (token in the ``Authorization: Bearer`` header, or ``?token=`` for browsers,
+which cannot set headers on a WebSocket). The server sends JSON text messages:
+
+- ``{"type": "hello", "session", "state", "frames_integrated", "frames_rejected", "points", "queue_depth",
+  "ack", "regions_limit"}`` once, when subscribed: frames fused from then on are reported.
+- ``{"type": "frame", "seq", "accepted", "reason", "latency_s", "frames_integrated", "frames_rejected",
+  "points", "queue_depth", "mean_confidence", "coverage", "cells"}`` after a frame is fused (or rejected).
+  The last three are the latest statistics, computed from a snapshot at most every ``stats_interval_s``
+  (they may lag the frame by that much; null before the first computation).
+- ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated"}`` when fresh statistics
+  were computed after the last frame message (so the final values arrive too). coverage: the share of cells
+  at or above the regions' confidence threshold.
+- ``{"type": "regions", "new": [region...], "changed": [region...], "resolved": [id...], "frames_integrated"}``
+  when the best ``regions`` (default 50) low-confidence regions changed; computed at most every
+  ``regions_interval_s``. Regions are diffed by their stable ids against what this client was last told:
+  new = ids it has not been told of, changed = same id with another cell count or mean confidence,
+  resolved = ids gone from the list (resolved, merged, or outranked beyond ``regions``).
+- ``{"type": "end", "state", "error"}`` when the session has stopped, failed or been deleted and everything
+  was reported; the server then closes with 1000.
+
+A client that reads slowly gets the newest state, never a backlog the server keeps: each connection holds
+one "dirty" flag and builds its next message from the session's latest state when it can send. Without
+``?ack=1`` the server sends as soon as the socket takes data, so up to the OS socket buffers (on loopback
+hundreds of kilobytes) can still fill with older messages; with ``?ack=1`` it keeps at most one update
+unacknowledged: after each update it waits for any text message from the client (e.g. ``"ack"``), and
+what happened meanwhile is merged into the next update. Browsers (whose WebSocket API has no backpressure)
+should use ``ack=1`` when they render slower than frames arrive.
+
+Close codes: 1008 missing or unknown token; 4404 no such session or another station's (like HTTP 404);
+4422 a bad query parameter; 1000 the session ended. The socket is accepted before these checks so that
+browsers, which never see a refused handshake's status, get the code and reason.
+"""
+
+from service.live.hub import LiveHub, LiveHubs, Subscriber
+from service.live.metrics import ServerMetrics
+from service.live.protocol import (
+    CLOSE_BAD_REQUEST,
+    CLOSE_NORMAL,
+    CLOSE_NOT_FOUND,
+    CLOSE_POLICY,
+    LiveOptions,
+    LiveRequestError,
+    LiveView,
+    close_reason,
+)
+from service.live.stream import stream
+
+__all__ = [
+    "CLOSE_BAD_REQUEST",
+    "CLOSE_NORMAL",
+    "CLOSE_NOT_FOUND",
+    "CLOSE_POLICY",
+    "LiveHub",
+    "LiveHubs",
+    "LiveOptions",
+    "LiveRequestError",
+    "LiveView",
+    "ServerMetrics",
+    "Subscriber",
+    "close_reason",
+    "stream",
+]

@@ -1,0 +1,259 @@
+"""A session's live state shared by its WebSocket subscribers (:class:`LiveHub`), and the hubs of one app."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fusion import Region
+from service.live.protocol import ENDED_STATES, HubState, LiveOptions, LiveView
+from service.sessions import Session
+
+logger = logging.getLogger("scanfuse.live")
+
+
+class Subscriber:
+    """One connection's wake-up flag, set from any thread through its event loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, options: LiveOptions) -> None:
+        self.loop = loop
+        self.options = options
+        self.event = asyncio.Event()
+
+    def wake(self) -> None:
+        try:
+            self.loop.call_soon_threadsafe(self.event.set)
+        except RuntimeError:  # the loop is closed: the connection is gone
+            pass
+
+
+class LiveHub:
+    """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
+    recomputed on a thread of its own, each at most once per interval and only after new frames."""
+
+    def __init__(
+        self,
+        session: Session,
+        *,
+        stats_interval_s: float,
+        regions_interval_s: float,
+        coverage_threshold: float,
+        poll_s: float = 0.5,
+    ) -> None:
+        self.session = session
+        self.stats_interval_s = stats_interval_s
+        self.regions_interval_s = regions_interval_s
+        self.coverage_threshold = coverage_threshold
+        self.poll_s = poll_s
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._subscribers: set[Subscriber] = set()
+        self._closed = False
+        self._frame: dict[str, Any] | None = None
+        self._frame_version = 0
+        self._stats: dict[str, Any] | None = None
+        self._stats_version = 0
+        self._regions: tuple[Region, ...] = ()
+        self._regions_frames = 0
+        self._regions_version = 0
+        self._ended: tuple[str, str] | None = None
+        self._stats_stale = True  # compute once for the first subscriber
+        self._regions_stale = True
+        self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
+
+    def start(self) -> None:
+        self.session.listeners.append(self._on_frame)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop listening and computing (does not wait for a computation in progress)."""
+        try:
+            self.session.listeners.remove(self._on_frame)
+        except ValueError:
+            pass
+        with self._lock:
+            self._closed = True
+        self._wake.set()
+
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+
+    def add(self, subscriber: Subscriber) -> int:
+        """Register a subscriber; returns the frame version it starts after."""
+        with self._lock:
+            self._subscribers.add(subscriber)
+            self._wake.set()
+            return self._frame_version
+
+    def remove(self, subscriber: Subscriber) -> int:
+        """Unregister a subscriber; returns how many are left."""
+        with self._lock:
+            self._subscribers.discard(subscriber)
+            return len(self._subscribers)
+
+    @property
+    def subscribers(self) -> int:
+        with self._lock:
+            return len(self._subscribers)
+
+    def state(self) -> HubState:
+        with self._lock:
+            return HubState(
+                frame=self._frame,
+                frame_version=self._frame_version,
+                stats=self._stats,
+                stats_version=self._stats_version,
+                regions=self._regions,
+                regions_frames=self._regions_frames,
+                regions_version=self._regions_version,
+                ended=self._ended,
+            )
+
+    def _on_frame(self, event: dict[str, Any]) -> None:
+        """Called on the session's worker thread: store and wake, nothing costly."""
+        with self._lock:
+            self._frame = dict(event)
+            self._frame_version += 1
+            if event.get("accepted", True):
+                self._stats_stale = self._regions_stale = True
+            subscribers = list(self._subscribers)
+        self._wake.set()
+        for subscriber in subscribers:
+            subscriber.wake()
+
+    def _notify(self) -> None:
+        with self._lock:
+            subscribers = list(self._subscribers)
+        for subscriber in subscribers:
+            subscriber.wake()
+
+    def _run(self) -> None:
+        next_stats = next_regions = 0.0
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                stats_due = self._stats_stale
+                regions_due = self._regions_stale and any(s.options.regions_limit for s in self._subscribers)
+            now = time.monotonic()
+            waits = [self.poll_s]
+            if stats_due and now >= next_stats:
+                self._compute_stats()
+                next_stats = time.monotonic() + self.stats_interval_s
+            elif stats_due:
+                waits.append(next_stats - now)
+            now = time.monotonic()
+            if regions_due and now >= next_regions:
+                self._compute_regions()
+                next_regions = time.monotonic() + self.regions_interval_s
+            elif regions_due:
+                waits.append(next_regions - now)
+            self._check_end()
+            self._wake.wait(max(0.0, min(waits)))
+            self._wake.clear()
+
+    def _compute_stats(self) -> None:
+        with self._lock:
+            self._stats_stale = False  # frames fused from now on make it stale again
+        summary = self.session.scan.summary
+        frames = summary.frames - summary.frames_rejected
+        try:
+            confidence = self.session.snapshot().confidence
+        except Exception:  # a failing snapshot must not end the live view
+            logger.exception("session %s: live statistics failed", self.session.id)
+            return
+        cells = len(confidence)
+        if not cells and self._stats is None:
+            return  # nothing fused yet: nothing to tell
+        stats = {
+            "mean_confidence": round(float(np.mean(confidence)), 6) if cells else None,
+            "coverage": round(float(np.mean(confidence >= self.coverage_threshold)), 6) if cells else None,
+            "cells": cells,
+            "frames_integrated": frames,
+        }
+        with self._lock:
+            self._stats = stats
+            self._stats_version += 1
+        self._notify()
+
+    def _compute_regions(self) -> None:
+        with self._lock:
+            self._regions_stale = False
+        summary = self.session.scan.summary
+        frames = summary.frames - summary.frames_rejected
+        try:
+            regions = tuple(self.session.regions())
+        except Exception:
+            logger.exception("session %s: live regions failed", self.session.id)
+            return
+        with self._lock:
+            self._regions = regions
+            self._regions_frames = frames
+            self._regions_version += 1
+        self._notify()
+
+    def _check_end(self) -> None:
+        state = self.session.state
+        if state not in ENDED_STATES:
+            return
+        with self._lock:
+            if self._ended is not None or self._stats_stale or (self._regions_stale and self._wants_regions()):
+                return
+            self._ended = (state, self.session.error)
+        self._notify()
+
+    def _wants_regions(self) -> bool:
+        return any(s.options.regions_limit for s in self._subscribers)
+
+
+@dataclass
+class LiveHubs:
+    """The hubs of one app, one per session with subscribers; a hub stops when its last subscriber leaves."""
+
+    stats_interval_s: float = 0.5
+    regions_interval_s: float = 1.0
+    coverage_threshold: float = 0.7
+    _hubs: dict[str, LiveHub] = field(default_factory=dict, init=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+
+    def subscribe(self, session: Session, subscriber: Subscriber) -> tuple[LiveHub, LiveView]:
+        with self._lock:
+            hub = self._hubs.get(session.id)
+            if hub is None or hub.session is not session:
+                hub = LiveHub(
+                    session,
+                    stats_interval_s=self.stats_interval_s,
+                    regions_interval_s=self.regions_interval_s,
+                    coverage_threshold=self.coverage_threshold,
+                )
+                self._hubs[session.id] = hub
+                hub.start()
+            version = hub.add(subscriber)
+        return hub, LiveView(frame_version=version, regions_limit=subscriber.options.regions_limit)
+
+    def unsubscribe(self, hub: LiveHub, subscriber: Subscriber) -> None:
+        with self._lock:
+            if hub.remove(subscriber) == 0:
+                hub.close()
+                if self._hubs.get(hub.session.id) is hub:
+                    del self._hubs[hub.session.id]
+
+    def clients(self, session_id: str) -> int:
+        with self._lock:
+            hub = self._hubs.get(session_id)
+        return 0 if hub is None else hub.subscribers
+
+    def close(self) -> None:
+        with self._lock:
+            hubs = list(self._hubs.values())
+            self._hubs.clear()
+        for hub in hubs:
+            hub.close()
+        for hub in hubs:
+            hub.join(2.0)
