@@ -71,7 +71,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         metrics=ServerMetrics(manager, hubs),
         source_roots=source_roots(settings),
     )
-    app = FastAPI(title="scanfuse", version="0.1.0", lifespan=_lifespan(state), description=__doc__)
+    app = FastAPI(
+        title="scanfuse",
+        version="0.1.0",
+        lifespan=_lifespan(state),
+        description=__doc__,
+        generate_unique_id_function=lambda route: route.name,  # operationIds: read_session, push_frame, ...
+    )
     app.state.api = state
     # Content-Length over the limit: 413 without keeping the body; a chunked body is counted as it arrives (413);
     # a body trickled byte by byte gets 408 after body_timeout_s (slowloris). See service.deadlines.

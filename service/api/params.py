@@ -9,9 +9,13 @@ import numpy as np
 from fastapi import HTTPException
 from numpy.typing import NDArray
 
-# at most 12 digits on either side of the point and a 2-digit exponent: always finite, never rounded to 0
-_NUMBER = r"[-+]?(?:\d{1,12}(?:\.\d{0,12})?|\.\d{1,12})(?:[eE][-+]?\d{1,2})?"
-_NONZERO = r"[-+]?(?:\d{0,12}[1-9]\d{0,12}(?:\.\d{0,12})?|\d{0,12}\.\d{0,12}[1-9]\d{0,12})(?:[eE][-+]?\d{1,2})?"
+# up to 20 digits on either side of the point (repr and %.17g fit) and a 2-digit exponent: always finite, and
+# never rounded to 0 unless every digit is 0; a pose's entries may take a 3-digit exponent (its rigidity is checked)
+_MANTISSA = r"(?:\d{1,20}(?:\.\d{0,20})?|\.\d{1,20})"
+_NONZERO_MANTISSA = r"(?:\d{0,20}[1-9]\d{0,20}(?:\.\d{0,20})?|\d{0,20}\.\d{0,20}[1-9]\d{0,20})"
+_NUMBER = rf"[-+]?{_MANTISSA}(?:[eE][-+]?\d{{1,2}})?"
+_NONZERO = rf"[-+]?{_NONZERO_MANTISSA}(?:[eE][-+]?\d{{1,2}})?"
+_POSE_ENTRY = rf"[-+]?{_MANTISSA}(?:[eE][-+]?\d{{1,3}})?"
 _SEP = " *, *"
 
 
@@ -23,7 +27,7 @@ VECTOR3 = _anchored(_SEP.join([_NUMBER] * 3))
 NONZERO_VECTOR3 = _anchored(
     "(?:" + "|".join(_SEP.join(_NONZERO if i == j else _NUMBER for j in range(3)) for i in range(3)) + ")"
 )
-MATRIX4 = _anchored(_SEP.join([_NUMBER] * 16))
+MATRIX4 = _anchored(_SEP.join([_POSE_ENTRY] * 16))
 
 
 def parse_vector(text: str, pattern: str, count: int, name: str) -> list[float]:

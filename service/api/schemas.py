@@ -17,10 +17,11 @@ from pydantic import (
 from ingest.sources.synthetic import MAX_FRAMES as SYNTHETIC_MAX_FRAMES
 from ingest.sources.synthetic import SCENE_NAMES
 
-SessionState = Literal["running", "stopping", "stopped", "failed"]
+SessionState = Literal["running", "reconnecting", "stopping", "stopped", "failed"]
 JobState = Literal["queued", "running", "done", "failed", "cancelled"]
 MapKind = Literal["likelihood", "confidence"]
-Vector3 = tuple[float, float, float]
+# x, y, z in metres (a list, not a tuple: OpenAPI 3.0 readers take no prefixItems)
+Vector3 = Annotated[list[Annotated[float, Field(strict=True)]], Field(min_length=3, max_length=3)]
 NO_NUL = "^[^\\x00]+$"  # a path: any characters but NUL
 
 # --- errors ---------------------------------------------------------------------------------------------------
@@ -48,16 +49,24 @@ def _is_none(value: object) -> bool:
     return value is None  # an option not given is left out of the answer, as the session records it
 
 
-class _Source(BaseModel):
-    model_config = ConfigDict(extra="forbid")  # an option another kind takes is an error, not silently ignored
+class _Request(BaseModel):
+    """A request body: JSON types as the schema states them (no "1" for 1, no false for 0)."""
+
+    model_config = ConfigDict(strict=True)
+
+
+class _Source(_Request):
+    model_config = ConfigDict(
+        extra="forbid", strict=True
+    )  # an option another kind takes is an error, not silently ignored
 
     max_frames: int | None = Field(None, ge=1, exclude_if=_is_none, description="stop after this many frames")
 
 
-class PushSource(BaseModel):
+class PushSource(_Request):
     """Frames pushed by the station (``POST /sessions/{id}/frames``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     kind: Literal["push"] = "push"
 
@@ -116,7 +125,7 @@ SourceSpec = Annotated[
 ]
 
 
-class SessionCreate(BaseModel):
+class SessionCreate(_Request):
     source: SourceSpec = Field(default_factory=PushSource)
     voxel_size_m: float | None = Field(None, gt=0, le=1, description="cell size of the fused cloud")
     fidelity: bool | None = Field(None, description="fidelity weights (Sec. 6.2)")
@@ -203,11 +212,11 @@ class RegionOut(BaseModel):
 
 class MapSlice(BaseModel):
     kind: MapKind
-    shape: tuple[int, int] = Field(..., description="rows, columns")
+    shape: list[int] = Field(..., min_length=2, max_length=2, description="rows, columns")
     values: list[list[float]]
 
 
-class QueryPoints(BaseModel):
+class QueryPoints(_Request):
     points: list[Vector3] = Field(..., max_length=100_000)
 
 
@@ -219,15 +228,14 @@ class MapValues(BaseModel):
 # --- jobs -----------------------------------------------------------------------------------------------------
 
 
-class ResampleRequest(BaseModel):
-    model_config = ConfigDict(
-        json_schema_extra={
-            "anyOf": [
-                {"required": ["target"], "properties": {"target": {"type": "integer"}}},
-                {"required": ["max_variation"], "properties": {"max_variation": {"type": "number"}}},
-            ]
-        }
-    )
+def _all_null(*names: str) -> dict[str, Any]:
+    """A JSON Schema matching objects in which each of ``names`` is absent or null."""
+    return {"properties": {name: {"type": "null"} for name in names}}
+
+
+class ResampleRequest(_Request):
+    # at least one of target and max_variation (a JSON Schema that code generators read as one model)
+    model_config = ConfigDict(strict=True, json_schema_extra={"not": _all_null("target", "max_variation")})
 
     target: int | None = Field(None, ge=1, le=20_000_000, description="points to end with (below or above now)")
     max_variation: float | None = Field(
@@ -247,23 +255,30 @@ class ResampleRequest(BaseModel):
 FaceIndex = Annotated[int, Field(ge=0, lt=1_000_000)]
 
 
-class CompareRequest(BaseModel):
+class CompareRequest(_Request):
     """A triangle mesh (vertices + faces) or surface samples (vertices + weights, their areas): one of the two.
     Faces must index the vertices and weights be one per vertex (checked by the route: JSON Schema cannot)."""
 
+    # faces or weights, not both (as for ResampleRequest, "not" keeps it one model for code generators)
     model_config = ConfigDict(
+        strict=True,
         json_schema_extra={
-            "oneOf": [
-                {"required": ["faces"], "properties": {"faces": {"type": "array"}, "weights": {"type": "null"}}},
-                {"required": ["weights"], "properties": {"weights": {"type": "array"}, "faces": {"type": "null"}}},
-            ]
-        }
+            "not": {
+                "anyOf": [
+                    _all_null("faces", "weights"),
+                    {
+                        "required": ["faces", "weights"],
+                        "properties": {"faces": {"type": "array"}, "weights": {"type": "array"}},
+                    },
+                ]
+            }
+        },
     )
 
     vertices: list[Vector3] = Field(
         ..., min_length=1, max_length=1_000_000, description="mesh vertices, or surface samples with weights"
     )
-    faces: list[tuple[FaceIndex, FaceIndex, FaceIndex]] | None = Field(
+    faces: list[Annotated[list[FaceIndex], Field(min_length=3, max_length=3)]] | None = Field(
         None, min_length=1, max_length=2_000_000, description="triangles"
     )
     weights: list[Annotated[float, Field(ge=0)]] | None = Field(
@@ -271,7 +286,7 @@ class CompareRequest(BaseModel):
     )
 
 
-class ReconstructRequest(BaseModel):
+class ReconstructRequest(_Request):
     resolution: int = Field(128, ge=8, le=512, description="grid cells along the cloud's longest side")
     scale: float = Field(1.5, gt=0, le=10, description="kernel width in voxels (Eq. 11)")
     iterations: int = Field(300, ge=1, le=5000, description="at most this many level-set steps")
