@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Route
 
-from service.api.schemas import ErrorBody, ValidationIssue
+from service.api.schemas import BINARY, ErrorBody, ValidationIssue
 
 ERROR_DESCRIPTIONS = {
     400: "the body is not well-formed (e.g. not JSON)",
@@ -38,6 +38,15 @@ BODY_ERRORS = (400, 408, 413, 422)  # of any route that reads a body (service.de
 def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses`` entries for ``codes``, each with the :class:`ErrorBody` schema."""
     return {code: {"model": ErrorBody, "description": ERROR_DESCRIPTIONS[code]} for code in sorted(set(codes))}
+
+
+def with_binary_forms(
+    description: str, media_types: tuple[str, ...], *codes: int, headers: dict[str, Any] | None = None
+) -> dict[int | str, dict[str, Any]]:
+    """``responses`` of a route whose 200 answer also comes as raw bytes of ``media_types`` (beside its JSON
+    model), with ``headers``, and the errors ``codes``."""
+    ok = {"description": description, "content": dict.fromkeys(media_types, BINARY), "headers": headers or {}}
+    return {200: ok, **error_responses(*codes)}
 
 
 def validation_detail(errors: list[dict[str, Any]]) -> str:

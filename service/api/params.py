@@ -4,9 +4,10 @@ expression each, stated in the OpenAPI document and applied by the parser, so th
 from __future__ import annotations
 
 import re
+from typing import Any
 
 import numpy as np
-from fastapi import HTTPException
+from fastapi import HTTPException, Query
 from numpy.typing import NDArray
 
 # up to 20 digits on either side of the point (repr and %.17g fit) and a 2-digit exponent: always finite, and
@@ -28,6 +29,11 @@ NONZERO_VECTOR3 = _anchored(
     "(?:" + "|".join(_SEP.join(_NONZERO if i == j else _NUMBER for j in range(3)) for i in range(3)) + ")"
 )
 MATRIX4 = _anchored(_SEP.join([_POSE_ENTRY] * 16))
+
+
+def pattern_query(pattern: str, description: str) -> Any:
+    """A query parameter documented with ``pattern`` (checked by :func:`parse_vector`, with its own message)."""
+    return Query(description=description, json_schema_extra={"pattern": pattern})
 
 
 def parse_vector(text: str, pattern: str, count: int, name: str) -> list[float]:

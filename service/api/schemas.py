@@ -24,6 +24,14 @@ MapKind = Literal["likelihood", "confidence"]
 Vector3 = Annotated[list[Annotated[float, Field(strict=True)]], Field(min_length=3, max_length=3)]
 NO_NUL = "^[^\\x00]+$"  # a path: any characters but NUL
 
+BINARY = {"schema": {"type": "string", "format": "binary"}}  # an OpenAPI media type of raw bytes
+
+
+def string_headers(descriptions: dict[str, str]) -> dict[str, Any]:
+    """OpenAPI response headers (string-valued, optional) from their descriptions."""
+    return {name: {"description": text, "schema": {"type": "string"}} for name, text in descriptions.items()}
+
+
 # --- errors ---------------------------------------------------------------------------------------------------
 
 

@@ -105,15 +105,9 @@ class LiveHub:
     def state(self) -> HubState:
         with self._lock:
             return HubState(
-                frame=self._frame,
-                frame_version=self._frame_version,
-                stats=self._stats,
-                stats_version=self._stats_version,
-                regions=self._regions,
-                regions_frames=self._regions_frames,
-                regions_version=self._regions_version,
-                ended=self._ended,
-            )
+                self._frame, self._frame_version, self._stats, self._stats_version,
+                self._regions, self._regions_frames, self._regions_version, self._ended,
+            )  # fmt: skip
 
     def _on_frame(self, event: dict[str, Any]) -> None:
         """Called on the session's worker thread: store and wake, nothing costly."""

@@ -86,16 +86,19 @@ def test_every_check_of_schemathesis_passes(server: str, tmp_path: Path) -> None
     command = [
         script, "--config-file", str(config), "run", f"{server}/openapi.json",
         "--header", f"Authorization: Bearer {ALPHA}",
-        "--phases", "examples,coverage,fuzzing,stateful", "--max-examples", "25", "--max-time", "110",
+        "--phases", "examples,coverage,fuzzing,stateful", "--max-examples", "25", "--max-time", "100",
         "--seed", "14", "--workers", "1", "--request-timeout", "60", "--no-shrink",
         "--report", "json", "--report-json-path", str(report), "--output-truncate", "false",
     ]  # fmt: skip
     run = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
     output = run.stdout[-20_000:] + run.stderr[-5_000:]
     assert run.returncode == 0, output
-    assert "Tested: 20" in output or "Tested: 19" in output, output[-3000:]
     summary = json.loads(report.read_text())
-    print(json.dumps(summary.get("summary", summary), indent=1)[:2000])
+    assert summary["operations"]["tested"] == summary["operations"]["total"] >= 20, summary["operations"]
+    phases = {name: phase["status"] for name, phase in summary["phases"].items() if name != "examples"}
+    assert phases == {"coverage": "success", "fuzzing": "success", "stateful": "success"}, phases
+    cases = summary["test_cases"]
+    assert cases["unique_failures"] == 0 and cases["generated"] >= 300, cases
     # what the run left running (synthetic sources, jobs) does not outlive the test
     for job in call("GET", f"{server}/jobs", token=ALPHA)[1]:
         call("DELETE", f"{server}/jobs/{job['id']}", token=ALPHA)

@@ -13,31 +13,18 @@ from numpy.typing import NDArray
 
 from fusion import CloudSnapshot
 from service.api.deps import SessionDep
-from service.api.errors import error_responses
-from service.api.schemas import CloudJson
+from service.api.errors import with_binary_forms
+from service.api.schemas import CloudJson, string_headers
 
-BINARY = {"schema": {"type": "string", "format": "binary"}}
-BIN_HEADERS = {
-    "X-Cells": {"description": "format=bin: cells in the cloud", "schema": {"type": "string"}},
-    "X-Step": {"description": "format=bin: every n-th cell was kept", "schema": {"type": "string"}},
-    "X-Voxel-Size": {"description": "format=bin: the cell size, metres", "schema": {"type": "string"}},
-}
+BIN_HEADERS = string_headers({"X-Cells": "cells in the cloud", "X-Step": "every n-th was kept", "X-Voxel-Size": "m"})
+
+CLOUD_FORMS = "json: CloudJson; ply: a binary PLY cloud; bin: float32 rows x, y, z, confidence"
+CLOUD_ANSWERS = with_binary_forms(CLOUD_FORMS, ("application/octet-stream",), 401, 404, 422, headers=BIN_HEADERS)
 
 router = APIRouter(tags=["cloud"])
 
 
-@router.get(
-    "/sessions/{session_id}/cloud",
-    response_model=CloudJson,
-    responses={
-        200: {
-            "description": "json: CloudJson; ply: a binary PLY cloud; bin: float32 rows x, y, z, confidence",
-            "content": {"application/octet-stream": BINARY},
-            "headers": BIN_HEADERS,
-        },
-        **error_responses(401, 404, 422),
-    },
-)
+@router.get("/sessions/{session_id}/cloud", response_model=CloudJson, responses=CLOUD_ANSWERS)
 def read_cloud(
     session: SessionDep,
     format: Literal["json", "ply", "bin"] = "json",

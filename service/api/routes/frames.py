@@ -15,19 +15,13 @@ from ingest import DepthFrame, IngestError, NoiseModel
 from ingest.frame_codecs import MAX_SEQ, MAX_TIMESTAMP_S, decode_img_frame, decode_png_frame, sensor_noise_model
 from service.api.deps import Admitted, SessionDep, State
 from service.api.errors import BODY_ERRORS, error_responses
-from service.api.params import MATRIX4, parse_pose
-from service.api.schemas import FrameAccepted
+from service.api.params import MATRIX4, parse_pose, pattern_query
+from service.api.schemas import BINARY, FrameAccepted
 from service.sessions import JournalError, JournalFull, SessionBusy, SessionClosed
 
 PROTOBUF = "application/x-protobuf"
 Pose = NDArray[np.float64] | None
-FRAME_BODY = {
-    "required": True,
-    "content": {
-        "image/png": {"schema": {"type": "string", "format": "binary"}},
-        PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
-    },
-}
+FRAME_BODY = {"required": True, "content": {"image/png": BINARY, PROTOBUF: BINARY}}
 
 router = APIRouter(tags=["frames"])
 
@@ -61,11 +55,7 @@ async def push_frame(
     cy: Annotated[float | None, Query(ge=0, description="PNG frames: principal point y, pixels")] = None,
     depth_scale: Annotated[float, Query(gt=0, description="depth units per metre (1000 for mm)")] = 1000.0,
     pose: Annotated[
-        str | None,
-        Query(
-            description="16 comma-separated numbers, row-major camera-to-world (a rigid transform)",
-            json_schema_extra={"pattern": MATRIX4},
-        ),
+        str | None, pattern_query(MATRIX4, "16 comma-separated numbers, row-major camera-to-world (rigid)")
     ] = None,
     timestamp: Annotated[
         float | None,
@@ -152,17 +142,9 @@ async def _decode_png(
     """A 16-bit PNG's depth frame with the query's intrinsics; 422 when any of fx, fy, cx, cy is missing."""
     if png.fx is None or png.fy is None or png.cx is None or png.cy is None:
         raise HTTPException(422, "PNG frames need the intrinsics fx, fy, cx and cy (pixels)")
+    intrinsics = {"fx": png.fx, "fy": png.fy, "cx": png.cx, "cy": png.cy, "depth_scale": png.depth_scale}
     return await run_in_threadpool(
-        decode_png_frame,
-        body,
-        fx=png.fx,
-        fy=png.fy,
-        cx=png.cx,
-        cy=png.cy,
-        depth_scale=png.depth_scale,
-        pose=pose,
-        timestamp=timestamp,
-        seq=seq,
-        sensor_id=sensor_id,
-        noise=noise,
+        lambda: decode_png_frame(
+            body, **intrinsics, pose=pose, timestamp=timestamp, seq=seq, sensor_id=sensor_id, noise=noise
+        )
     )

@@ -15,7 +15,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from service.api.deps import SessionDep, State, Station
 from service.api.errors import BODY_ERRORS, error_responses
-from service.api.schemas import CompareRequest, JobStatus, ReconstructRequest, ResampleRequest
+from service.api.schemas import BINARY, CompareRequest, JobStatus, ReconstructRequest, ResampleRequest
 from service.applications import compare_surface, reconstruct_points, resample_snapshot
 from service.jobs import Job, JobNotFound, JobResult, JobsBusy, Progress, Work
 from service.sessions import Session
@@ -122,7 +122,7 @@ def read_job(job_id: str, state: State, who: Station) -> JobStatus:
             "description": "resample, reconstruct: a binary PLY file; compare: the JSON summary",
             "content": {
                 "application/json": {"schema": {"type": "object", "additionalProperties": True}},
-                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                "application/octet-stream": BINARY,
             },
         },
         **error_responses(401, 404, 409, 410, 422, 500),

@@ -12,17 +12,27 @@ from numpy.typing import NDArray
 
 from fusion import cloud_maps, cloud_maps_on_plane
 from service.api.deps import SessionDep
-from service.api.errors import BODY_ERRORS, error_responses
-from service.api.params import NONZERO_VECTOR3, VECTOR3, parse_vector
-from service.api.schemas import MapKind, MapSlice, MapValues, QueryPoints
+from service.api.errors import BODY_ERRORS, error_responses, with_binary_forms
+from service.api.params import NONZERO_VECTOR3, VECTOR3, parse_vector, pattern_query
+from service.api.schemas import MapKind, MapSlice, MapValues, QueryPoints, string_headers
 
-BINARY = {"schema": {"type": "string", "format": "binary"}}
-SLICE_HEADERS = {
-    "X-Slice-U": {"description": "x,y,z: the unit axis of the columns", "schema": {"type": "string"}},
-    "X-Slice-V": {"description": "x,y,z: the unit axis of the rows (top row +v)", "schema": {"type": "string"}},
-    "X-Slice-Max": {"description": "the slice's largest value (drawn red in png)", "schema": {"type": "string"}},
-}
+SLICE_HEADERS = string_headers(
+    {
+        "X-Slice-U": "x,y,z: the unit axis of the columns",
+        "X-Slice-V": "x,y,z: the unit axis of the rows (top row +v)",
+        "X-Slice-Max": "the slice's largest value (drawn red in png)",
+    }
+)
 AXES = {"x": [1.0, 0.0, 0.0], "y": [0.0, 1.0, 0.0], "z": [0.0, 0.0, 1.0]}
+
+SLICE_ANSWERS = with_binary_forms(
+    "json: MapSlice; npy: the (H, W) float64 array; png: jet colours",
+    ("application/octet-stream", "image/png"),
+    401,
+    404,
+    422,
+    headers=SLICE_HEADERS,
+)
 
 router = APIRouter(tags=["maps"])
 
@@ -30,28 +40,15 @@ router = APIRouter(tags=["maps"])
 @router.get(
     "/sessions/{session_id}/maps/{kind}",
     response_model=MapSlice,
-    responses={
-        200: {
-            "description": "json: MapSlice; npy: the (H, W) float64 array; png: jet colours",
-            "content": {"application/octet-stream": BINARY, "image/png": BINARY},
-            "headers": SLICE_HEADERS,
-        },
-        **error_responses(401, 404, 422),
-    },
+    responses=SLICE_ANSWERS,
 )
 def read_map_slice(
     session: SessionDep,
     kind: MapKind,
     response: Response,
-    origin: Annotated[str, Query(description="x,y,z of the slice centre", json_schema_extra={"pattern": VECTOR3})],
+    origin: Annotated[str, pattern_query(VECTOR3, "x,y,z of the slice centre")],
     axis: Literal["x", "y", "z"] = "z",
-    normal: Annotated[
-        str | None,
-        Query(
-            description="x,y,z of the slice normal (instead of axis), not the zero vector",
-            json_schema_extra={"pattern": NONZERO_VECTOR3},
-        ),
-    ] = None,
+    normal: Annotated[str | None, pattern_query(NONZERO_VECTOR3, "x,y,z of the slice normal (instead of axis)")] = None,
     extent: Annotated[float, Query(gt=0, le=100)] = 1.0,
     resolution: Annotated[int, Query(ge=2, le=1024)] = 128,
     format: Literal["json", "npy", "png"] = "json",
