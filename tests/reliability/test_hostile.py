@@ -606,18 +606,20 @@ PUBLIC = {"/health", "/", "/view/{session_id}", "/openapi.json", "/docs", "/docs
 
 
 def app_routes() -> tuple[list[tuple[str, str]], list[str], list[str]]:
-    """(method, path) of every HTTP route, the WebSocket paths and the mounts, read from the app itself."""
+    """(method, path) of every HTTP route, the WebSocket paths and the mounts, read from the app itself (its own
+    routes and those of the routers it includes, ``service.api.routes.ROUTERS``)."""
     from fastapi.routing import APIRoute, APIWebSocketRoute
     from starlette.routing import Mount, Route, WebSocketRoute
 
     from service.api import create_app
+    from service.api.routes import ROUTERS
     from service.settings import Settings
 
     app = create_app(Settings(data_dir=None, tokens=f"alpha={ALPHA}"))
     http: list[tuple[str, str]] = []
     sockets: list[str] = []
     mounts: list[str] = []
-    for route in app.routes:
+    for route in [*app.routes, *(route for router in ROUTERS for route in router.routes)]:
         if isinstance(route, APIRoute | Route):
             http += [(method, route.path) for method in sorted(route.methods or ()) if method != "HEAD"]
         elif isinstance(route, APIWebSocketRoute | WebSocketRoute):

@@ -73,6 +73,13 @@ def wait_for(read: Any, done: Any, timeout_s: float = 120.0) -> Any:
 
 def test_the_generated_client_drives_a_push_session(server: str, client_package: ModuleType) -> None:
     from scanfuse_client import AuthenticatedClient
+
+    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+    with AuthenticatedClient(base_url=server, token=ALPHA, timeout=60.0) as client:
+        drive_a_push_session(client, frame)
+
+
+def drive_a_push_session(client: Any, frame: Any) -> None:
     from scanfuse_client.api.cloud import read_cloud
     from scanfuse_client.api.frames import push_frame
     from scanfuse_client.api.regions import read_regions
@@ -81,8 +88,6 @@ def test_the_generated_client_drives_a_push_session(server: str, client_package:
     from scanfuse_client.models.read_cloud_format import ReadCloudFormat
     from scanfuse_client.types import File
 
-    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
-    client = AuthenticatedClient(base_url=server, token=ALPHA, timeout=60.0)
     created = create_session.sync(client=client, body=SessionCreate(source=PushSource()))
     assert created is not None and len(created.id) == 12, created
     session = created.id
@@ -101,7 +106,7 @@ def test_the_generated_client_drives_a_push_session(server: str, client_package:
         lambda s: isinstance(s, SessionStatus) and s.frames_integrated + s.frames_rejected >= 1,
     )
     assert status.frames_integrated == 1 and status.frames_rejected == 0 and status.state.value == "running"
-    expected = frame_to_points(frame, min_depth_m=0.1, max_depth_m=8.0)  # the server's back-projection, here
+    expected = frame_to_points(frame, min_depth_m=0.1, max_depth_m=8.0).points  # the server's back-projection, here
     assert status.points == len(expected) and status.cells > 1000
     assert 0 < status.mean_confidence < 1 and status.voxel_size_m == pytest.approx(0.01)
 
