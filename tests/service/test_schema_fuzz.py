@@ -90,7 +90,7 @@ def test_every_check_of_schemathesis_passes(server: str, tmp_path: Path) -> None
         "--seed", "14", "--workers", "1", "--request-timeout", "60", "--no-shrink",
         "--report", "json", "--report-json-path", str(report), "--output-truncate", "false",
     ]  # fmt: skip
-    run = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env)
+    run = subprocess.run(command, capture_output=True, text=True, timeout=240, env=env, cwd=tmp_path)  # its cache there
     output = run.stdout[-20_000:] + run.stderr[-5_000:]
     assert run.returncode == 0, output
     summary = json.loads(report.read_text())
