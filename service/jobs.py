@@ -84,6 +84,7 @@ class Job:
     error_kind: str | None = None
     result: JobResult | None = None
     cancel_requested: threading.Event = field(default_factory=threading.Event)
+    forgotten: bool = False  # deleted: no longer listed; a running one removes its files when it stops
 
     def status(self) -> dict[str, Any]:
         elapsed = None
@@ -183,17 +184,19 @@ class JobManager(StationRegistry[Job]):
         self._pool.submit(self._run, job, work)
         return job
 
-    def cancel(self, job_id: str, *, station: str) -> Job:
-        """Cancel a queued or running job (it stops at its next progress report); forget a finished one."""
+    def delete(self, job_id: str, *, station: str) -> Job:
+        """Cancel a job and forget it at once: from now on it is not found. A queued one never runs; a running one
+        stops at its next progress report and then removes its files; a finished one's files go now."""
         job = self.get(job_id, station=station)
         job.cancel_requested.set()
         with self._lock:
+            job.forgotten = True
+            self._remove(job.id)
             if job.state == "queued":
                 job.state, job.finished = "cancelled", time.time()
-                self._save_or_log(job)
-            elif job.state != "running":
-                self._remove(job.id)
-                remove_folder(job.folder)
+            running = job.state == "running"
+        if not running:
+            remove_folder(job.folder)
         return job
 
     def close(self) -> None:
@@ -205,7 +208,7 @@ class JobManager(StationRegistry[Job]):
 
     def _run(self, job: Job, work: Work) -> None:
         with self._lock:
-            if job.state != "queued":  # cancelled while queued
+            if job.state != "queued":  # deleted while queued
                 return
             job.state, job.started = "running", time.time()
             self._save_or_log(job)
@@ -236,6 +239,10 @@ class JobManager(StationRegistry[Job]):
     def _finish(self, job: Job, state: str, *, error: str | None = None, error_kind: str | None = None) -> None:
         with self._lock:
             job.state, job.error, job.error_kind, job.finished = state, error, error_kind, time.time()
+            forgotten = job.forgotten
+        if forgotten:  # deleted while it ran: nothing of it is kept
+            remove_folder(job.folder)
+            return
         if state != "done":  # its files go; its record stays (when kept) to say how it ended
             remove_folder(job.folder)
         self._save_or_log(job)

@@ -28,7 +28,7 @@ def add_parser(commands: Commands) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.app import create_app
+    from service.api import create_app
     from service.deadlines import header_deadline_protocol
     from service.settings import Settings, station_tokens
 

@@ -144,7 +144,7 @@ def test_bad_requests_are_refused_at_once_and_jobs_are_private(server: str, sphe
     assert finish(server, job)[0]["state"] == "done"
 
 
-def test_running_jobs_can_be_cancelled_and_too_many_are_refused(server: str, sphere: str) -> None:
+def test_running_jobs_can_be_deleted_and_too_many_are_refused(server: str, sphere: str) -> None:
     slow = {"resolution": 256, "iterations": 5000}
     started = []
     for _ in range(3):  # SCANFUSE_SERVER__JOBS_PENDING=3
@@ -155,12 +155,14 @@ def test_running_jobs_can_be_cancelled_and_too_many_are_refused(server: str, sph
     assert status == 429 and "at most 3" in answer["detail"]
     status, answer = call("GET", f"{server}{started[0]['result_url']}", token=ALPHA)
     assert status == 409 and started[0]["id"] in answer["detail"]
-    for job in started:
-        assert call("DELETE", f"{server}{job['status_url']}", token=ALPHA)[0] == 200
-    for job in started:
-        info, _ = finish(server, job, timeout_s=60)
-        assert info["state"] == "cancelled", info
-        assert call("GET", f"{server}{job['result_url']}", token=ALPHA)[0] == 410
+    for job in started:  # DELETE cancels and forgets: the job's routes answer 404 from then on
+        status, deleted = call("DELETE", f"{server}{job['status_url']}", token=ALPHA)
+        assert status == 200 and deleted["id"] == job["id"] and deleted["state"] in ("running", "cancelled")
+        assert call("GET", f"{server}{job['status_url']}", token=ALPHA)[0] == 404
+        assert call("GET", f"{server}{job['result_url']}", token=ALPHA)[0] == 404
+        assert call("DELETE", f"{server}{job['status_url']}", token=ALPHA)[0] == 404
+    listed = {j["id"] for j in call("GET", f"{server}/jobs", token=ALPHA)[1]}
+    assert not listed & {job["id"] for job in started}
     status, job = call("POST", f"{server}/sessions/{sphere}/resample", token=ALPHA, body={"target": 50})
     assert status == 202, (job, call("GET", f"{server}/jobs", token=ALPHA)[1])  # the queue is free again
     assert finish(server, job)[0]["state"] == "done"
