@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 from fusion import _cells
 from fusion._validation import as_positive_float
 from fusion.cell_tables import CellTable
+from fusion.poses import check_rigid
 
 FloatArray = NDArray[np.float64]
 REFERENCE_VARIANCE = 1e-6  # (1 mm)^2: an observation with 1 mm sigma on each axis has fidelity 1
@@ -207,7 +208,8 @@ class FusedCloud:
         conf = np.ones(len(pts)) if confidence is None else _as_array(confidence, "confidence", (len(pts),))
         origin = np.zeros(3)
         if pose is not None:
-            rotation, translation = _as_rigid(pose)
+            matrix = check_rigid(pose, "pose")
+            rotation, translation = matrix[:3, :3], matrix[:3, 3].copy()
             pts = pts @ rotation.T + translation
             cov = np.ascontiguousarray(np.einsum("ij,njk,lk->nil", rotation, cov, rotation))
             origin = translation
@@ -407,17 +409,3 @@ def _as_array(values: ArrayLike, name: str, shape: tuple[int, ...]) -> FloatArra
     if array.shape != expected:
         raise ValueError(f"{name} must have shape {expected}, got {array.shape}")
     return array
-
-
-def _as_rigid(pose: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    matrix = np.asarray(pose, dtype=np.float64)
-    if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
-        raise ValueError(f"pose must be a finite (4, 4) matrix, got shape {matrix.shape}")
-    rotation = matrix[:3, :3]
-    if (
-        not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
-        or np.linalg.det(rotation) <= 0
-        or not np.allclose(matrix[3], [0, 0, 0, 1])
-    ):
-        raise ValueError("pose is not a rigid transform (rotation with det +1, last row 0 0 0 1)")
-    return rotation, matrix[:3, 3].copy()

@@ -23,7 +23,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusion._validation import as_positive_float, as_positive_int
-from fusion.fused_cloud import CloudSnapshot, _as_rigid
+from fusion.fused_cloud import CloudSnapshot
+from fusion.poses import check_rigid, orthonormalised, rigid_transform
 
 FloatArray = NDArray[np.float64]
 
@@ -64,15 +65,6 @@ class RegistrationResult:
     seconds: float
 
 
-def rigid_inverse(transform: ArrayLike) -> FloatArray:
-    """Inverse of a rigid (4, 4) transform, [R t; 0 1]^-1 = [R^T -R^T t; 0 1]; ValueError if not rigid."""
-    rotation, translation = _as_rigid(transform)
-    inverse = np.eye(4)
-    inverse[:3, :3] = rotation.T
-    inverse[:3, 3] = -rotation.T @ translation
-    return inverse
-
-
 def register_frame(
     target: CloudSnapshot | tuple[ArrayLike, ArrayLike],
     points_sensor: ArrayLike,
@@ -105,9 +97,9 @@ def register_frame(
     start = time.perf_counter()
     positions, normals, voxel_size = _target_arrays(target)
     source = _finite_array(points_sensor, "points_sensor")
-    rotation, translation = _as_rigid(initial_pose)
-    initial = np.eye(4)
-    initial[:3, :3], initial[:3, 3] = rotation, translation
+    given = check_rigid(initial_pose, "initial_pose")
+    rotation, translation = given[:3, :3], given[:3, 3]
+    initial = rigid_transform(rotation, translation)
 
     if max_correspondence_m is None:
         if voxel_size is None:
@@ -164,7 +156,10 @@ def register_frame(
         registration.ICPConvergenceCriteria(max_iteration=iterations),
     )
     fitness, rmse = float(icp.fitness), float(icp.inlier_rmse)
-    pose = _orthonormalised(np.array(icp.transformation, dtype=np.float64))
+    # Snapped to a rotation so that it passes rigid checks when fed back as the next initial pose.
+    pose = np.array(icp.transformation, dtype=np.float64)
+    if np.isfinite(pose).all():
+        pose = orthonormalised(pose)
     failures = []
     if not fitness >= fitness_bound:
         failures.append(f"fitness {fitness:.3f} < min_fitness {fitness_bound:.3f}")
@@ -201,18 +196,6 @@ def _result(
         max_rmse_m=max_rmse,
         seconds=time.perf_counter() - start,
     )
-
-
-def _orthonormalised(pose: FloatArray) -> FloatArray:
-    """``pose`` with its rotation block snapped to the nearest rotation (SVD), so it passes rigid checks when
-    fed back as the next initial pose; non-finite poses are returned as they are."""
-    if not np.isfinite(pose).all():
-        return pose
-    u, _, vt = np.linalg.svd(pose[:3, :3])
-    out = pose.copy()
-    out[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
 
 
 def _target_arrays(target: Any) -> tuple[FloatArray, FloatArray, float | None]:

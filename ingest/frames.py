@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion.poses import check_rigid
 from ingest.errors import FrameError
 from ingest.noise import NoiseModel
 
@@ -111,11 +112,6 @@ def check_depth_frame(frame: DepthFrame) -> None:
 def _check_pose(pose: FloatArray | None, where: str) -> None:
     if pose is None:
         return
-    if not isinstance(pose, np.ndarray) or pose.shape != (4, 4) or not np.isfinite(pose).all():
-        raise FrameError(f"{where}: pose must be a finite (4, 4) matrix or None")
-    rotation = pose[:3, :3]
-    # 7-Scenes poses are orthonormal only to ~4e-4 (KinectFusion output); allow that, reject anything else.
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=2e-3) or np.linalg.det(rotation) < 0:
-        raise FrameError(f"{where}: the pose's rotation is not a rotation matrix")
-    if not np.allclose(pose[3], [0, 0, 0, 1]):
-        raise FrameError(f"{where}: the pose's last row must be 0 0 0 1, got {pose[3].tolist()}")
+    if not isinstance(pose, np.ndarray):
+        raise FrameError(f"{where}: pose must be a finite (4, 4) numpy array or None, got {type(pose).__name__}")
+    check_rigid(pose, f"{where}: pose", error=FrameError)

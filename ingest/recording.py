@@ -29,12 +29,13 @@ from typing import IO, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
+from fusion.poses import check_rigid
 from ingest.errors import CalibrationError, FrameError, RecordingError
 from ingest.frames import DepthFrame
 from ingest.images import depth_units_to_metres, metres_to_depth_units
 from ingest.noise import NoiseModel, noise_model_from_dict
+from ingest.trajectories import format_tum_trajectory, read_tum_trajectory
 
 FloatArray = NDArray[np.float64]
 
@@ -99,48 +100,6 @@ class Manifest:
             )
         except (TypeError, ValueError) as exc:
             raise RecordingError(f"{where}: bad manifest field: {exc}") from None
-
-
-def read_tum_trajectory(text: str, where: str) -> tuple[FloatArray, FloatArray]:
-    """Timestamps (M,) and camera-to-world poses (M, 4, 4) from TUM trajectory text."""
-    stamps: list[float] = []
-    rows: list[list[float]] = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        fields = line.split()
-        try:
-            values = [float(v) for v in fields]
-        except ValueError:
-            values = []
-        if len(values) != 8 or not all(math.isfinite(v) for v in values):
-            raise RecordingError(f"{where}:{number}: expected 'timestamp tx ty tz qx qy qz qw', got {line!r}")
-        quaternion = values[4:]
-        if not 0.9 < math.sqrt(sum(q * q for q in quaternion)) < 1.1:
-            raise RecordingError(f"{where}:{number}: the quaternion is not unit length: {quaternion}")
-        stamps.append(values[0])
-        rows.append(values[1:])
-    table = np.asarray(rows, dtype=np.float64).reshape(-1, 7)
-    poses = np.tile(np.eye(4), (len(table), 1, 1))
-    if len(table):
-        poses[:, :3, :3] = Rotation.from_quat(table[:, 3:]).as_matrix()
-        poses[:, :3, 3] = table[:, :3]
-    return np.asarray(stamps), poses
-
-
-def format_tum_trajectory(stamps: Iterable[float], poses: Iterable[FloatArray]) -> str:
-    lines = ["# timestamp tx ty tz qx qy qz qw  (camera to world, written by scanfuse)"]
-    for stamp, pose in zip(stamps, poses, strict=True):
-        q = Rotation.from_matrix(_orthonormal(pose[:3, :3])).as_quat()
-        t = pose[:3, 3]
-        lines.append(f"{stamp:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)))
-    return "\n".join(lines) + "\n"
-
-
-def _orthonormal(rotation: FloatArray) -> FloatArray:
-    u, _, vt = np.linalg.svd(rotation)
-    return np.asarray(u @ vt)
 
 
 class _Files:
@@ -234,7 +193,9 @@ class RecordingReader:
             self.pose_stamps: FloatArray | None = None
             self.poses: FloatArray | None = None
             if POSES in names and use_poses:
-                self.pose_stamps, self.poses = read_tum_trajectory(files.text(POSES), f"{self.path}/{POSES}")
+                self.pose_stamps, self.poses = read_tum_trajectory(
+                    files.text(POSES), f"{self.path}/{POSES}", error=RecordingError
+                )
                 if self.frame_count is not None and len(self.poses) < self.frame_count:
                     raise RecordingError(
                         f"{self.path}/{POSES}: {len(self.poses)} poses for {self.frame_count} frames; "
@@ -552,15 +513,10 @@ def relocate_recording(source: str | Path, out: str | Path, transform: ArrayLike
         raise RecordingError(f"{source}: not a recording folder (no {DEPTH_STREAM})")
     if not (source / POSES).is_file():
         raise RecordingError(f"{source}: has no {POSES} to move")
-    matrix = np.asarray(transform, dtype=np.float64)
-    if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
-        raise ValueError(f"transform must be a finite (4, 4) matrix, got shape {matrix.shape}")
-    rotation = matrix[:3, :3]
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) or np.linalg.det(rotation) <= 0:
-        raise ValueError("transform is not a rigid motion")
+    matrix = check_rigid(transform, "transform")
     if out.exists() and any(out.iterdir()):
         raise RecordingError(f"{out}: already exists and is not empty")
-    stamps, poses = read_tum_trajectory((source / POSES).read_text(), f"{source}/{POSES}")
+    stamps, poses = read_tum_trajectory((source / POSES).read_text(), f"{source}/{POSES}", error=RecordingError)
     out.mkdir(parents=True, exist_ok=True)
     for part in sorted(source.iterdir()):
         if part.name == POSES or not part.is_file():

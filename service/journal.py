@@ -47,8 +47,8 @@ from ingest.recording import (
     POSES,
     Manifest,
     RecordingReader,
-    format_tum_trajectory,
 )
+from ingest.trajectories import format_tum_trajectory
 
 logger = logging.getLogger("scanfuse.journal")
 SESSION_FILE = "session.json"

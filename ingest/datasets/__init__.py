@@ -11,7 +11,6 @@ built, so errors come before the first frame, and reads images or scans lazily w
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +19,6 @@ from numpy.typing import NDArray
 from ingest.errors import DatasetError
 
 FloatArray = NDArray[np.float64]
-
-# Rotations read from files must be orthonormal to this tolerance (the one DepthFrame checks: 7-Scenes'
-# KinectFusion poses are orthonormal only to ~4e-4).
-ROTATION_TOLERANCE = 2e-3
 
 
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:
@@ -46,40 +41,6 @@ def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:
     if not np.isfinite(matrix).all():
         raise DatasetError(f"{path}: malformed {what}: contains NaN or inf")
     return matrix
-
-
-def check_rigid_transform(pose: FloatArray, where: str) -> FloatArray:
-    """Return ``pose`` (4, 4) if it is a rigid transform (rotation + translation, last row 0 0 0 1)."""
-    rotation = pose[:3, :3]
-    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0]):
-        raise DatasetError(f"{where}: pose's last row must be 0 0 0 1, got {pose[3].tolist()}")
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(rotation) < 0:
-        raise DatasetError(f"{where}: pose's upper-left 3x3 block is not a rotation matrix")
-    return pose
-
-
-def rotation_from_quaternion(qx: float, qy: float, qz: float, qw: float, where: str) -> FloatArray:
-    """(3, 3) rotation of a scalar-last quaternion, normalised; DatasetError for a zero or non-finite one."""
-    q = np.array([qx, qy, qz, qw], dtype=np.float64)
-    norm = float(np.linalg.norm(q))
-    if not (math.isfinite(norm) and norm > 1e-9):
-        raise DatasetError(f"{where}: quaternion {q.tolist()} is zero or not finite")
-    x, y, z, w = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def rigid_transform(rotation: FloatArray, translation: FloatArray) -> FloatArray:
-    """(4, 4) homogeneous transform from a (3, 3) rotation and a (3,) translation."""
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = translation
-    return pose
 
 
 def check_selection(every: int, limit: int | None) -> None:

@@ -14,7 +14,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ingest.datasets import FloatArray, check_folder, check_rigid_transform, check_selection, read_matrix
+from fusion.poses import check_rigid
+from ingest.datasets import FloatArray, check_folder, check_selection, read_matrix
 from ingest.errors import DatasetError, FrameError
 from ingest.frames import DepthFrame
 from ingest.images import depth_units_to_metres, read_depth_png
@@ -98,4 +99,4 @@ def read_intrinsics(path: Path) -> FloatArray:
 
 def read_pose(path: Path) -> FloatArray:
     """(4, 4) T_world_camera from a 7-Scenes ``frame-NNNNNN.pose.txt``; DatasetError naming the file otherwise."""
-    return check_rigid_transform(read_matrix(path, (4, 4), "pose"), str(path))
+    return check_rigid(read_matrix(path, (4, 4), "pose"), str(path), error=DatasetError)

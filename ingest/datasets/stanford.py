@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ingest.datasets import FloatArray, check_folder, check_selection, rigid_transform, rotation_from_quaternion
+from fusion.poses import rigid_transform, rotation_from_quaternion
+from ingest.datasets import FloatArray, check_folder, check_selection
 from ingest.errors import DatasetError
 from ingest.frames import PointSetFrame
 from ingest.noise import LaserNoise
@@ -153,7 +154,7 @@ def read_conf(path: Path) -> list[_Scan]:
         if not ply_path.is_file():
             raise DatasetError(f"{where}: names {words[1]!r}, but {ply_path} does not exist")
         # p_world = R(q)^T p_scan + t (PROVENANCE.md, section 1).
-        rotation = rotation_from_quaternion(qx, qy, qz, qw, where).T
+        rotation = rotation_from_quaternion([qx, qy, qz, qw], where, error=DatasetError).T
         scans.append(_Scan(words[1], ply_path, rigid_transform(rotation, translation)))
     if not scans:
         raise DatasetError(f"{path}: no 'bmesh' lines")

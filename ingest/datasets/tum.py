@@ -25,11 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ingest.datasets import FloatArray, check_folder, check_selection, rigid_transform, rotation_from_quaternion
+from ingest.datasets import FloatArray, check_folder, check_selection
 from ingest.errors import DatasetError, FrameError
 from ingest.frames import DepthFrame
 from ingest.images import depth_units_to_metres, read_depth_png
 from ingest.noise import NoiseModel, StructuredLightNoise
+from ingest.trajectories import LINE_FORMAT, data_lines, read_tum_trajectory
 
 SENSOR_ID = "tum-kinect"
 UNITS_PER_METRE = 5000.0
@@ -154,7 +155,7 @@ def list_depth_frames(folder: Path) -> list[tuple[int, float, Path]]:
     listing = folder / DEPTH_LIST
     frames: list[tuple[float, Path]] = []
     if listing.is_file():
-        for lineno, words in _data_lines(listing):
+        for lineno, words in data_lines(_read_text(listing)):
             if len(words) != 2:
                 raise DatasetError(f"{listing}, line {lineno}: expected 'timestamp filename', got {' '.join(words)!r}")
             timestamp = _timestamp(words[0], f"{listing}, line {lineno}")
@@ -173,25 +174,12 @@ def list_depth_frames(folder: Path) -> list[tuple[int, float, Path]]:
     return [(index, timestamp, depth_path) for index, (timestamp, depth_path) in enumerate(frames)]
 
 
-def read_groundtruth(path: Path) -> tuple[FloatArray, list[FloatArray]]:
-    """Timestamps (M,) sorted ascending and their T_world_camera (4, 4) poses from a TUM groundtruth.txt."""
-    rows: list[tuple[float, FloatArray]] = []
-    for lineno, words in _data_lines(path):
-        where = f"{path}, line {lineno}"
-        if len(words) != 8:
-            raise DatasetError(f"{where}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(words)}")
-        try:
-            values = [float(word) for word in words]
-        except ValueError:
-            raise DatasetError(f"{where}: not a number in {' '.join(words)!r}") from None
-        if not all(math.isfinite(v) for v in values):
-            raise DatasetError(f"{where}: NaN or inf in {' '.join(words)!r}")
-        rotation = rotation_from_quaternion(values[4], values[5], values[6], values[7], where)
-        rows.append((values[0], rigid_transform(rotation, np.array(values[1:4]))))
-    if not rows:
-        raise DatasetError(f"{path}: no poses (expected 'timestamp tx ty tz qx qy qz qw' lines)")
-    rows.sort(key=lambda row: row[0])
-    return np.array([t for t, _ in rows]), [pose for _, pose in rows]
+def read_groundtruth(path: Path) -> tuple[FloatArray, FloatArray]:
+    """Timestamps (M,) sorted ascending and their T_world_camera (M, 4, 4) poses from a TUM groundtruth.txt."""
+    times, poses = read_tum_trajectory(_read_text(path), str(path), error=DatasetError)
+    if not len(times):
+        raise DatasetError(f"{path}: no poses (expected '{LINE_FORMAT}' lines)")
+    return times, poses
 
 
 def _nearest(sorted_times: FloatArray, timestamp: float) -> int:
@@ -214,13 +202,8 @@ def _timestamp(text: str, where: str) -> float:
     return value
 
 
-def _data_lines(path: Path) -> Iterator[tuple[int, list[str]]]:
-    """(1-based line number, words) of the non-blank, non-comment lines of a TUM text file."""
+def _read_text(path: Path) -> str:
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path}: cannot read: {exc}") from None
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped and not stripped.startswith("#"):
-            yield lineno, stripped.split()

@@ -13,7 +13,8 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from fusion import CloudSnapshot, FusedCloud
-from fusion.registration import RegistrationResult, register_frame, rigid_inverse
+from fusion.poses import rigid_inverse
+from fusion.registration import RegistrationResult, register_frame
 from ingest import DepthFrame, frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 

@@ -194,7 +194,7 @@ def test_pose_files_that_do_not_cover_the_frames(good_recording: Path, tmp_path:
     with pytest.raises(RecordingError, match="5 poses for 8 frames"):
         open_source("recording", path=short)
     (short / POSES).write_text("\n".join([*lines, "0.2 0 0 0 0 0 0 1", "0.23 0 0 zero 0 0 0 1"]) + "\n")
-    with pytest.raises(RecordingError, match=r"poses.txt:7: expected 'timestamp tx ty tz qx qy qz qw'"):
+    with pytest.raises(RecordingError, match=r"poses.txt, line 7: not a number in '0.23 0 0 zero 0 0 0 1'"):
         open_source("recording", path=short)
 
 
