@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from bench_core import machine
+from _machine import machine  # run as a script: benchmarks/ is on sys.path
 from numpy.typing import NDArray
 from reconstruct_bunny import _run_poisson, _run_scanfuse, compare, load_merged, run_isolated, watertight
 

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_core import machine
+from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
 from ingest.recording import relocate_recording
 from ingest.sample_data import DEFAULT_RECORDING, sample_path

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from bench_core import machine  # run as a script: benchmarks/ is on sys.path
+from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
 from ingest import DepthFrame, StereoNoise, frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path

@@ -19,19 +19,16 @@ import io
 import json
 import os
 import shutil
-import socket
 import statistics
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 import urllib.request
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_core import machine  # run as a script: benchmarks/ is on sys.path
+from _machine import machine  # run as a script: benchmarks/ is on sys.path
+from _server import scanfuse_server
 from PIL import Image
 from playwright.sync_api import sync_playwright
 
@@ -146,29 +143,7 @@ def main() -> None:
     if chromium is None:
         sys.exit("bench_page: no chromium (Debian: apt-get install chromium, or set SCANFUSE_CHROMIUM)")
     frames = small_frames()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    base = f"http://127.0.0.1:{port}"
-    script = Path(sys.executable).with_name("scanfuse")
-    data = tempfile.mkdtemp(prefix="bench-page-")
-    env = {**os.environ, "SCANFUSE_DATA_DIR": data, "SCANFUSE_SERVER__QUEUE_SIZE": "64"}
-    server = subprocess.Popen(
-        [str(script), "serve", "--port", str(port), "--no-default-session"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                with urllib.request.urlopen(f"{base}/health", timeout=2):
-                    break
-            except OSError:
-                if time.monotonic() > deadline:
-                    sys.exit("bench_page: the server did not come up")
-                time.sleep(0.2)
+    with scanfuse_server({"SCANFUSE_SERVER__QUEUE_SIZE": "64"}, name="bench_page") as base:
         print(f"# bench_page {datetime.date.today()} on {machine()}")
         print(f"# {args.seconds:g} s windows, {args.repeats} repeats, medians; frames 80x60 PNG with poses")
         with sync_playwright() as playwright:
@@ -185,10 +160,6 @@ def main() -> None:
                     f"cloud fetches {median['cloud_fetches_per_s']:4.2f}/s of {median['points_drawn']:.0f} points"
                 )
             browser.close()
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
-        shutil.rmtree(data, ignore_errors=True)
 
 
 if __name__ == "__main__":

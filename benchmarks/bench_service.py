@@ -14,21 +14,15 @@ import argparse
 import datetime
 import io
 import json
-import os
-import shutil
-import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 import urllib.error
 import urllib.request
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_core import machine  # run as a script: benchmarks/ is on sys.path
+from _machine import machine  # run as a script: benchmarks/ is on sys.path
+from _server import scanfuse_server
 from PIL import Image
 from websockets.sync.client import connect
 
@@ -131,30 +125,8 @@ def main() -> None:
     args = parser.parse_args()
     frames = encoded_frames()
     tokens = {f"station{i}": f"bench-token-{i:04d}" for i in range(max(args.stations))}
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    base = f"http://127.0.0.1:{port}"
-    data = Path(tempfile.mkdtemp(prefix="scanfuse-bench-"))
-    env = {
-        **os.environ,
-        "SCANFUSE_TOKENS": ",".join(f"{k}={v}" for k, v in tokens.items()),
-        "SCANFUSE_DATA_DIR": str(data),
-    }
-    script = shutil.which("scanfuse", path=os.path.dirname(sys.executable))
-    server = subprocess.Popen(
-        [str(script), "serve", "--port", str(port), "--no-default-session"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        for _ in range(300):
-            try:
-                urllib.request.urlopen(f"{base}/health", timeout=1)
-                break
-            except OSError:
-                time.sleep(0.2)
+    stations = ",".join(f"{k}={v}" for k, v in tokens.items())
+    with scanfuse_server({"SCANFUSE_TOKENS": stations}, name="bench_service") as base:
         lines = [
             f"Machine: {machine()}; {datetime.date.today().isoformat()}; {args.seconds:.0f} s per run, 30 fps offered "
             "per station, 640x480 16-bit PNG (~90 KB) with poses, server and stations on the same 2 cores.",
@@ -186,10 +158,6 @@ def main() -> None:
                 f"{np.percentile(latencies, 50) * 1e3:.0f} ms | {np.percentile(latencies, 99) * 1e3:.0f} ms | {lost} |"
             )
         print("\n".join(lines))
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
-        shutil.rmtree(data, ignore_errors=True)
 
 
 if __name__ == "__main__":

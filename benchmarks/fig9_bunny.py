@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -318,18 +316,9 @@ def images(setup: Setup, merged: MergedScans, results: list[Result], folder: Pat
     return paths
 
 
-def cpu_name() -> str:
-    """The CPU model from /proc/cpuinfo (Linux), else what platform knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
+    from _machine import machine  # run as a script, benchmarks/ is on sys.path (tests import this file by path)
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--images", type=Path, default=ROOT / "docs" / "images")
@@ -356,11 +345,9 @@ def main() -> None:
             reconstruct(setup, pristine, label="uncorrupted scans, no fidelity", kernel_width=h, weights=None)
         )
     bad = setup.corrupted_all
-    cpu = cpu_name()
     print(f"## Fig. 9 on the bunny — {datetime.date.today().isoformat()}\n")
     print(
-        f"Machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, "
-        f"scipy {scipy.__version__}. Points: {len(setup.noisy[0])} + {len(setup.noisy[1])} "
+        f"Machine: {machine()}, scipy {scipy.__version__}. Points: {len(setup.noisy[0])} + {len(setup.noisy[1])} "
         f"({KEEP:.2f} of {SCANS[0]} and {SCANS[1]}), corrupted {int(setup.corrupted[0].sum())} + "
         f"{int(setup.corrupted[1].sum())} (split x = {setup.split_x * 1e3:.1f} mm), sigma {SIGMA * 1e3:g} mm per axis; "
         f"reference queries {len(reference_queries(setup))}.\n"

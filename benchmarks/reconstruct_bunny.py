@@ -30,7 +30,6 @@ import argparse
 import datetime
 import multiprocessing as mp
 import os
-import platform
 import resource
 import tempfile
 import time
@@ -158,17 +157,9 @@ def watertight(faces: NDArray[np.int64]) -> bool:
     return bool(np.all(counts == 2))
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
+    from _machine import machine  # run as a script: benchmarks/ is on sys.path
+
     from ingest.ply import read_ply_mesh
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -203,8 +194,8 @@ def main() -> None:
 
     print(f"## Bunny reconstruction from the merged scans — {datetime.date.today().isoformat()}\n")
     print(
-        f"Machine: {cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}, "
-        f"scipy {scipy.__version__}, scikit-image {skimage.__version__}, Open3D {open3d.__version__}. "
+        f"Machine: {machine()}, scipy {scipy.__version__}, scikit-image {skimage.__version__}, "
+        f"Open3D {open3d.__version__}. "
         f"Input: {len(points)} points (10 scans of bun.conf, merged). Distances in mm to bun_zipper.ply.\n"
     )
     print(

@@ -1,7 +1,12 @@
-"""Boundary checks shared by the public functions of ``fusion``: one dtype policy, clear messages."""
+"""Boundary checks shared by the public functions of ``fusion`` and ``ingest``: one dtype policy, clear messages.
+
+Every check returns the value in its checked type or raises ValueError naming the parameter. Rigid poses and
+quaternions are checked in ``fusion.poses``.
+"""
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import numpy as np
@@ -13,12 +18,17 @@ FloatArray = NDArray[np.float64]
 _PSD_TOLERANCE = 1e-9
 
 
-def as_points(points: ArrayLike, *, name: str = "points", min_count: int = 1) -> FloatArray:
-    """Return ``points`` as a C-contiguous float64 (N, d) array with d >= 2, or raise ValueError."""
+def as_points(points: ArrayLike, *, name: str = "points", min_count: int = 1, dim: int | None = None) -> FloatArray:
+    """Return ``points`` as a C-contiguous float64 (N, d) array with d >= 2 (d = ``dim`` when given), or raise
+    ValueError. With ``dim`` given, an empty 1-D array is read as no points."""
     try:
         arr = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric (N, d) array: {exc}") from None
+        raise ValueError(f"{name} must be a numeric (N, {dim or 'd'}) array: {exc}") from None
+    if dim is not None and arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, dim)
+    if dim is not None and (arr.ndim != 2 or arr.shape[1] != dim):
+        raise ValueError(f"{name} must have shape (N, {dim}), got {arr.shape}")
     if arr.ndim != 2:
         raise ValueError(f"{name} must have shape (N, d), got an array of shape {arr.shape}")
     if arr.shape[1] < 2:
@@ -71,10 +81,48 @@ def as_positive_float(value: object, *, name: str) -> float:
     return out
 
 
-def as_positive_int(value: object, *, name: str) -> int:
-    """Return ``value`` as an int >= 1, or raise ValueError."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+def as_non_negative_float(value: object, *, name: str) -> float:
+    """Return ``value`` as a finite float >= 0, or raise ValueError."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0 <= float(value) < math.inf):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def as_fraction(value: object, *, name: str, allow_zero: bool = True) -> float:
+    """Return ``value`` as a float in [0, 1] (in (0, 1] unless ``allow_zero``), or raise ValueError."""
+    interval = "[0, 1]" if allow_zero else "(0, 1]"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a number in {interval}, got {value!r}")
+    out = float(value)
+    if not (0.0 <= out <= 1.0) or (out == 0.0 and not allow_zero):
+        raise ValueError(f"{name} must be in {interval}, got {value!r}")
+    return out
+
+
+def as_positive_int(value: object, *, name: str, at_most: int | None = None) -> int:
+    """Return ``value`` as an int >= 1 (and <= ``at_most`` when given), or raise ValueError."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if int(value) < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if at_most is not None and int(value) > at_most:
+        raise ValueError(f"{name} must be at most {at_most}, got {value!r}")
     return int(value)
+
+
+def as_non_negative_int(value: object, *, name: str) -> int:
+    """Return ``value`` as an int >= 0, or raise ValueError."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    return int(value)
+
+
+def as_weights(weights: ArrayLike, *, count: int, name: str = "weights") -> FloatArray:
+    """Return per-sample weights as a float64 (count,) array, finite and >= 0, or raise ValueError."""
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric ({count},) array: {exc}") from None
+    if w.shape != (count,):
+        raise ValueError(f"{name} must have shape ({count},), one per sample, got {w.shape}")
+    if not np.isfinite(w).all() or (w < 0).any():
+        raise ValueError(f"{name} must be finite and >= 0")
+    return w

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion import _cells
+from fusion._validation import as_non_negative_int, as_positive_int
 
 FloatArray = NDArray[np.float64]
 Tile = tuple[int, int, int]
@@ -159,7 +160,7 @@ def merge_tables(tables: Sequence[CellTable]) -> CellTable:
 
 def tiles_of(table: CellTable, *, tile_cells: int) -> NDArray[np.int64]:
     """(N, 3) tile coordinates of the cells: voxel coordinates floor-divided by ``tile_cells``."""
-    return np.floor_divide(table.voxels, _tile_cells(tile_cells))
+    return np.floor_divide(table.voxels, as_positive_int(tile_cells, name="tile_cells"))
 
 
 def split_by_tile(table: CellTable, *, tile_cells: int) -> dict[Tile, CellTable]:
@@ -177,9 +178,8 @@ def split_by_tile(table: CellTable, *, tile_cells: int) -> dict[Tile, CellTable]
 
 def tile_box(tile: Tile, *, tile_cells: int, halo: int = 0) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """(lower, upper) voxel coordinates, inclusive, of a tile grown by ``halo`` cells on every side."""
-    edge = _tile_cells(tile_cells)
-    if halo < 0:
-        raise ValueError(f"halo must be >= 0 cells, got {halo}")
+    edge = as_positive_int(tile_cells, name="tile_cells")
+    halo = as_non_negative_int(halo, name="halo")
     lower = np.asarray(tile, np.int64) * edge - halo
     return lower, lower + edge - 1 + 2 * halo
 
@@ -196,10 +196,3 @@ def neighbour_tiles(tile: Tile, *, reach: int = 1) -> list[Tile]:
     """The tiles within ``reach`` tiles of ``tile`` along every axis, itself included."""
     span = range(-reach, reach + 1)
     return [(tile[0] + dx, tile[1] + dy, tile[2] + dz) for dx in span for dy in span for dz in span]
-
-
-def _tile_cells(tile_cells: int) -> int:
-    edge = int(tile_cells)
-    if edge != tile_cells or edge < 1:
-        raise ValueError(f"tile_cells must be a positive integer, got {tile_cells!r}")
-    return edge

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fusion._validation import as_points, as_positive_float
+from fusion._validation import as_points, as_positive_float, as_weights
 from fusion.local_fits import LocalFits
 from fusion.maps import likelihood_map
 
@@ -47,7 +47,7 @@ def surface_likelihood(
         if faces is not None:
             raise ValueError("give faces (a mesh) or weights (surface samples), not both")
         points = as_points(surface, name="surface")
-        w = _as_weights(weights, len(points))
+        w = as_weights(weights, count=len(points))
     else:
         points, w = surface_quadrature(surface, faces=faces, closed=closed, step=_step(fits, step))
     if points.shape[1] != fits.dim:
@@ -126,18 +126,6 @@ def _step(fits: LocalFits, step: float | None) -> float:
     if not len(positive):
         raise ValueError("the fits have no positive kernel width; give step")
     return 0.25 * float(np.median(positive))
-
-
-def _as_weights(weights: ArrayLike, count: int) -> FloatArray:
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"weights must be a numeric (M,) array: {exc}") from None
-    if w.shape != (count,):
-        raise ValueError(f"weights must have shape ({count},) to match the surface samples, got {w.shape}")
-    if not np.isfinite(w).all() or (w < 0).any():
-        raise ValueError("weights must be finite and >= 0")
-    return w
 
 
 def _as_faces(faces: ArrayLike, count: int) -> IntArray:

@@ -24,13 +24,27 @@ from fusion._validation import as_covariances, as_points, as_positive_float, as_
 
 FloatArray = NDArray[np.float64]
 
-DEFAULT_CUTOFF = 3.0
+DEFAULT_CUTOFF = 3.0  # neighbourhoods end at cutoff * h, where exp(-(d/h)^2) = e^-9 ~ 1.2e-4
 # Rows per neighbourhood chunk: bounds the (chunk, K, d) work arrays to a few tens of MB.
 _CHUNK_ROWS = 16384
 
 
+class PointRows:
+    """``count`` N and ``dim`` d of an object holding (N, d) ``points``: the fits of one point set."""
+
+    points: FloatArray
+
+    @property
+    def count(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.points.shape[1])
+
+
 @dataclass(frozen=True, eq=False)
-class LocalFits:
+class LocalFits(PointRows):
     """Per-point local fits of a point set in R^d (arrays of N rows).
 
     Attributes
@@ -61,14 +75,6 @@ class LocalFits:
     scale: float
     k: int
     cutoff: float
-
-    @property
-    def count(self) -> int:
-        return int(self.points.shape[0])
-
-    @property
-    def dim(self) -> int:
-        return int(self.points.shape[1])
 
     @property
     def nbytes(self) -> int:

@@ -71,14 +71,8 @@ def confidence_map(fits: LocalFits, x: ArrayLike) -> FloatArray:
     E[phi_i(|x - p_i - xi|)] = det(I + 2 Omega_i / sigma_i^2)^(-1/2) exp(-r^T (sigma_i^2 I / 2 + Omega_i)^-1 r / 2)
     with r = x - p_i, and lambda_i from C-bar^xi_i (Eq. 8).
 
-    Parameters
-    ----------
-    fits : LocalFits from :func:`fusion.analyze`.
-    x : (M, d) query points.
-
-    Returns
-    -------
-    (M,) non-negative values.
+    Parameters and result as in :func:`likelihood_map`: ``fits`` from :func:`fusion.analyze`, ``x`` (M, d)
+    query points; (M,) non-negative values.
     """
     return evaluate_maps(fits, x, likelihood=False, confidence=True)[1]
 

@@ -23,14 +23,13 @@ from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from fusion._linalg import smallest_eigenpairs
-from fusion._validation import as_covariances, as_points, as_positive_float, as_positive_int
+from fusion._validation import as_covariances, as_points, as_positive_float, as_positive_int, as_weights
 from fusion.fused_cloud import REFERENCE_VARIANCE, CloudSnapshot, FusedCloud
-from fusion.local_fits import analyze
+from fusion.local_fits import DEFAULT_CUTOFF, analyze
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-DEFAULT_CUTOFF = 3.0  # neighbourhoods end at cutoff * h, where exp(-(d/h)^2) = e^-9 ~ 1.2e-4
 _CHUNK_ROWS = 8192
 _CHUNK_PAIRS = 4_000_000  # sample pairs per wls_project chunk: ~100 MB of work arrays
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -67,9 +66,7 @@ def _check_scans(scans: Sequence[tuple[ArrayLike, ArrayLike | None]]) -> list[tu
     for index, scan in enumerate(scans):
         if len(scan) != 2:
             raise ValueError(f"scan {index} must be a (points, covariances) pair, got {len(scan)} items")
-        pts = as_points(scan[0], name=f"points of scan {index}")
-        if pts.shape[1] != 3:
-            raise ValueError(f"points of scan {index} must have shape (N, 3), got {pts.shape}")
+        pts = as_points(scan[0], name=f"points of scan {index}", dim=3)
         cov = None if scan[1] is None else as_covariances(scan[1], count=len(pts), dim=3)
         checked.append((pts, cov))
     if len({cov is None for _, cov in checked}) > 1:
@@ -247,14 +244,7 @@ def wls_project(
 
 
 def _as_weights(weights: ArrayLike, count: int) -> FloatArray:
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"weights must be a numeric (N,) array: {exc}") from None
-    if w.shape != (count,):
-        raise ValueError(f"weights must have shape ({count},) to match samples, got {w.shape}")
-    if not np.isfinite(w).all() or (w < 0).any():
-        raise ValueError("weights must be finite and >= 0")
+    w = as_weights(weights, count=count)
     if not (w > 0).any():
         raise ValueError("weights are all zero: no sample defines the surface")
     return w

@@ -37,9 +37,8 @@ O(candidates) for the regions and for matching ids (by voxel key).
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -47,7 +46,7 @@ from numba import njit, prange
 from numpy.typing import NDArray
 
 from fusion import _cells
-from fusion._validation import as_positive_float, as_positive_int
+from fusion._validation import as_fraction, as_non_negative_int, as_positive_float, as_positive_int
 from fusion.fused_cloud import CloudSnapshot
 
 FloatArray = NDArray[np.float64]
@@ -126,12 +125,11 @@ def low_confidence_regions(
     """
     if not isinstance(snapshot, CloudSnapshot):
         raise ValueError(f"snapshot must be a CloudSnapshot, got {type(snapshot).__name__}")
-    threshold = _unit_float(confidence_threshold, "confidence_threshold", allow_zero=True)
-    if isinstance(min_count, bool) or not isinstance(min_count, numbers.Integral) or int(min_count) < 0:
-        raise ValueError(f"min_count must be a non-negative integer, got {min_count!r}")
+    threshold = as_fraction(confidence_threshold, name="confidence_threshold")
+    min_count = as_non_negative_int(min_count, name="min_count")
     min_cells = as_positive_int(min_cells, name="min_cells")
     standoff = as_positive_float(standoff_m, name="standoff_m")
-    overlap = _unit_float(match_overlap, "match_overlap", allow_zero=False)
+    overlap = as_fraction(match_overlap, name="match_overlap", allow_zero=False)
     tile = None if max_extent_m is None else as_positive_float(max_extent_m, name="max_extent_m")
     prior = _as_regions(previous)
 
@@ -166,16 +164,6 @@ def low_confidence_regions(
 
 
 # --- validation ----------------------------------------------------------------------------------------------------
-
-
-def _unit_float(value: object, name: str, *, allow_zero: bool) -> float:
-    interval = "[0, 1]" if allow_zero else "(0, 1]"
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a number in {interval}, got {value!r}")
-    out = float(value)
-    if not (0.0 <= out <= 1.0) or (out == 0.0 and not allow_zero):
-        raise ValueError(f"{name} must be in {interval}, got {value!r}")
-    return out
 
 
 def _as_regions(previous: Sequence[Region] | None) -> list[Region]:
@@ -221,6 +209,10 @@ class _Found:
     @property
     def first_key(self) -> int:
         return int(self.keys.min())
+
+
+# What a _Found passes on to its Region unchanged: every field but the standoff.
+_MEASURED = tuple(f.name for f in fields(_Found) if f.name != "standoff")
 
 
 def _readonly(array: NDArray[Any]) -> NDArray[Any]:
@@ -336,24 +328,8 @@ def _assign_ids(found: list[_Found], previous: list[Region], overlap: float) -> 
         for array in (region.centroid, region.bbox_min, region.bbox_max, region.normal):
             _readonly(array)
         position = _readonly(region.centroid + region.standoff * region.normal)
-        out.append(
-            Region(
-                id=region_id,
-                kind=region.kind,
-                centroid=region.centroid,
-                bbox_min=region.bbox_min,
-                bbox_max=region.bbox_max,
-                cell_count=region.cell_count,
-                area_m2=region.area_m2,
-                mean_confidence=region.mean_confidence,
-                normal=region.normal,
-                next_view_position=position,
-                next_view_target=region.centroid,
-                gain=region.gain,
-                cells=region.cells,
-                keys=region.keys,
-            )
-        )
+        measured = {name: getattr(region, name) for name in _MEASURED}
+        out.append(Region(id=region_id, next_view_position=position, next_view_target=region.centroid, **measured))
     return out
 
 

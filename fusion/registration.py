@@ -13,8 +13,6 @@ ValueError.
 
 from __future__ import annotations
 
-import math
-import numbers
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +20,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fusion._validation import as_positive_float, as_positive_int
+from fusion._validation import (
+    as_fraction,
+    as_non_negative_float,
+    as_non_negative_int,
+    as_points,
+    as_positive_float,
+    as_positive_int,
+)
 from fusion.fused_cloud import CloudSnapshot
 from fusion.poses import check_rigid, orthonormalised, rigid_transform
 
@@ -108,15 +113,13 @@ def register_frame(
     max_correspondence = as_positive_float(max_correspondence_m, name="max_correspondence_m")
     rmse_bound = RMSE_PER_CORRESPONDENCE * max_correspondence if max_rmse_m is None else max_rmse_m
     max_rmse = as_positive_float(rmse_bound, name="max_rmse_m")
-    downsample = _non_negative(
+    downsample = as_non_negative_float(
         DOWNSAMPLE_PER_CORRESPONDENCE * max_correspondence if voxel_downsample_m is None else voxel_downsample_m,
-        "voxel_downsample_m",
+        name="voxel_downsample_m",
     )
-    fitness_bound = _non_negative(min_fitness, "min_fitness")
-    if fitness_bound > 1.0:
-        raise ValueError(f"min_fitness must lie in [0, 1], got {min_fitness}")
+    fitness_bound = as_fraction(min_fitness, name="min_fitness")
     iterations = as_positive_int(max_iterations, name="max_iterations")
-    target_bound = int(_non_negative(min_target_points, "min_target_points", integer=True))
+    target_bound = as_non_negative_int(min_target_points, name="min_target_points")
 
     import open3d as o3d  # lazily: fusion's top level must not load open3d
 
@@ -219,23 +222,4 @@ def _target_arrays(target: Any) -> tuple[FloatArray, FloatArray, float | None]:
 
 def _finite_array(values: ArrayLike, name: str) -> FloatArray:
     """A new C-contiguous float64 (N, 3) array (Open3D needs writable memory), or ValueError naming it."""
-    try:
-        array = np.array(values, dtype=np.float64, order="C")
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric (N, 3) array: {exc}") from None
-    if array.ndim == 1 and array.size == 0:
-        array = array.reshape(0, 3)
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        raise ValueError(f"{name} contains NaN or inf in {int(bad.sum())} row(s), first at row {int(np.argmax(bad))}")
-    return array
-
-
-def _non_negative(value: object, name: str, *, integer: bool = False) -> float:
-    """``value`` as a finite float >= 0 (an integer when ``integer``), or ValueError."""
-    kind = numbers.Integral if integer else numbers.Real
-    if isinstance(value, bool) or not isinstance(value, kind) or not math.isfinite(float(value)) or value < 0:
-        raise ValueError(f"{name} must be a finite {'integer' if integer else 'number'} >= 0, got {value!r}")
-    return float(value)
+    return as_points(values, name=name, min_count=0, dim=3).copy()

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from fusion._linalg import smallest_eigenpairs
 from fusion._validation import as_points, as_positive_float, as_positive_int
-from fusion.local_fits import DEFAULT_CUTOFF, LocalFits, _accumulate_chunk, _expected_support
+from fusion.local_fits import DEFAULT_CUTOFF, LocalFits, PointRows, _accumulate_chunk, _expected_support
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -64,7 +64,7 @@ class ResamplingResult:
         return sum(s.refitted for s in self.steps)
 
 
-class IncrementalFits:
+class IncrementalFits(PointRows):
     """Local fits (Eqs. 3, 11, Sec. 3.2) of a changing point set, refitted only where a batch changed them.
 
     ``apply(remove=..., insert=...)`` removes rows and appends points, then recomputes eta_i, sigma_i, C_i,
@@ -99,13 +99,6 @@ class IncrementalFits:
         self._refit_spacing(np.arange(n))
         self._refit_covariance(np.arange(n))
 
-    @property
-    def count(self) -> int:
-        return int(self.points.shape[0])
-
-    @property
-    def dim(self) -> int:
-        return int(self.points.shape[1])
 
     @property
     def spacing(self) -> FloatArray:

@@ -23,6 +23,8 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion._validation import as_positive_float
+
 FloatArray = NDArray[np.float64]
 
 # Stereo defaults. The matching error of a semi-global matcher with sub-pixel interpolation is of the
@@ -53,13 +55,6 @@ class NoiseModel(Protocol):
     def to_dict(self) -> dict[str, Any]: ...
 
 
-def _positive(name: str, value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return value
-
-
 @dataclass(frozen=True)
 class StereoNoise:
     """Passive or active stereo: depth from disparity, z = f b / d.
@@ -77,9 +72,9 @@ class StereoNoise:
     sigma_pixel_px: float = DEFAULT_STEREO_PIXEL_SIGMA_PX
 
     def __post_init__(self) -> None:
-        _positive("baseline_m", self.baseline_m)
-        _positive("sigma_disparity_px", self.sigma_disparity_px)
-        _positive("sigma_pixel_px", self.sigma_pixel_px)
+        as_positive_float(self.baseline_m, name="baseline_m")
+        as_positive_float(self.sigma_disparity_px, name="sigma_disparity_px")
+        as_positive_float(self.sigma_pixel_px, name="sigma_pixel_px")
 
     @classmethod
     def from_stereo_settings(
@@ -95,7 +90,7 @@ class StereoNoise:
         if subpixel and not 3 <= int(fractional_bits) <= 5:
             raise ValueError(f"subpixel fractional bits must be 3, 4 or 5 (DepthAI's range), got {fractional_bits}")
         step = 2.0 ** -int(fractional_bits) if subpixel else 1.0
-        sigma_d = math.sqrt(_positive("sigma_matching_px", sigma_matching_px) ** 2 + step**2 / 12.0)
+        sigma_d = math.sqrt(as_positive_float(sigma_matching_px, name="sigma_matching_px") ** 2 + step**2 / 12.0)
         return cls(baseline_m=baseline_m, sigma_disparity_px=sigma_d, sigma_pixel_px=sigma_pixel_px)
 
     def sigmas(
@@ -164,8 +159,8 @@ class LaserNoise:
     sigma_lateral_m: float
 
     def __post_init__(self) -> None:
-        _positive("sigma_axial_m", self.sigma_axial_m)
-        _positive("sigma_lateral_m", self.sigma_lateral_m)
+        as_positive_float(self.sigma_axial_m, name="sigma_axial_m")
+        as_positive_float(self.sigma_lateral_m, name="sigma_lateral_m")
 
     def sigmas(
         self, *, depth: FloatArray, incidence: FloatArray | None, focal_px: float | None

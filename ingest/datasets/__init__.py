@@ -12,13 +12,57 @@ built, so errors come before the first frame, and reads images or scans lazily w
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ingest.errors import DatasetError
+from fusion._validation import as_non_negative_int, as_positive_int
+from ingest.errors import DatasetError, FrameError
+from ingest.frames import DepthFrame
+from ingest.images import depth_units_to_metres, read_depth_png
+from ingest.noise import NoiseModel
 
 FloatArray = NDArray[np.float64]
+EntryT = TypeVar("EntryT")
+
+
+class Selection(Generic[EntryT]):
+    """Base of the adapters: the entries (frames or scans) chosen when the adapter was built, in order."""
+
+    _entries: list[EntryT]
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+def depth_png_frame(
+    path: Path,
+    *,
+    metres_per_unit: float,
+    K: FloatArray,
+    pose: FloatArray | None,
+    timestamp: float,
+    seq: int,
+    sensor_id: str,
+    noise: NoiseModel,
+    intrinsics_from: str,
+) -> DepthFrame:
+    """A DepthFrame of a 16-bit depth PNG (K and pose copied); DatasetError naming the file and where K came from
+    (``intrinsics_from``) when the frame is inconsistent, e.g. intrinsics for another image size."""
+    depth = depth_units_to_metres(read_depth_png(path), metres_per_unit=metres_per_unit)
+    try:
+        return DepthFrame(
+            depth=depth,
+            K=K.copy(),
+            pose=None if pose is None else pose.copy(),
+            timestamp=timestamp,
+            seq=seq,
+            sensor_id=sensor_id,
+            noise=noise,
+        )
+    except FrameError as exc:
+        raise DatasetError(f"{path}: {exc} ({intrinsics_from})") from None
 
 
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:
@@ -45,10 +89,9 @@ def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:
 
 def check_selection(every: int, limit: int | None) -> None:
     """Validate the ``every`` / ``limit`` options shared by the adapters."""
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise ValueError(f"every must be a positive integer, got {every!r}")
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
-        raise ValueError(f"limit must be a non-negative integer or None, got {limit!r}")
+    as_positive_int(every, name="every")
+    if limit is not None:
+        as_non_negative_int(limit, name="limit")
 
 
 def check_folder(path: str | Path) -> Path:

@@ -15,10 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fusion.poses import check_rigid
-from ingest.datasets import FloatArray, check_folder, check_selection, read_matrix
-from ingest.errors import DatasetError, FrameError
+from ingest.datasets import FloatArray, Selection, check_folder, check_selection, depth_png_frame, read_matrix
+from ingest.errors import DatasetError
 from ingest.frames import DepthFrame
-from ingest.images import depth_units_to_metres, read_depth_png
 from ingest.noise import NoiseModel, StructuredLightNoise
 
 SENSOR_ID = "7scenes-kinect"
@@ -36,7 +35,7 @@ class _Entry:
     pose: FloatArray
 
 
-class SevenScenesFrames:
+class SevenScenesFrames(Selection[_Entry]):
     """Re-iterable DepthFrames of a 7-Scenes folder, in frame-number order.
 
     Built eagerly: intrinsics and every selected pose file are parsed (DatasetError naming the file when one
@@ -62,9 +61,6 @@ class SevenScenesFrames:
             for number, digits, depth_path in numbered[::every][:limit]
         ]
 
-    def __len__(self) -> int:
-        return len(self._entries)
-
     @property
     def frame_numbers(self) -> list[int]:
         """Numbers (from the file names) of the frames this iterable yields, in order."""
@@ -72,21 +68,17 @@ class SevenScenesFrames:
 
     def __iter__(self) -> Iterator[DepthFrame]:
         for entry in self._entries:
-            depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=METRES_PER_UNIT)
-            try:
-                yield DepthFrame(
-                    depth=depth,
-                    K=self.K.copy(),
-                    pose=entry.pose.copy(),
-                    timestamp=entry.number / FRAME_RATE_HZ,
-                    seq=entry.number,
-                    sensor_id=SENSOR_ID,
-                    noise=self.noise,
-                )
-            except FrameError as exc:
-                raise DatasetError(
-                    f"{entry.depth_path}: {exc} (intrinsics from {self.path / INTRINSICS_FILE})"
-                ) from None
+            yield depth_png_frame(
+                entry.depth_path,
+                metres_per_unit=METRES_PER_UNIT,
+                K=self.K,
+                pose=entry.pose,
+                timestamp=entry.number / FRAME_RATE_HZ,
+                seq=entry.number,
+                sensor_id=SENSOR_ID,
+                noise=self.noise,
+                intrinsics_from=f"intrinsics from {self.path / INTRINSICS_FILE}",
+            )
 
 
 def read_intrinsics(path: Path) -> FloatArray:

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.poses import rigid_transform, rotation_from_quaternion
-from ingest.datasets import FloatArray, check_folder, check_selection
+from ingest.datasets import FloatArray, Selection, check_folder, check_selection
 from ingest.errors import DatasetError
 from ingest.frames import PointSetFrame
 from ingest.noise import LaserNoise
@@ -72,7 +72,7 @@ def find_conf(folder: Path) -> Path | None:
     return None
 
 
-class StanfordScans:
+class StanfordScans(Selection[_Scan]):
     """Re-iterable PointSetFrames, one per ``bmesh`` line of a Stanford ``.conf``, in the file's order.
 
     Built eagerly: the .conf is parsed and every PLY it names must exist (DatasetError naming the conf line
@@ -103,18 +103,15 @@ class StanfordScans:
                 raise DatasetError(f"{self.path}: no *.conf file with 'bmesh' lines (Stanford scan layout)")
             conf_path = found
         self.conf_path = conf_path
-        self._scans = read_conf(conf_path)[::every][:limit]
-
-    def __len__(self) -> int:
-        return len(self._scans)
+        self._entries = read_conf(conf_path)[::every][:limit]
 
     @property
     def names(self) -> list[str]:
         """File names of the scans this iterable yields, in order."""
-        return [scan.name for scan in self._scans]
+        return [scan.name for scan in self._entries]
 
     def __iter__(self) -> Iterator[PointSetFrame]:
-        for index, scan in enumerate(self._scans):
+        for index, scan in enumerate(self._entries):
             points = read_ply_points(scan.ply_path)
             yield PointSetFrame(
                 points=points,

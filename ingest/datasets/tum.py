@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ingest.datasets import FloatArray, check_folder, check_selection
-from ingest.errors import DatasetError, FrameError
+from fusion._validation import as_non_negative_float
+from ingest.datasets import FloatArray, Selection, check_folder, check_selection, depth_png_frame
+from ingest.errors import DatasetError
 from ingest.frames import DepthFrame
-from ingest.images import depth_units_to_metres, read_depth_png
 from ingest.noise import NoiseModel, StructuredLightNoise
 from ingest.trajectories import LINE_FORMAT, data_lines, read_tum_trajectory
 
@@ -64,7 +64,7 @@ def default_intrinsics(folder: Path) -> tuple[float, float, float, float]:
     return PRIMESENSE_DEFAULT_INTRINSICS
 
 
-class TumFrames:
+class TumFrames(Selection[_Entry]):
     """Re-iterable DepthFrames of a TUM RGB-D folder, in timestamp order.
 
     Built eagerly: the depth list and groundtruth.txt are parsed and associated (DatasetError naming the file
@@ -83,11 +83,7 @@ class TumFrames:
         limit: int | None = None,
     ) -> None:
         check_selection(every, limit)
-        window = float(max_time_difference)
-        if not (math.isfinite(window) and window >= 0):
-            raise ValueError(
-                f"max_time_difference must be a non-negative number of seconds, got {max_time_difference!r}"
-            )
+        window = as_non_negative_float(max_time_difference, name="max_time_difference")
         self.path = check_folder(path)
         self.intrinsics = _intrinsics(self.path if intrinsics is None else intrinsics)
         fx, fy, cx, cy = self.intrinsics
@@ -111,9 +107,6 @@ class TumFrames:
                 continue
             self._entries.append(_Entry(index, timestamp, depth_path, poses[nearest]))
 
-    def __len__(self) -> int:
-        return len(self._entries)
-
     @property
     def timestamps(self) -> list[float]:
         """Timestamps (s since the Unix epoch) of the frames this iterable yields, in order."""
@@ -121,19 +114,17 @@ class TumFrames:
 
     def __iter__(self) -> Iterator[DepthFrame]:
         for entry in self._entries:
-            depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=1.0 / UNITS_PER_METRE)
-            try:
-                yield DepthFrame(
-                    depth=depth,
-                    K=self.K.copy(),
-                    pose=None if entry.pose is None else entry.pose.copy(),
-                    timestamp=entry.timestamp,
-                    seq=entry.index,
-                    sensor_id=SENSOR_ID,
-                    noise=self.noise,
-                )
-            except FrameError as exc:
-                raise DatasetError(f"{entry.depth_path}: {exc} (intrinsics {self.intrinsics})") from None
+            yield depth_png_frame(
+                entry.depth_path,
+                metres_per_unit=1.0 / UNITS_PER_METRE,
+                K=self.K,
+                pose=entry.pose,
+                timestamp=entry.timestamp,
+                seq=entry.index,
+                sensor_id=SENSOR_ID,
+                noise=self.noise,
+                intrinsics_from=f"intrinsics {self.intrinsics}",
+            )
 
 
 def _intrinsics(source: Path | Sequence[float]) -> tuple[float, float, float, float]:

@@ -26,6 +26,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion._validation import as_non_negative_int, as_positive_float, as_positive_int
 from ingest.backprojection import pixel_rays
 from ingest.frames import DepthFrame
 from ingest.noise import LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise
@@ -315,23 +316,6 @@ def noise_model(noise: NoiseModel | str) -> NoiseModel:
 MAX_FRAMES = 100_000  # the orbit's poses are made up front: (frames, 4, 4) float64, 12.8 MB at this bound
 
 
-def _positive_int(name: str, value: object, *, at_most: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if at_most is not None and value > at_most:
-        raise ValueError(f"{name} must be at most {at_most}, got {value!r}")
-    return int(value)
-
-
-def _positive_float(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    number = float(value)
-    if not (math.isfinite(number) and number > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return number
-
-
 class SyntheticSource:
     """Iterable of ``frames`` DepthFrames of one scene; iterating again yields the same frames (same seed).
 
@@ -424,16 +408,14 @@ def open_synthetic(
     """
     if scene not in SCENE_NAMES:
         raise ValueError(f"unknown synthetic scene {scene!r}; known: {', '.join(SCENE_NAMES)}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     return SyntheticSource(
         scene_name=scene,
-        frames=_positive_int("frames", frames, at_most=MAX_FRAMES),
-        width=_positive_int("width", width),
-        height=_positive_int("height", height),
-        focal_px=_positive_float("focal_px", focal_px),
+        frames=as_positive_int(frames, name="frames", at_most=MAX_FRAMES),
+        width=as_positive_int(width, name="width"),
+        height=as_positive_int(height, name="height"),
+        focal_px=as_positive_float(focal_px, name="focal_px"),
         noise=noise_model(noise),
-        seed=int(seed),
+        seed=as_non_negative_int(seed, name="seed"),
         noise_free=bool(noise_free),
-        fps=_positive_float("fps", fps),
+        fps=as_positive_float(fps, name="fps"),
     )
