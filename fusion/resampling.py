@@ -99,7 +99,6 @@ class IncrementalFits(PointRows):
         self._refit_spacing(np.arange(n))
         self._refit_covariance(np.arange(n))
 
-
     @property
     def spacing(self) -> FloatArray:
         """eta_i (N,), as :func:`fusion.estimate_spacing` computes it."""
