@@ -11,6 +11,7 @@ built, so errors come before the first frame, and reads images or scans lazily w
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Generic, TypeVar
 
@@ -19,21 +20,30 @@ from numpy.typing import NDArray
 
 from fusion._validation import as_non_negative_int, as_positive_int
 from ingest.errors import DatasetError, FrameError
-from ingest.frames import DepthFrame
+from ingest.frames import DepthFrame, PointSetFrame
 from ingest.images import depth_units_to_metres, read_depth_png
 from ingest.noise import NoiseModel
 
 FloatArray = NDArray[np.float64]
 EntryT = TypeVar("EntryT")
+FrameT = TypeVar("FrameT", DepthFrame, PointSetFrame)
 
 
-class Selection(Generic[EntryT]):
-    """Base of the adapters: the entries (frames or scans) chosen when the adapter was built, in order."""
+class Selection(Generic[EntryT, FrameT]):
+    """Base of the adapters: the entries (frames or scans) chosen when the adapter was built, read in order
+    by ``_read`` (index in the selection, entry) while iterating."""
 
     _entries: list[EntryT]
 
     def __len__(self) -> int:
         return len(self._entries)
+
+    def __iter__(self) -> Iterator[FrameT]:
+        for index, entry in enumerate(self._entries):
+            yield self._read(index, entry)
+
+    def _read(self, index: int, entry: EntryT) -> FrameT:
+        raise NotImplementedError
 
 
 def depth_png_frame(

@@ -10,7 +10,6 @@ github.com/andyzeng/tsdf-fusion-python.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,7 +34,7 @@ class _Entry:
     pose: FloatArray
 
 
-class SevenScenesFrames(Selection[_Entry]):
+class SevenScenesFrames(Selection[_Entry, DepthFrame]):
     """Re-iterable DepthFrames of a 7-Scenes folder, in frame-number order.
 
     Built eagerly: intrinsics and every selected pose file are parsed (DatasetError naming the file when one
@@ -66,19 +65,18 @@ class SevenScenesFrames(Selection[_Entry]):
         """Numbers (from the file names) of the frames this iterable yields, in order."""
         return [entry.number for entry in self._entries]
 
-    def __iter__(self) -> Iterator[DepthFrame]:
-        for entry in self._entries:
-            yield depth_png_frame(
-                entry.depth_path,
-                metres_per_unit=METRES_PER_UNIT,
-                K=self.K,
-                pose=entry.pose,
-                timestamp=entry.number / FRAME_RATE_HZ,
-                seq=entry.number,
-                sensor_id=SENSOR_ID,
-                noise=self.noise,
-                intrinsics_from=f"intrinsics from {self.path / INTRINSICS_FILE}",
-            )
+    def _read(self, index: int, entry: _Entry) -> DepthFrame:
+        return depth_png_frame(
+            entry.depth_path,
+            metres_per_unit=METRES_PER_UNIT,
+            K=self.K,
+            pose=entry.pose,
+            timestamp=entry.number / FRAME_RATE_HZ,
+            seq=entry.number,
+            sensor_id=SENSOR_ID,
+            noise=self.noise,
+            intrinsics_from=f"intrinsics from {self.path / INTRINSICS_FILE}",
+        )
 
 
 def read_intrinsics(path: Path) -> FloatArray:

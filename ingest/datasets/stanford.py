@@ -24,7 +24,6 @@ stage increment ``echo_lgincr`` of the scan headers). Override with ``sigma_axia
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,7 +71,7 @@ def find_conf(folder: Path) -> Path | None:
     return None
 
 
-class StanfordScans(Selection[_Scan]):
+class StanfordScans(Selection[_Scan, PointSetFrame]):
     """Re-iterable PointSetFrames, one per ``bmesh`` line of a Stanford ``.conf``, in the file's order.
 
     Built eagerly: the .conf is parsed and every PLY it names must exist (DatasetError naming the conf line
@@ -110,18 +109,17 @@ class StanfordScans(Selection[_Scan]):
         """File names of the scans this iterable yields, in order."""
         return [scan.name for scan in self._entries]
 
-    def __iter__(self) -> Iterator[PointSetFrame]:
-        for index, scan in enumerate(self._entries):
-            points = read_ply_points(scan.ply_path)
-            yield PointSetFrame(
-                points=points,
-                view_directions=np.tile(np.array(VIEW_DIRECTION), (len(points), 1)),
-                pose=scan.pose.copy(),
-                timestamp=float(index),
-                seq=index,
-                sensor_id=SENSOR_ID,
-                noise=self.noise,
-            )
+    def _read(self, index: int, entry: _Scan) -> PointSetFrame:
+        points = read_ply_points(entry.ply_path)
+        return PointSetFrame(
+            points=points,
+            view_directions=np.tile(np.array(VIEW_DIRECTION), (len(points), 1)),
+            pose=entry.pose.copy(),
+            timestamp=float(index),
+            seq=index,
+            sensor_id=SENSOR_ID,
+            noise=self.noise,
+        )
 
 
 def read_conf(path: Path) -> list[_Scan]:

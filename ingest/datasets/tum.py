@@ -19,7 +19,7 @@ as TUM recommends for the pre-registered depth images (undistorting them is not 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,7 +64,7 @@ def default_intrinsics(folder: Path) -> tuple[float, float, float, float]:
     return PRIMESENSE_DEFAULT_INTRINSICS
 
 
-class TumFrames(Selection[_Entry]):
+class TumFrames(Selection[_Entry, DepthFrame]):
     """Re-iterable DepthFrames of a TUM RGB-D folder, in timestamp order.
 
     Built eagerly: the depth list and groundtruth.txt are parsed and associated (DatasetError naming the file
@@ -112,19 +112,18 @@ class TumFrames(Selection[_Entry]):
         """Timestamps (s since the Unix epoch) of the frames this iterable yields, in order."""
         return [entry.timestamp for entry in self._entries]
 
-    def __iter__(self) -> Iterator[DepthFrame]:
-        for entry in self._entries:
-            yield depth_png_frame(
-                entry.depth_path,
-                metres_per_unit=1.0 / UNITS_PER_METRE,
-                K=self.K,
-                pose=entry.pose,
-                timestamp=entry.timestamp,
-                seq=entry.index,
-                sensor_id=SENSOR_ID,
-                noise=self.noise,
-                intrinsics_from=f"intrinsics {self.intrinsics}",
-            )
+    def _read(self, index: int, entry: _Entry) -> DepthFrame:
+        return depth_png_frame(
+            entry.depth_path,
+            metres_per_unit=1.0 / UNITS_PER_METRE,
+            K=self.K,
+            pose=entry.pose,
+            timestamp=entry.timestamp,
+            seq=entry.index,
+            sensor_id=SENSOR_ID,
+            noise=self.noise,
+            intrinsics_from=f"intrinsics {self.intrinsics}",
+        )
 
 
 def _intrinsics(source: Path | Sequence[float]) -> tuple[float, float, float, float]:
