@@ -38,7 +38,7 @@ O(candidates) for the regions and for matching ids (by voxel key).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -46,6 +46,7 @@ from numba import njit, prange
 from numpy.typing import NDArray
 
 from fusion import _cells
+from fusion._cells import _bucket  # murmur3's finaliser: the fused cloud's hash, for the tables here too
 from fusion._validation import as_fraction, as_non_negative_int, as_positive_float, as_positive_int
 from fusion.fused_cloud import CloudSnapshot
 
@@ -152,14 +153,14 @@ def low_confidence_regions(
     candidates = np.flatnonzero(flags)
     parents = _components(candidates, flags, masks, base, near)
     cells = order[candidates].astype(np.int64)
-    found: list[_Found] = []
+    found: list[Region] = []
     for bit, kind in ((_UNCERTAIN, "uncertain"), (_SPARSE, "sparse")):
         labels, n_labels = _labels(candidates, flags, parents[bit - 1], bit)
         if tile is not None:
             labels, n_labels = _split_into_tiles(labels, positions[cells], tile)
         stats, members, offsets = _component_stats(labels, n_labels, cells, positions, normals, fidelity, variation, h)
         found += _regions_of_kind(kind, stats, members, offsets, min_cells, standoff, snapshot.keys)
-    found.sort(key=lambda r: (-r.gain, KINDS.index(r.kind), r.first_key))
+    found.sort(key=lambda r: (-r.gain, KINDS.index(r.kind), int(r.keys.min())))
     return _assign_ids(found, prior, overlap)
 
 
@@ -187,32 +188,6 @@ def _check_key_layout(keys: NDArray[np.int64]) -> None:
 
 
 # --- regions and ids -----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class _Found:
-    """A region before its id is known."""
-
-    kind: str
-    centroid: FloatArray
-    bbox_min: FloatArray
-    bbox_max: FloatArray
-    cell_count: int
-    area_m2: float
-    mean_confidence: float
-    normal: FloatArray
-    gain: float
-    cells: IntArray
-    keys: IntArray
-    standoff: float
-
-    @property
-    def first_key(self) -> int:
-        return int(self.keys.min())
-
-
-# What a _Found passes on to its Region unchanged: every field but the standoff.
-_MEASURED = tuple(f.name for f in fields(_Found) if f.name != "standoff")
 
 
 def _readonly(array: NDArray[Any]) -> NDArray[Any]:
@@ -277,39 +252,42 @@ def _regions_of_kind(
     min_cells: int,
     standoff: float,
     keys: NDArray[np.int64],
-) -> list[_Found]:
-    """Regions of the components with >= min_cells cells; stats (L, 16) as ``_component_stats`` gives them."""
+) -> list[Region]:
+    """Regions of the components with >= min_cells cells, their ids not yet assigned (-1); stats (L, 16) as
+    ``_component_stats`` gives them."""
     counts = np.diff(offsets)
-    out: list[_Found] = []
+    out: list[Region] = []
     for label in np.flatnonzero(counts >= min_cells):
         row = stats[label]
         count = int(counts[label])
         cells = _readonly(members[offsets[label] : offsets[label + 1]].copy())
-        centroid = row[0:3] / count
-        normal = row[12:15].copy()
+        centroid = _readonly(row[0:3] / count)
+        normal = _readonly(row[12:15].copy())
         area = float(row[10])
         mean_confidence = float(row[11] / count)
         gain = area * (1.0 - mean_confidence) if kind == "uncertain" else area
         out.append(
-            _Found(
+            Region(
+                id=-1,
                 kind=kind,
                 centroid=centroid,
-                bbox_min=row[4:7].copy(),
-                bbox_max=row[7:10].copy(),
+                bbox_min=_readonly(row[4:7].copy()),
+                bbox_max=_readonly(row[7:10].copy()),
                 cell_count=count,
                 area_m2=area,
                 mean_confidence=mean_confidence,
                 normal=normal,
+                next_view_position=_readonly(centroid + standoff * normal),
+                next_view_target=centroid,
                 gain=float(gain),
                 cells=cells,
                 keys=_readonly(keys[cells]),
-                standoff=standoff,
             )
         )
     return out
 
 
-def _assign_ids(found: list[_Found], previous: list[Region], overlap: float) -> list[Region]:
+def _assign_ids(found: list[Region], previous: list[Region], overlap: float) -> list[Region]:
     """Regions in the order of ``found``, with ids carried over from ``previous`` where they overlap enough."""
     ids: list[int | None] = [None] * len(found)
     for kind in KINDS:
@@ -325,15 +303,11 @@ def _assign_ids(found: list[_Found], previous: list[Region], overlap: float) -> 
         region_id = ids[k]
         if region_id is None:
             region_id, fresh = fresh, fresh + 1
-        for array in (region.centroid, region.bbox_min, region.bbox_max, region.normal):
-            _readonly(array)
-        position = _readonly(region.centroid + region.standoff * region.normal)
-        measured = {name: getattr(region, name) for name in _MEASURED}
-        out.append(Region(id=region_id, next_view_position=position, next_view_target=region.centroid, **measured))
+        out.append(replace(region, id=region_id))
     return out
 
 
-def _matches(new: list[_Found], old: list[Region], overlap: float) -> list[tuple[int, int]]:
+def _matches(new: list[Region], old: list[Region], overlap: float) -> list[tuple[int, int]]:
     """One-to-one (new, old) pairs sharing >= overlap * min(sizes) voxel keys, greedily by shared keys.
 
     new is in rank order, so ties in shared keys go to the better-ranked new region, then to the earlier old one.
@@ -466,16 +440,6 @@ def _spread3(v: np.int64) -> np.uint64:
     x = (x | (x << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
     x = (x | (x << np.uint64(2))) & np.uint64(0x1249249249249249)
     return x
-
-
-@njit(cache=True, inline="always")
-def _bucket(key: np.int64, mask: np.int64) -> np.int64:
-    """Bucket of a block key: the murmur3 finaliser, so that every coordinate reaches the low bits."""
-    x = np.uint64(key)
-    x ^= x >> np.uint64(33)
-    x *= np.uint64(0xFF51AFD7ED558CCD)
-    x ^= x >> np.uint64(33)
-    return np.int64(x & np.uint64(mask))
 
 
 @njit(cache=True)
