@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _modules_after_import(statement: str) -> set[str]:
@@ -21,3 +25,20 @@ def test_fusion_imports_neither_open3d_fastapi_nor_depthai() -> None:
 def test_ingest_does_not_import_service() -> None:
     loaded = _modules_after_import("import ingest, ingest.ply, ingest.sample_data")
     assert "service" not in loaded
+
+
+def test_imports_go_one_way_in_every_module_even_lazily() -> None:
+    """service -> ingest -> fusion: no module of fusion names ingest or service, none of ingest names service."""
+    wrong: list[str] = []
+    for package, forbidden in (("fusion", {"ingest", "service"}), ("ingest", {"service"})):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.Import):
+                    names = [alias.name for alias in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                else:
+                    continue
+                where = f"{path.relative_to(ROOT)}:{node.lineno}"
+                wrong += [f"{where} imports {name}" for name in names if name.split(".")[0] in forbidden]
+    assert not wrong, wrong
