@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fusion._validation import as_points
 from fusion.fused_cloud import CloudSnapshot, sym6_to_matrices
 from fusion.grids import SampledMaps, grid_points, plane_points
 from fusion.local_fits import DEFAULT_CUTOFF, LocalFits
@@ -68,9 +69,7 @@ def cloud_maps(snapshot: CloudSnapshot, queries: ArrayLike, *, noise: bool = Fal
 
     As in the paper, larger C_P means LESS confidence.
     """
-    x = np.asarray(queries, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 3 or not np.isfinite(x).all():
-        raise ValueError(f"queries must be a finite (M, 3) array, got shape {x.shape}")
+    x = as_points(queries, name="queries", min_count=0, dim=3)
     if len(x) == 0 or len(snapshot) == 0:
         return np.zeros(len(x)), np.zeros(len(x))
     cells = cells_near(snapshot, x.min(axis=0), x.max(axis=0), noise=noise)

@@ -10,6 +10,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion._validation import as_positive_int
 from ingest._kernels import backproject_rays, incidence_angles
 from ingest.errors import FrameError
 from ingest.frames import DepthFrame, Frame, PointSetFrame
@@ -79,8 +80,7 @@ def frame_to_points(
         return _point_set_to_points(frame)
     if not isinstance(frame, DepthFrame):
         raise TypeError(f"frame_to_points needs a DepthFrame or PointSetFrame, got {type(frame).__name__}")
-    if not (isinstance(stride, int) and stride >= 1):
-        raise ValueError(f"stride must be a positive integer, got {stride!r}")
+    stride = as_positive_int(stride, name="stride")
     if not (0 <= min_depth_m < max_depth_m):
         raise ValueError(f"need 0 <= min_depth_m < max_depth_m, got {min_depth_m} and {max_depth_m}")
 

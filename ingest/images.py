@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
 
+from fusion._validation import as_positive_float
 from ingest.errors import DatasetError
 
 # The raw code Kinect-class sensors write for "saturated / too far"; it becomes +inf, not a distance.
@@ -95,9 +96,7 @@ def depth_units_to_metres(raw: NDArray[np.uint16], *, metres_per_unit: float) ->
     if not isinstance(raw, np.ndarray) or raw.dtype != np.uint16 or raw.ndim != 2:
         found = f"{getattr(raw, 'dtype', type(raw).__name__)} {getattr(raw, 'shape', '')}"
         raise ValueError(f"raw depth must be a (H, W) uint16 array, got {found}")
-    scale = float(metres_per_unit)
-    if not (np.isfinite(scale) and scale > 0):
-        raise ValueError(f"metres_per_unit must be a positive finite number, got {metres_per_unit!r}")
+    scale = as_positive_float(metres_per_unit, name="metres_per_unit")
     metres = (raw * scale).astype(np.float32)
     metres[raw == SATURATED_CODE] = np.inf
     return metres
