@@ -126,3 +126,13 @@ def as_weights(weights: ArrayLike, *, count: int, name: str = "weights") -> Floa
     if not np.isfinite(w).all() or (w < 0).any():
         raise ValueError(f"{name} must be finite and >= 0")
     return w
+
+
+def as_faces(faces: ArrayLike, *, vertex_count: int) -> NDArray[np.int64]:
+    """Return triangle faces as an int64 (F, 3) array of indices into ``vertex_count`` vertices, F >= 1, or raise."""
+    tri = np.asarray(faces)
+    if tri.ndim != 2 or tri.shape[1] != 3 or not np.issubdtype(tri.dtype, np.integer):
+        raise ValueError(f"faces must be an integer (F, 3) array, got {tri.dtype} of shape {tri.shape}")
+    if len(tri) == 0 or tri.min() < 0 or tri.max() >= vertex_count:
+        raise ValueError(f"faces must be non-empty and index the {vertex_count} vertices")
+    return tri.astype(np.int64)

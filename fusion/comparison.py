@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fusion._validation import as_points, as_positive_float, as_weights
+from fusion._validation import as_faces, as_points, as_positive_float, as_weights
 from fusion.local_fits import LocalFits
 from fusion.maps import likelihood_map
 
@@ -74,7 +74,7 @@ def surface_quadrature(
         return _polyline_quadrature(verts, closed=closed, step=h)
     if verts.shape[1] != 3:
         raise ValueError(f"mesh vertices must have shape (V, 3), got {verts.shape}")
-    tri = _as_faces(faces, len(verts))
+    tri = as_faces(faces, vertex_count=len(verts))
     return _mesh_quadrature(verts, tri, step=h)
 
 
@@ -126,12 +126,3 @@ def _step(fits: LocalFits, step: float | None) -> float:
     if not len(positive):
         raise ValueError("the fits have no positive kernel width; give step")
     return 0.25 * float(np.median(positive))
-
-
-def _as_faces(faces: ArrayLike, count: int) -> IntArray:
-    tri = np.asarray(faces)
-    if tri.ndim != 2 or tri.shape[1] != 3 or not np.issubdtype(tri.dtype, np.integer):
-        raise ValueError(f"faces must be an integer (F, 3) array, got {tri.dtype} of shape {tri.shape}")
-    if len(tri) == 0 or tri.min() < 0 or tri.max() >= count:
-        raise ValueError(f"faces must be non-empty and index the {count} vertices")
-    return tri.astype(np.int64)

@@ -23,7 +23,7 @@ from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from fusion._linalg import smallest_eigenpairs
-from fusion._validation import as_covariances, as_points, as_positive_float, as_positive_int, as_weights
+from fusion._validation import as_covariances, as_faces, as_points, as_positive_float, as_positive_int, as_weights
 from fusion.fused_cloud import REFERENCE_VARIANCE, CloudSnapshot, FusedCloud
 from fusion.local_fits import DEFAULT_CUTOFF, analyze
 
@@ -312,17 +312,10 @@ def distance_to_mesh(points: ArrayLike, vertices: ArrayLike, faces: ArrayLike, *
     nearest to the point; that is the true distance to the mesh whenever the closest triangle has one of those
     vertices (always the case for points near a reasonably even mesh), and an upper bound otherwise.
     """
-    pts = as_points(points, name="points", min_count=0)
-    verts = as_points(vertices, name="vertices")
+    pts = as_points(points, name="points", min_count=0, dim=3)
+    verts = as_points(vertices, name="vertices", dim=3)
     candidates = as_positive_int(candidates, name="candidates")
-    tri = np.asarray(faces)
-    if tri.ndim != 2 or tri.shape[1] != 3 or not np.issubdtype(tri.dtype, np.integer):
-        raise ValueError(f"faces must be an integer (F, 3) array, got {tri.dtype} of shape {tri.shape}")
-    if pts.shape[1] != 3 or verts.shape[1] != 3:
-        raise ValueError("points and vertices must be 3D")
-    if len(tri) == 0 or tri.min() < 0 or tri.max() >= len(verts):
-        raise ValueError(f"faces must be non-empty and index the {len(verts)} vertices")
-    tri = tri.astype(np.int64)
+    tri = as_faces(faces, vertex_count=len(verts))
     # Vertex -> incident faces, padded with -1 to the largest valence.
     order = np.argsort(tri.ravel(), kind="stable")
     vertex_of = tri.ravel()[order]
