@@ -13,12 +13,14 @@ off by default.
 
 from __future__ import annotations
 
+from typing import Unpack
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusion._validation import as_points
 from fusion.fused_cloud import CloudSnapshot, sym6_to_matrices
-from fusion.grids import SampledMaps, grid_points, plane_points
+from fusion.grids import PlaneSlice, SampledMaps, grid_points, plane_points
 from fusion.local_fits import DEFAULT_CUTOFF, LocalFits
 from fusion.maps import evaluate_maps
 
@@ -93,18 +95,10 @@ def cloud_maps_on_grid(
     return SampledMaps(points=points, likelihood=likelihood.reshape(shape), confidence=confidence.reshape(shape))
 
 
-def cloud_maps_on_plane(
-    snapshot: CloudSnapshot,
-    *,
-    origin: ArrayLike,
-    normal: ArrayLike,
-    extent: float | tuple[float, float],
-    resolution: int | tuple[int, int],
-    up: ArrayLike | None = None,
-    noise: bool = False,
-) -> SampledMaps:
-    """Both maps of the fused cloud on a plane slice (see fusion.plane_points); arrays are (H, W)."""
-    points = plane_points(origin, normal, extent=extent, resolution=resolution, up=up)
+def cloud_maps_on_plane(snapshot: CloudSnapshot, *, noise: bool = False, **plane: Unpack[PlaneSlice]) -> SampledMaps:
+    """Both maps of the fused cloud on a plane slice (``plane``: the keywords of fusion.plane_points); arrays are
+    (H, W)."""
+    points = plane_points(**plane)
     height, width = points.shape[:2]
     likelihood, confidence = cloud_maps(snapshot, points.reshape(-1, 3), noise=noise)
     return SampledMaps(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NotRequired, TypedDict, Unpack
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -26,6 +27,16 @@ class SampledMaps:
     points: FloatArray
     likelihood: FloatArray
     confidence: FloatArray
+
+
+class PlaneSlice(TypedDict):
+    """Where a plane slice lies, as keywords: those of :func:`plane_points` (``up`` may be left out)."""
+
+    origin: ArrayLike
+    normal: ArrayLike
+    extent: float | tuple[float, float]
+    resolution: int | tuple[int, int]
+    up: NotRequired[ArrayLike | None]
 
 
 def grid_points(lower: ArrayLike, upper: ArrayLike, resolution: int | Sequence[int]) -> FloatArray:
@@ -90,20 +101,12 @@ def maps_on_grid(
     return _sample(fits, pts)
 
 
-def maps_on_plane(
-    fits: LocalFits,
-    *,
-    origin: ArrayLike,
-    normal: ArrayLike,
-    extent: float | tuple[float, float],
-    resolution: int | tuple[int, int],
-    up: ArrayLike | None = None,
-) -> SampledMaps:
-    """Both maps on a plane slice through a 3D cloud (see :func:`plane_points`); arrays are (H, W)."""
+def maps_on_plane(fits: LocalFits, **plane: Unpack[PlaneSlice]) -> SampledMaps:
+    """Both maps on a plane slice through a 3D cloud (``plane``: the keywords of :func:`plane_points`); arrays
+    are (H, W)."""
     if fits.dim != 3:
         raise ValueError(f"plane slices need 3D fits, these are {fits.dim}-dimensional")
-    pts = plane_points(origin, normal, extent=extent, resolution=resolution, up=up)
-    return _sample(fits, pts)
+    return _sample(fits, plane_points(**plane))
 
 
 def _sample(fits: LocalFits, pts: FloatArray) -> SampledMaps:
