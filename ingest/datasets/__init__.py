@@ -12,8 +12,9 @@ built, so errors come before the first frame, and reads images or scans lazily w
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Generic, TypeVar
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,33 +47,43 @@ class Selection(Generic[EntryT, FrameT]):
         raise NotImplementedError
 
 
-def depth_png_frame(
-    path: Path,
-    *,
-    metres_per_unit: float,
-    K: FloatArray,
-    pose: FloatArray | None,
-    timestamp: float,
-    seq: int,
-    sensor_id: str,
-    noise: NoiseModel,
-    intrinsics_from: str,
-) -> DepthFrame:
-    """A DepthFrame of a 16-bit depth PNG (K and pose copied); DatasetError naming the file and where K came from
-    (``intrinsics_from``) when the frame is inconsistent, e.g. intrinsics for another image size."""
-    depth = depth_units_to_metres(read_depth_png(path), metres_per_unit=metres_per_unit)
-    try:
-        return DepthFrame(
-            depth=depth,
-            K=K.copy(),
-            pose=None if pose is None else pose.copy(),
-            timestamp=timestamp,
-            seq=seq,
-            sensor_id=sensor_id,
-            noise=noise,
-        )
-    except FrameError as exc:
-        raise DatasetError(f"{path}: {exc} ({intrinsics_from})") from None
+@dataclass(frozen=True)
+class DepthEntry:
+    """One depth image of a dataset: its sequence number, time (s), PNG and T_world_camera (or None)."""
+
+    seq: int
+    timestamp: float
+    depth_path: Path
+    pose: FloatArray | None
+
+
+class DepthPngFrames(Selection[DepthEntry, DepthFrame]):
+    """Base of the adapters whose frames are 16-bit depth PNGs of one pinhole camera (K, noise, sensor_id,
+    ``metres_per_unit`` per depth code); ``intrinsics_from`` says where K came from, for error messages."""
+
+    K: FloatArray
+    noise: NoiseModel
+    sensor_id: ClassVar[str]
+    metres_per_unit: ClassVar[float]
+
+    @property
+    def intrinsics_from(self) -> str:
+        raise NotImplementedError
+
+    def _read(self, index: int, entry: DepthEntry) -> DepthFrame:
+        depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=self.metres_per_unit)
+        try:
+            return DepthFrame(
+                depth=depth,
+                K=self.K.copy(),
+                pose=None if entry.pose is None else entry.pose.copy(),
+                timestamp=entry.timestamp,
+                seq=entry.seq,
+                sensor_id=self.sensor_id,
+                noise=self.noise,
+            )
+        except FrameError as exc:
+            raise DatasetError(f"{entry.depth_path}: {exc} ({self.intrinsics_from})") from None
 
 
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:

@@ -10,13 +10,11 @@ github.com/andyzeng/tsdf-fusion-python.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 from fusion.poses import check_rigid
-from ingest.datasets import FloatArray, Selection, check_folder, check_selection, depth_png_frame, read_matrix
+from ingest.datasets import DepthEntry, DepthPngFrames, FloatArray, check_folder, check_selection, read_matrix
 from ingest.errors import DatasetError
-from ingest.frames import DepthFrame
 from ingest.noise import NoiseModel, StructuredLightNoise
 
 SENSOR_ID = "7scenes-kinect"
@@ -27,20 +25,16 @@ DEPTH_PATTERN = "frame-*.depth.png"
 _DEPTH_NAME = re.compile(r"^frame-(\d+)\.depth\.png$")
 
 
-@dataclass(frozen=True)
-class _Entry:
-    number: int
-    depth_path: Path
-    pose: FloatArray
-
-
-class SevenScenesFrames(Selection[_Entry, DepthFrame]):
+class SevenScenesFrames(DepthPngFrames):
     """Re-iterable DepthFrames of a 7-Scenes folder, in frame-number order.
 
     Built eagerly: intrinsics and every selected pose file are parsed (DatasetError naming the file when one
     is missing or malformed). Depth PNGs are read while iterating. ``every`` keeps every n-th frame of the
     sorted list, ``limit`` caps how many frames are yielded.
     """
+
+    sensor_id = SENSOR_ID
+    metres_per_unit = METRES_PER_UNIT
 
     def __init__(self, path: str | Path, *, every: int = 1, limit: int | None = None) -> None:
         check_selection(every, limit)
@@ -56,27 +50,18 @@ class SevenScenesFrames(Selection[_Entry, DepthFrame]):
             raise DatasetError(f"{self.path}: no {DEPTH_PATTERN} files (7-Scenes layout)")
         numbered.sort()
         self._entries = [
-            _Entry(number, depth_path, read_pose(self.path / f"frame-{digits}.pose.txt"))
+            DepthEntry(number, number / FRAME_RATE_HZ, depth_path, read_pose(self.path / f"frame-{digits}.pose.txt"))
             for number, digits, depth_path in numbered[::every][:limit]
         ]
 
     @property
     def frame_numbers(self) -> list[int]:
         """Numbers (from the file names) of the frames this iterable yields, in order."""
-        return [entry.number for entry in self._entries]
+        return [entry.seq for entry in self._entries]
 
-    def _read(self, index: int, entry: _Entry) -> DepthFrame:
-        return depth_png_frame(
-            entry.depth_path,
-            metres_per_unit=METRES_PER_UNIT,
-            K=self.K,
-            pose=entry.pose,
-            timestamp=entry.number / FRAME_RATE_HZ,
-            seq=entry.number,
-            sensor_id=SENSOR_ID,
-            noise=self.noise,
-            intrinsics_from=f"intrinsics from {self.path / INTRINSICS_FILE}",
-        )
+    @property
+    def intrinsics_from(self) -> str:
+        return f"intrinsics from {self.path / INTRINSICS_FILE}"
 
 
 def read_intrinsics(path: Path) -> FloatArray:

@@ -20,15 +20,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from fusion._validation import as_non_negative_float
-from ingest.datasets import FloatArray, Selection, check_folder, check_selection, depth_png_frame
+from ingest.datasets import DepthEntry, DepthPngFrames, FloatArray, check_folder, check_selection
 from ingest.errors import DatasetError
-from ingest.frames import DepthFrame
 from ingest.noise import NoiseModel, StructuredLightNoise
 from ingest.trajectories import LINE_FORMAT, data_lines, read_tum_trajectory
 
@@ -47,14 +45,6 @@ DEPTH_LIST = "depth.txt"
 GROUNDTRUTH = "groundtruth.txt"
 
 
-@dataclass(frozen=True)
-class _Entry:
-    index: int
-    timestamp: float
-    depth_path: Path
-    pose: FloatArray | None
-
-
 def default_intrinsics(folder: Path) -> tuple[float, float, float, float]:
     """TUM's calibration for the sensor named in the folder name (freiburg1/2/3), else the PrimeSense default."""
     name = folder.resolve().name.lower()
@@ -64,7 +54,7 @@ def default_intrinsics(folder: Path) -> tuple[float, float, float, float]:
     return PRIMESENSE_DEFAULT_INTRINSICS
 
 
-class TumFrames(Selection[_Entry, DepthFrame]):
+class TumFrames(DepthPngFrames):
     """Re-iterable DepthFrames of a TUM RGB-D folder, in timestamp order.
 
     Built eagerly: the depth list and groundtruth.txt are parsed and associated (DatasetError naming the file
@@ -72,6 +62,9 @@ class TumFrames(Selection[_Entry, DepthFrame]):
     frame; ``limit`` caps the frames yielded. ``skipped_without_pose``: frames dropped for lack of a pose
     within ``max_time_difference`` seconds (among those considered before ``limit`` was reached).
     """
+
+    sensor_id = SENSOR_ID
+    metres_per_unit = 1.0 / UNITS_PER_METRE
 
     def __init__(
         self,
@@ -93,9 +86,9 @@ class TumFrames(Selection[_Entry, DepthFrame]):
         groundtruth_path = self.path / GROUNDTRUTH
         self.has_groundtruth = groundtruth_path.is_file()
         self.skipped_without_pose = 0
-        self._entries: list[_Entry] = []
+        self._entries: list[DepthEntry] = []
         if not self.has_groundtruth:
-            self._entries = [_Entry(i, t, p, None) for i, t, p in depth_frames[:limit]]
+            self._entries = [DepthEntry(i, t, p, None) for i, t, p in depth_frames[:limit]]
             return
         times, poses = read_groundtruth(groundtruth_path)
         for index, timestamp, depth_path in depth_frames:
@@ -105,25 +98,16 @@ class TumFrames(Selection[_Entry, DepthFrame]):
             if abs(times[nearest] - timestamp) > window:
                 self.skipped_without_pose += 1
                 continue
-            self._entries.append(_Entry(index, timestamp, depth_path, poses[nearest]))
+            self._entries.append(DepthEntry(index, timestamp, depth_path, poses[nearest]))
 
     @property
     def timestamps(self) -> list[float]:
         """Timestamps (s since the Unix epoch) of the frames this iterable yields, in order."""
         return [entry.timestamp for entry in self._entries]
 
-    def _read(self, index: int, entry: _Entry) -> DepthFrame:
-        return depth_png_frame(
-            entry.depth_path,
-            metres_per_unit=1.0 / UNITS_PER_METRE,
-            K=self.K,
-            pose=entry.pose,
-            timestamp=entry.timestamp,
-            seq=entry.index,
-            sensor_id=SENSOR_ID,
-            noise=self.noise,
-            intrinsics_from=f"intrinsics {self.intrinsics}",
-        )
+    @property
+    def intrinsics_from(self) -> str:
+        return f"intrinsics {self.intrinsics}"
 
 
 def _intrinsics(source: Path | Sequence[float]) -> tuple[float, float, float, float]:
