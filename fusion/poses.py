@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
 
@@ -93,9 +92,13 @@ def rotation_from_quaternion(
     quaternion: ArrayLike, where: str = "quaternion", *, error: type[ValueError] = ValueError
 ) -> FloatArray:
     """Rotation matrices (3, 3) or (N, 3, 3) of scalar-last quaternions (4,) or (N, 4), normalised first."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial costs a second that frame checks need not
+
     return np.asarray(Rotation.from_quat(unit_quaternion(quaternion, where, error=error)).as_matrix())
 
 
 def quaternion_from_rotation(rotation: ArrayLike) -> FloatArray:
     """Unit scalar-last quaternion (4,) of a (3, 3) rotation, taken through ``nearest_rotation`` first."""
+    from scipy.spatial.transform import Rotation
+
     return np.asarray(Rotation.from_matrix(nearest_rotation(rotation)).as_quat())

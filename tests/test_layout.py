@@ -10,14 +10,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _modules_after_import(statement: str) -> set[str]:
+def _modules_after_import(statement: str, *, top_level: bool = True) -> set[str]:
     code = f"import sys; {statement}; print('\\n'.join(sorted(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
-    return {name.split(".")[0] for name in out.split()}
+    return {name.split(".")[0] if top_level else name for name in out.split()}
 
 
 def test_fusion_imports_neither_open3d_fastapi_nor_depthai() -> None:
-    loaded = _modules_after_import("import fusion, fusion.reference")
+    # fusion loads its public names on first use: touch them all.
+    loaded = _modules_after_import("import fusion, fusion.reference; [getattr(fusion, n) for n in fusion.__all__]")
     assert "numpy" in loaded and "scipy" in loaded
     assert not loaded & {"open3d", "fastapi", "depthai", "ingest", "service", "matplotlib", "uvicorn"}
 
@@ -25,6 +26,13 @@ def test_fusion_imports_neither_open3d_fastapi_nor_depthai() -> None:
 def test_ingest_does_not_import_service() -> None:
     loaded = _modules_after_import("import ingest, ingest.ply, ingest.sample_data")
     assert "service" not in loaded
+
+
+def test_ingest_loads_only_the_fusion_modules_it_uses() -> None:
+    loaded = _modules_after_import("import ingest", top_level=False)
+    fusion_modules = {name for name in loaded if name.split(".")[0] == "fusion"}
+    assert fusion_modules == {"fusion", "fusion._validation", "fusion.poses"}
+    assert "scipy.spatial" not in loaded  # rotations from quaternions load it when first asked for
 
 
 def test_imports_go_one_way_in_every_module_even_lazily() -> None:
