@@ -10,6 +10,8 @@ comparison by L(S) (Sec. 6), and reconstruction by geodesic active contours on F
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the names as mypy sees them; at run time __getattr__ loads each from its module
@@ -80,12 +82,26 @@ __all__ = sorted(_HOME_OF)
 
 
 def __getattr__(name: str) -> Any:
-    module = _HOME_OF.get(name)
-    if module is None:
+    home = _HOME_OF.get(name)
+    if home is None:
         raise AttributeError(f"module 'fusion' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+    module = importlib.import_module(home)
+    for public in _HOMES[home]:
+        globals()[public] = getattr(module, public)
+    return globals()[name]
+
+
+class _Package(types.ModuleType):
+    """fusion itself. The import system binds each loaded submodule on its package, and one submodule shares
+    its name with a public function (fusion.cloud_maps): the function keeps the name, as when it was imported
+    eagerly; the module stays in sys.modules."""
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if not (isinstance(value, types.ModuleType) and name in _HOME_OF):
+            super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __dir__() -> list[str]:

@@ -50,3 +50,14 @@ def test_imports_go_one_way_in_every_module_even_lazily() -> None:
                 where = f"{path.relative_to(ROOT)}:{node.lineno}"
                 wrong += [f"{where} imports {name}" for name in names if name.split(".")[0] in forbidden]
     assert not wrong, wrong
+
+
+def test_fusion_cloud_maps_is_the_function_whichever_import_comes_first() -> None:
+    for statement in (
+        "import fusion; fusion.snapshot_fits",
+        "import fusion.cloud_maps; import fusion",
+        "from fusion.cloud_maps import snapshot_fits; import fusion",
+    ):
+        code = f"{statement}; print(type(fusion.cloud_maps).__name__, fusion.cloud_maps.__module__)"
+        out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+        assert out.split() == ["function", "fusion.cloud_maps"], statement
