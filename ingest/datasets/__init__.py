@@ -62,13 +62,10 @@ class DepthPngFrames(Selection[DepthEntry, DepthFrame]):
     ``metres_per_unit`` per depth code); ``intrinsics_from`` says where K came from, for error messages."""
 
     K: FloatArray
+    intrinsics_from: str
     noise: NoiseModel
     sensor_id: ClassVar[str]
     metres_per_unit: ClassVar[float]
-
-    @property
-    def intrinsics_from(self) -> str:
-        raise NotImplementedError
 
     def _read(self, index: int, entry: DepthEntry) -> DepthFrame:
         depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=self.metres_per_unit)

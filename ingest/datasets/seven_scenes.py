@@ -40,6 +40,7 @@ class SevenScenesFrames(DepthPngFrames):
         check_selection(every, limit)
         self.path = check_folder(path)
         self.K = read_intrinsics(self.path / INTRINSICS_FILE)
+        self.intrinsics_from = f"intrinsics from {self.path / INTRINSICS_FILE}"
         self.noise: NoiseModel = StructuredLightNoise()
         numbered: list[tuple[int, str, Path]] = []
         for depth_path in self.path.glob(DEPTH_PATTERN):
@@ -58,10 +59,6 @@ class SevenScenesFrames(DepthPngFrames):
     def frame_numbers(self) -> list[int]:
         """Numbers (from the file names) of the frames this iterable yields, in order."""
         return [entry.seq for entry in self._entries]
-
-    @property
-    def intrinsics_from(self) -> str:
-        return f"intrinsics from {self.path / INTRINSICS_FILE}"
 
 
 def read_intrinsics(path: Path) -> FloatArray:

@@ -81,6 +81,7 @@ class TumFrames(DepthPngFrames):
         self.intrinsics = _intrinsics(self.path if intrinsics is None else intrinsics)
         fx, fy, cx, cy = self.intrinsics
         self.K: FloatArray = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        self.intrinsics_from = f"intrinsics {self.intrinsics}"
         self.noise: NoiseModel = StructuredLightNoise()
         depth_frames = list_depth_frames(self.path)[::every]
         groundtruth_path = self.path / GROUNDTRUTH
@@ -104,10 +105,6 @@ class TumFrames(DepthPngFrames):
     def timestamps(self) -> list[float]:
         """Timestamps (s since the Unix epoch) of the frames this iterable yields, in order."""
         return [entry.timestamp for entry in self._entries]
-
-    @property
-    def intrinsics_from(self) -> str:
-        return f"intrinsics {self.intrinsics}"
 
 
 def _intrinsics(source: Path | Sequence[float]) -> tuple[float, float, float, float]:
