@@ -13,8 +13,6 @@ ValueError.
 
 from __future__ import annotations
 
-import math
-import numbers
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -22,8 +20,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fusion._validation import as_positive_float, as_positive_int
-from fusion.fused_cloud import CloudSnapshot, _as_rigid
+from fusion._validation import (
+    as_fraction,
+    as_non_negative_float,
+    as_non_negative_int,
+    as_points,
+    as_positive_float,
+    as_positive_int,
+)
+from fusion.fused_cloud import CloudSnapshot
+from fusion.poses import check_rigid, orthonormalised, rigid_transform
 
 FloatArray = NDArray[np.float64]
 
@@ -64,15 +70,6 @@ class RegistrationResult:
     seconds: float
 
 
-def rigid_inverse(transform: ArrayLike) -> FloatArray:
-    """Inverse of a rigid (4, 4) transform, [R t; 0 1]^-1 = [R^T -R^T t; 0 1]; ValueError if not rigid."""
-    rotation, translation = _as_rigid(transform)
-    inverse = np.eye(4)
-    inverse[:3, :3] = rotation.T
-    inverse[:3, 3] = -rotation.T @ translation
-    return inverse
-
-
 def register_frame(
     target: CloudSnapshot | tuple[ArrayLike, ArrayLike],
     points_sensor: ArrayLike,
@@ -105,9 +102,9 @@ def register_frame(
     start = time.perf_counter()
     positions, normals, voxel_size = _target_arrays(target)
     source = _finite_array(points_sensor, "points_sensor")
-    rotation, translation = _as_rigid(initial_pose)
-    initial = np.eye(4)
-    initial[:3, :3], initial[:3, 3] = rotation, translation
+    given = check_rigid(initial_pose, "initial_pose")
+    rotation, translation = given[:3, :3], given[:3, 3]
+    initial = rigid_transform(rotation, translation)
 
     if max_correspondence_m is None:
         if voxel_size is None:
@@ -116,15 +113,13 @@ def register_frame(
     max_correspondence = as_positive_float(max_correspondence_m, name="max_correspondence_m")
     rmse_bound = RMSE_PER_CORRESPONDENCE * max_correspondence if max_rmse_m is None else max_rmse_m
     max_rmse = as_positive_float(rmse_bound, name="max_rmse_m")
-    downsample = _non_negative(
+    downsample = as_non_negative_float(
         DOWNSAMPLE_PER_CORRESPONDENCE * max_correspondence if voxel_downsample_m is None else voxel_downsample_m,
-        "voxel_downsample_m",
+        name="voxel_downsample_m",
     )
-    fitness_bound = _non_negative(min_fitness, "min_fitness")
-    if fitness_bound > 1.0:
-        raise ValueError(f"min_fitness must lie in [0, 1], got {min_fitness}")
+    fitness_bound = as_fraction(min_fitness, name="min_fitness")
     iterations = as_positive_int(max_iterations, name="max_iterations")
-    target_bound = int(_non_negative(min_target_points, "min_target_points", integer=True))
+    target_bound = as_non_negative_int(min_target_points, name="min_target_points")
 
     import open3d as o3d  # lazily: fusion's top level must not load open3d
 
@@ -164,7 +159,10 @@ def register_frame(
         registration.ICPConvergenceCriteria(max_iteration=iterations),
     )
     fitness, rmse = float(icp.fitness), float(icp.inlier_rmse)
-    pose = _orthonormalised(np.array(icp.transformation, dtype=np.float64))
+    # Snapped to a rotation so that it passes rigid checks when fed back as the next initial pose.
+    pose = np.array(icp.transformation, dtype=np.float64)
+    if np.isfinite(pose).all():
+        pose = orthonormalised(pose)
     failures = []
     if not fitness >= fitness_bound:
         failures.append(f"fitness {fitness:.3f} < min_fitness {fitness_bound:.3f}")
@@ -203,18 +201,6 @@ def _result(
     )
 
 
-def _orthonormalised(pose: FloatArray) -> FloatArray:
-    """``pose`` with its rotation block snapped to the nearest rotation (SVD), so it passes rigid checks when
-    fed back as the next initial pose; non-finite poses are returned as they are."""
-    if not np.isfinite(pose).all():
-        return pose
-    u, _, vt = np.linalg.svd(pose[:3, :3])
-    out = pose.copy()
-    out[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
-
-
 def _target_arrays(target: Any) -> tuple[FloatArray, FloatArray, float | None]:
     """(positions (M, 3), unit normals (M, 3), voxel size or None) of a snapshot or a (positions, normals) pair;
     cells without a unit normal are dropped."""
@@ -236,23 +222,4 @@ def _target_arrays(target: Any) -> tuple[FloatArray, FloatArray, float | None]:
 
 def _finite_array(values: ArrayLike, name: str) -> FloatArray:
     """A new C-contiguous float64 (N, 3) array (Open3D needs writable memory), or ValueError naming it."""
-    try:
-        array = np.array(values, dtype=np.float64, order="C")
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric (N, 3) array: {exc}") from None
-    if array.ndim == 1 and array.size == 0:
-        array = array.reshape(0, 3)
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {array.shape}")
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        raise ValueError(f"{name} contains NaN or inf in {int(bad.sum())} row(s), first at row {int(np.argmax(bad))}")
-    return array
-
-
-def _non_negative(value: object, name: str, *, integer: bool = False) -> float:
-    """``value`` as a finite float >= 0 (an integer when ``integer``), or ValueError."""
-    kind = numbers.Integral if integer else numbers.Real
-    if isinstance(value, bool) or not isinstance(value, kind) or not math.isfinite(float(value)) or value < 0:
-        raise ValueError(f"{name} must be a finite {'integer' if integer else 'number'} >= 0, got {value!r}")
-    return float(value)
+    return as_points(values, name=name, min_count=0, dim=3).copy()

@@ -11,19 +11,76 @@ built, so errors come before the first frame, and reads images or scans lazily w
 
 from __future__ import annotations
 
-import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ingest.errors import DatasetError
+from fusion._validation import as_non_negative_int, as_positive_int
+from ingest.errors import DatasetError, FrameError
+from ingest.frames import DepthFrame, PointSetFrame
+from ingest.images import depth_units_to_metres, read_depth_png
+from ingest.noise import NoiseModel
 
 FloatArray = NDArray[np.float64]
+EntryT = TypeVar("EntryT")
+FrameT = TypeVar("FrameT", DepthFrame, PointSetFrame)
 
-# Rotations read from files must be orthonormal to this tolerance (the one DepthFrame checks: 7-Scenes'
-# KinectFusion poses are orthonormal only to ~4e-4).
-ROTATION_TOLERANCE = 2e-3
+
+class Selection(Generic[EntryT, FrameT]):
+    """Base of the adapters: the entries (frames or scans) chosen when the adapter was built, read in order
+    by ``_read`` (index in the selection, entry) while iterating."""
+
+    _entries: list[EntryT]
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __iter__(self) -> Iterator[FrameT]:
+        for index, entry in enumerate(self._entries):
+            yield self._read(index, entry)
+
+    def _read(self, index: int, entry: EntryT) -> FrameT:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class DepthEntry:
+    """One depth image of a dataset: its sequence number, time (s), PNG and T_world_camera (or None)."""
+
+    seq: int
+    timestamp: float
+    depth_path: Path
+    pose: FloatArray | None
+
+
+class DepthPngFrames(Selection[DepthEntry, DepthFrame]):
+    """Base of the adapters whose frames are 16-bit depth PNGs of one pinhole camera (K, noise, sensor_id,
+    ``metres_per_unit`` per depth code); ``intrinsics_from`` says where K came from, for error messages."""
+
+    K: FloatArray
+    intrinsics_from: str
+    noise: NoiseModel
+    sensor_id: ClassVar[str]
+    metres_per_unit: ClassVar[float]
+
+    def _read(self, index: int, entry: DepthEntry) -> DepthFrame:
+        depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=self.metres_per_unit)
+        try:
+            return DepthFrame(
+                depth=depth,
+                K=self.K.copy(),
+                pose=None if entry.pose is None else entry.pose.copy(),
+                timestamp=entry.timestamp,
+                seq=entry.seq,
+                sensor_id=self.sensor_id,
+                noise=self.noise,
+            )
+        except FrameError as exc:
+            raise DatasetError(f"{entry.depth_path}: {exc} ({self.intrinsics_from})") from None
 
 
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:
@@ -48,46 +105,11 @@ def read_matrix(path: Path, shape: tuple[int, int], what: str) -> FloatArray:
     return matrix
 
 
-def check_rigid_transform(pose: FloatArray, where: str) -> FloatArray:
-    """Return ``pose`` (4, 4) if it is a rigid transform (rotation + translation, last row 0 0 0 1)."""
-    rotation = pose[:3, :3]
-    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0]):
-        raise DatasetError(f"{where}: pose's last row must be 0 0 0 1, got {pose[3].tolist()}")
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(rotation) < 0:
-        raise DatasetError(f"{where}: pose's upper-left 3x3 block is not a rotation matrix")
-    return pose
-
-
-def rotation_from_quaternion(qx: float, qy: float, qz: float, qw: float, where: str) -> FloatArray:
-    """(3, 3) rotation of a scalar-last quaternion, normalised; DatasetError for a zero or non-finite one."""
-    q = np.array([qx, qy, qz, qw], dtype=np.float64)
-    norm = float(np.linalg.norm(q))
-    if not (math.isfinite(norm) and norm > 1e-9):
-        raise DatasetError(f"{where}: quaternion {q.tolist()} is zero or not finite")
-    x, y, z, w = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def rigid_transform(rotation: FloatArray, translation: FloatArray) -> FloatArray:
-    """(4, 4) homogeneous transform from a (3, 3) rotation and a (3,) translation."""
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = translation
-    return pose
-
-
 def check_selection(every: int, limit: int | None) -> None:
     """Validate the ``every`` / ``limit`` options shared by the adapters."""
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise ValueError(f"every must be a positive integer, got {every!r}")
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
-        raise ValueError(f"limit must be a non-negative integer or None, got {limit!r}")
+    as_positive_int(every, name="every")
+    if limit is not None:
+        as_non_negative_int(limit, name="limit")
 
 
 def check_folder(path: str | Path) -> Path:

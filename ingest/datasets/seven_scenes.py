@@ -10,14 +10,11 @@ github.com/andyzeng/tsdf-fusion-python.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-from ingest.datasets import FloatArray, check_folder, check_rigid_transform, check_selection, read_matrix
-from ingest.errors import DatasetError, FrameError
-from ingest.frames import DepthFrame
-from ingest.images import depth_units_to_metres, read_depth_png
+from fusion.poses import check_rigid
+from ingest.datasets import DepthEntry, DepthPngFrames, FloatArray, check_folder, check_selection, read_matrix
+from ingest.errors import DatasetError
 from ingest.noise import NoiseModel, StructuredLightNoise
 
 SENSOR_ID = "7scenes-kinect"
@@ -28,14 +25,7 @@ DEPTH_PATTERN = "frame-*.depth.png"
 _DEPTH_NAME = re.compile(r"^frame-(\d+)\.depth\.png$")
 
 
-@dataclass(frozen=True)
-class _Entry:
-    number: int
-    depth_path: Path
-    pose: FloatArray
-
-
-class SevenScenesFrames:
+class SevenScenesFrames(DepthPngFrames):
     """Re-iterable DepthFrames of a 7-Scenes folder, in frame-number order.
 
     Built eagerly: intrinsics and every selected pose file are parsed (DatasetError naming the file when one
@@ -43,10 +33,14 @@ class SevenScenesFrames:
     sorted list, ``limit`` caps how many frames are yielded.
     """
 
+    sensor_id = SENSOR_ID
+    metres_per_unit = METRES_PER_UNIT
+
     def __init__(self, path: str | Path, *, every: int = 1, limit: int | None = None) -> None:
         check_selection(every, limit)
         self.path = check_folder(path)
         self.K = read_intrinsics(self.path / INTRINSICS_FILE)
+        self.intrinsics_from = f"intrinsics from {self.path / INTRINSICS_FILE}"
         self.noise: NoiseModel = StructuredLightNoise()
         numbered: list[tuple[int, str, Path]] = []
         for depth_path in self.path.glob(DEPTH_PATTERN):
@@ -57,35 +51,14 @@ class SevenScenesFrames:
             raise DatasetError(f"{self.path}: no {DEPTH_PATTERN} files (7-Scenes layout)")
         numbered.sort()
         self._entries = [
-            _Entry(number, depth_path, read_pose(self.path / f"frame-{digits}.pose.txt"))
+            DepthEntry(number, number / FRAME_RATE_HZ, depth_path, read_pose(self.path / f"frame-{digits}.pose.txt"))
             for number, digits, depth_path in numbered[::every][:limit]
         ]
-
-    def __len__(self) -> int:
-        return len(self._entries)
 
     @property
     def frame_numbers(self) -> list[int]:
         """Numbers (from the file names) of the frames this iterable yields, in order."""
-        return [entry.number for entry in self._entries]
-
-    def __iter__(self) -> Iterator[DepthFrame]:
-        for entry in self._entries:
-            depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=METRES_PER_UNIT)
-            try:
-                yield DepthFrame(
-                    depth=depth,
-                    K=self.K.copy(),
-                    pose=entry.pose.copy(),
-                    timestamp=entry.number / FRAME_RATE_HZ,
-                    seq=entry.number,
-                    sensor_id=SENSOR_ID,
-                    noise=self.noise,
-                )
-            except FrameError as exc:
-                raise DatasetError(
-                    f"{entry.depth_path}: {exc} (intrinsics from {self.path / INTRINSICS_FILE})"
-                ) from None
+        return [entry.seq for entry in self._entries]
 
 
 def read_intrinsics(path: Path) -> FloatArray:
@@ -98,4 +71,4 @@ def read_intrinsics(path: Path) -> FloatArray:
 
 def read_pose(path: Path) -> FloatArray:
     """(4, 4) T_world_camera from a 7-Scenes ``frame-NNNNNN.pose.txt``; DatasetError naming the file otherwise."""
-    return check_rigid_transform(read_matrix(path, (4, 4), "pose"), str(path))
+    return check_rigid(read_matrix(path, (4, 4), "pose"), str(path), error=DatasetError)

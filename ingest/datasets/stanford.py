@@ -24,13 +24,13 @@ stage increment ``echo_lgincr`` of the scan headers). Override with ``sigma_axia
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ingest.datasets import FloatArray, check_folder, check_selection, rigid_transform, rotation_from_quaternion
+from fusion.poses import rigid_transform, rotation_from_quaternion
+from ingest.datasets import FloatArray, Selection, check_folder, check_selection
 from ingest.errors import DatasetError
 from ingest.frames import PointSetFrame
 from ingest.noise import LaserNoise
@@ -71,7 +71,7 @@ def find_conf(folder: Path) -> Path | None:
     return None
 
 
-class StanfordScans:
+class StanfordScans(Selection[_Scan, PointSetFrame]):
     """Re-iterable PointSetFrames, one per ``bmesh`` line of a Stanford ``.conf``, in the file's order.
 
     Built eagerly: the .conf is parsed and every PLY it names must exist (DatasetError naming the conf line
@@ -102,28 +102,24 @@ class StanfordScans:
                 raise DatasetError(f"{self.path}: no *.conf file with 'bmesh' lines (Stanford scan layout)")
             conf_path = found
         self.conf_path = conf_path
-        self._scans = read_conf(conf_path)[::every][:limit]
-
-    def __len__(self) -> int:
-        return len(self._scans)
+        self._entries = read_conf(conf_path)[::every][:limit]
 
     @property
     def names(self) -> list[str]:
         """File names of the scans this iterable yields, in order."""
-        return [scan.name for scan in self._scans]
+        return [scan.name for scan in self._entries]
 
-    def __iter__(self) -> Iterator[PointSetFrame]:
-        for index, scan in enumerate(self._scans):
-            points = read_ply_points(scan.ply_path)
-            yield PointSetFrame(
-                points=points,
-                view_directions=np.tile(np.array(VIEW_DIRECTION), (len(points), 1)),
-                pose=scan.pose.copy(),
-                timestamp=float(index),
-                seq=index,
-                sensor_id=SENSOR_ID,
-                noise=self.noise,
-            )
+    def _read(self, index: int, entry: _Scan) -> PointSetFrame:
+        points = read_ply_points(entry.ply_path)
+        return PointSetFrame(
+            points=points,
+            view_directions=np.tile(np.array(VIEW_DIRECTION), (len(points), 1)),
+            pose=entry.pose.copy(),
+            timestamp=float(index),
+            seq=index,
+            sensor_id=SENSOR_ID,
+            noise=self.noise,
+        )
 
 
 def read_conf(path: Path) -> list[_Scan]:
@@ -153,7 +149,7 @@ def read_conf(path: Path) -> list[_Scan]:
         if not ply_path.is_file():
             raise DatasetError(f"{where}: names {words[1]!r}, but {ply_path} does not exist")
         # p_world = R(q)^T p_scan + t (PROVENANCE.md, section 1).
-        rotation = rotation_from_quaternion(qx, qy, qz, qw, where).T
+        rotation = rotation_from_quaternion([qx, qy, qz, qw], where, error=DatasetError).T
         scans.append(_Scan(words[1], ply_path, rigid_transform(rotation, translation)))
     if not scans:
         raise DatasetError(f"{path}: no 'bmesh' lines")

@@ -19,17 +19,16 @@ as TUM recommends for the pre-registered depth images (undistorting them is not 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from ingest.datasets import FloatArray, check_folder, check_selection, rigid_transform, rotation_from_quaternion
-from ingest.errors import DatasetError, FrameError
-from ingest.frames import DepthFrame
-from ingest.images import depth_units_to_metres, read_depth_png
+from fusion._validation import as_non_negative_float
+from ingest.datasets import DepthEntry, DepthPngFrames, FloatArray, check_folder, check_selection
+from ingest.errors import DatasetError
 from ingest.noise import NoiseModel, StructuredLightNoise
+from ingest.trajectories import LINE_FORMAT, data_lines, read_tum_trajectory
 
 SENSOR_ID = "tum-kinect"
 UNITS_PER_METRE = 5000.0
@@ -46,14 +45,6 @@ DEPTH_LIST = "depth.txt"
 GROUNDTRUTH = "groundtruth.txt"
 
 
-@dataclass(frozen=True)
-class _Entry:
-    index: int
-    timestamp: float
-    depth_path: Path
-    pose: FloatArray | None
-
-
 def default_intrinsics(folder: Path) -> tuple[float, float, float, float]:
     """TUM's calibration for the sensor named in the folder name (freiburg1/2/3), else the PrimeSense default."""
     name = folder.resolve().name.lower()
@@ -63,7 +54,7 @@ def default_intrinsics(folder: Path) -> tuple[float, float, float, float]:
     return PRIMESENSE_DEFAULT_INTRINSICS
 
 
-class TumFrames:
+class TumFrames(DepthPngFrames):
     """Re-iterable DepthFrames of a TUM RGB-D folder, in timestamp order.
 
     Built eagerly: the depth list and groundtruth.txt are parsed and associated (DatasetError naming the file
@@ -71,6 +62,9 @@ class TumFrames:
     frame; ``limit`` caps the frames yielded. ``skipped_without_pose``: frames dropped for lack of a pose
     within ``max_time_difference`` seconds (among those considered before ``limit`` was reached).
     """
+
+    sensor_id = SENSOR_ID
+    metres_per_unit = 1.0 / UNITS_PER_METRE
 
     def __init__(
         self,
@@ -82,23 +76,20 @@ class TumFrames:
         limit: int | None = None,
     ) -> None:
         check_selection(every, limit)
-        window = float(max_time_difference)
-        if not (math.isfinite(window) and window >= 0):
-            raise ValueError(
-                f"max_time_difference must be a non-negative number of seconds, got {max_time_difference!r}"
-            )
+        window = as_non_negative_float(max_time_difference, name="max_time_difference")
         self.path = check_folder(path)
         self.intrinsics = _intrinsics(self.path if intrinsics is None else intrinsics)
         fx, fy, cx, cy = self.intrinsics
         self.K: FloatArray = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        self.intrinsics_from = f"intrinsics {self.intrinsics}"
         self.noise: NoiseModel = StructuredLightNoise()
         depth_frames = list_depth_frames(self.path)[::every]
         groundtruth_path = self.path / GROUNDTRUTH
         self.has_groundtruth = groundtruth_path.is_file()
         self.skipped_without_pose = 0
-        self._entries: list[_Entry] = []
+        self._entries: list[DepthEntry] = []
         if not self.has_groundtruth:
-            self._entries = [_Entry(i, t, p, None) for i, t, p in depth_frames[:limit]]
+            self._entries = [DepthEntry(i, t, p, None) for i, t, p in depth_frames[:limit]]
             return
         times, poses = read_groundtruth(groundtruth_path)
         for index, timestamp, depth_path in depth_frames:
@@ -108,31 +99,12 @@ class TumFrames:
             if abs(times[nearest] - timestamp) > window:
                 self.skipped_without_pose += 1
                 continue
-            self._entries.append(_Entry(index, timestamp, depth_path, poses[nearest]))
-
-    def __len__(self) -> int:
-        return len(self._entries)
+            self._entries.append(DepthEntry(index, timestamp, depth_path, poses[nearest]))
 
     @property
     def timestamps(self) -> list[float]:
         """Timestamps (s since the Unix epoch) of the frames this iterable yields, in order."""
         return [entry.timestamp for entry in self._entries]
-
-    def __iter__(self) -> Iterator[DepthFrame]:
-        for entry in self._entries:
-            depth = depth_units_to_metres(read_depth_png(entry.depth_path), metres_per_unit=1.0 / UNITS_PER_METRE)
-            try:
-                yield DepthFrame(
-                    depth=depth,
-                    K=self.K.copy(),
-                    pose=None if entry.pose is None else entry.pose.copy(),
-                    timestamp=entry.timestamp,
-                    seq=entry.index,
-                    sensor_id=SENSOR_ID,
-                    noise=self.noise,
-                )
-            except FrameError as exc:
-                raise DatasetError(f"{entry.depth_path}: {exc} (intrinsics {self.intrinsics})") from None
 
 
 def _intrinsics(source: Path | Sequence[float]) -> tuple[float, float, float, float]:
@@ -154,7 +126,7 @@ def list_depth_frames(folder: Path) -> list[tuple[int, float, Path]]:
     listing = folder / DEPTH_LIST
     frames: list[tuple[float, Path]] = []
     if listing.is_file():
-        for lineno, words in _data_lines(listing):
+        for lineno, words in data_lines(_read_text(listing)):
             if len(words) != 2:
                 raise DatasetError(f"{listing}, line {lineno}: expected 'timestamp filename', got {' '.join(words)!r}")
             timestamp = _timestamp(words[0], f"{listing}, line {lineno}")
@@ -173,25 +145,12 @@ def list_depth_frames(folder: Path) -> list[tuple[int, float, Path]]:
     return [(index, timestamp, depth_path) for index, (timestamp, depth_path) in enumerate(frames)]
 
 
-def read_groundtruth(path: Path) -> tuple[FloatArray, list[FloatArray]]:
-    """Timestamps (M,) sorted ascending and their T_world_camera (4, 4) poses from a TUM groundtruth.txt."""
-    rows: list[tuple[float, FloatArray]] = []
-    for lineno, words in _data_lines(path):
-        where = f"{path}, line {lineno}"
-        if len(words) != 8:
-            raise DatasetError(f"{where}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(words)}")
-        try:
-            values = [float(word) for word in words]
-        except ValueError:
-            raise DatasetError(f"{where}: not a number in {' '.join(words)!r}") from None
-        if not all(math.isfinite(v) for v in values):
-            raise DatasetError(f"{where}: NaN or inf in {' '.join(words)!r}")
-        rotation = rotation_from_quaternion(values[4], values[5], values[6], values[7], where)
-        rows.append((values[0], rigid_transform(rotation, np.array(values[1:4]))))
-    if not rows:
-        raise DatasetError(f"{path}: no poses (expected 'timestamp tx ty tz qx qy qz qw' lines)")
-    rows.sort(key=lambda row: row[0])
-    return np.array([t for t, _ in rows]), [pose for _, pose in rows]
+def read_groundtruth(path: Path) -> tuple[FloatArray, FloatArray]:
+    """Timestamps (M,) sorted ascending and their T_world_camera (M, 4, 4) poses from a TUM groundtruth.txt."""
+    times, poses = read_tum_trajectory(_read_text(path), str(path), error=DatasetError)
+    if not len(times):
+        raise DatasetError(f"{path}: no poses (expected '{LINE_FORMAT}' lines)")
+    return times, poses
 
 
 def _nearest(sorted_times: FloatArray, timestamp: float) -> int:
@@ -214,13 +173,8 @@ def _timestamp(text: str, where: str) -> float:
     return value
 
 
-def _data_lines(path: Path) -> Iterator[tuple[int, list[str]]]:
-    """(1-based line number, words) of the non-blank, non-comment lines of a TUM text file."""
+def _read_text(path: Path) -> str:
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path}: cannot read: {exc}") from None
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped and not stripped.startswith("#"):
-            yield lineno, stripped.split()

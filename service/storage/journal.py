@@ -43,8 +43,8 @@ from ingest.recording import (
     POSES,
     Manifest,
     RecordingReader,
-    format_tum_trajectory,
 )
+from ingest.trajectories import format_tum_trajectory
 from service.storage.files import fsync_folder, write_all, write_atomic
 from service.storage.frame_records import FRAMES_FILE, frame_record_line, matches_record, read_frame_records
 
