@@ -22,6 +22,13 @@ JobState = Literal["queued", "running", "done", "failed", "cancelled"]
 MapKind = Literal["likelihood", "confidence"]
 # x, y, z in metres (a list, not a tuple: OpenAPI 3.0 readers take no prefixItems)
 Vector3 = Annotated[list[Annotated[float, Field(strict=True)]], Field(min_length=3, max_length=3)]
+# a place a station asks about: within a kilometre of the origin (no scan is larger; far beyond it the kernel's
+# squared distances overflow to inf and the maps to NaN)
+MAX_COORDINATE_M = 1e3
+WorldPoint = Annotated[
+    list[Annotated[float, Field(strict=True, ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M, allow_inf_nan=False)]],
+    Field(min_length=3, max_length=3),
+]
 NO_NUL = "^[^\\x00]+$"  # a path: any characters but NUL
 
 BINARY = {"schema": {"type": "string", "format": "binary"}}  # an OpenAPI media type of raw bytes
@@ -225,7 +232,7 @@ class MapSlice(BaseModel):
 
 
 class QueryPoints(_Request):
-    points: list[Vector3] = Field(..., max_length=100_000)
+    points: list[WorldPoint] = Field(..., max_length=100_000, description="x, y, z in metres, each within 1 km")
 
 
 class MapValues(BaseModel):

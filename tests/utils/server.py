@@ -64,8 +64,7 @@ def server_process(log_path: Path, env: dict[str, str], *args: str) -> Iterator[
         try:
             yield process, base
         finally:
-            process.terminate()
-            process.wait(timeout=20)
+            stop(process)
 
 
 def call(
@@ -161,3 +160,14 @@ def as_the_server_sees_it(frame: DepthFrame) -> DepthFrame:
         depth=depth_units_to_metres(raw, metres_per_unit=1.0 / 1000.0), K=frame.K, pose=pose,
         timestamp=frame.timestamp, seq=frame.seq, sensor_id="x", noise=StructuredLightNoise(),
     )  # fmt: skip
+
+
+def stop(process: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    """SIGTERM, then SIGKILL if the server has not stopped within ``timeout_s`` (a loaded machine can take long to
+    end running jobs); always reaped."""
+    process.terminate()
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
