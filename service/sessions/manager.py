@@ -52,9 +52,11 @@ class SessionManager(StationRegistry[Session]):
         session_id: str | None = None,
         restored: list[DepthFrame] | None = None,
         replay_frames: int | None = None,
+        stopped: bool = False,
     ) -> Session:
         """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``:
-        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read."""
+        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read;
+        ``stopped``: a restored session its station had stopped (a push session fuses its frames, takes no more)."""
         kind = source.get("kind")
         frames: Iterable[Frame] | None = None
         if kind != "push":
@@ -73,6 +75,8 @@ class SessionManager(StationRegistry[Session]):
             parameters={"voxel_size": voxel_size, "fidelity": fidelity},
             replay_frames=replay_frames,
         )
+        if stopped:  # before the first save, so that no crash ever finds "running" on disk
+            session.stop()
         if persist and self.root is not None:
             session.folder = self.root / session.id
             session.save()
@@ -107,13 +111,12 @@ class SessionManager(StationRegistry[Session]):
                     session_id=data["id"],
                     restored=frames,
                     replay_frames=replay,
+                    stopped=data.get("state") in ("stopped", "stopping") and replay is None,
                 )
             except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
                 # a damaged session.json or an unusable source: the other sessions still come back
                 logger.warning("%s: cannot restore this session: %s: %s", folder, type(exc).__name__, exc)
                 continue
-            if data.get("state") in ("stopped", "stopping") and replay is None:
-                session.stop()
             restored.append(session)
         return restored
 

@@ -115,7 +115,9 @@ class Session:
         with self._save_lock:  # the worker (at its end) and the API (stop, shutdown) both save
             if self.folder is None:
                 return
-            data: dict[str, Any] = {"id": self.id, "station": self.station, "source": self.source, "state": self.state}
+            # "stopping" is the station's stop, saved as what it comes to: its frames are on disk already
+            state = "stopped" if self.state == "stopping" else self.state
+            data: dict[str, Any] = {"id": self.id, "station": self.station, "source": self.source, "state": state}
             if self.replay_frames is not None:  # still being rebuilt (or stopped meanwhile): it had stopped
                 data.update(state="stopped", frames_read=self.replay_frames)
             elif self.ended and self.source.get("kind") != "push":
