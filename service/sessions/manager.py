@@ -14,7 +14,7 @@ from service.pipeline import ScanSession
 from service.registry import StationRegistry
 from service.sessions.session import Session, SessionNotFound, source_options
 from service.storage.journal import SessionJournal, compact_journal, read_journal
-from service.storage.records import load_sessions, remove_folder
+from service.storage.records import discard_folder, empty_trash, load_sessions
 
 REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
 logger = logging.getLogger("scanfuse.sessions")
@@ -40,6 +40,7 @@ class SessionManager(StationRegistry[Session]):
         self.region_options = region_options
         self.points_options = points_options
         self.root = None if data_dir is None else data_dir / "sessions"
+        self.trash = None if data_dir is None else data_dir / "trash"  # deleted session folders on their way out
 
     def create(
         self,
@@ -93,8 +94,9 @@ class SessionManager(StationRegistry[Session]):
     def restore(self) -> list[Session]:
         """Bring back every saved session: push sessions replay their journal; stopped sessions of a replayable
         source (recording, dataset, synthetic) fuse again the frames they had read; others restart."""
-        if self.root is None:
+        if self.root is None or self.trash is None:
             return []
+        empty_trash(self.trash)
         restored = []
         for folder, data in load_sessions(self.root):
             try:
@@ -135,8 +137,8 @@ class SessionManager(StationRegistry[Session]):
         if session.journal is not None:
             session.journal.close()
         folder = session.forget_folder()  # before its worker (if still busy) records its end
-        if folder is not None:
-            remove_folder(folder)
+        if folder is not None and self.trash is not None:
+            discard_folder(folder, self.trash)
 
     def close(self) -> None:
         """Clean shutdown: stop the workers (queued frames are fused), finish the journals."""

@@ -25,6 +25,17 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     fsync_folder(path.parent)
 
 
+def make_folder(folder: Path) -> None:
+    """Create ``folder`` and its missing parents, each made durable in the folder above it (fsync'ed)."""
+    missing = []
+    while not folder.is_dir():
+        missing.append(folder)
+        folder = folder.parent
+    for path in reversed(missing):
+        path.mkdir(exist_ok=True)
+        fsync_folder(path.parent)
+
+
 def fsync_folder(folder: Path) -> None:
     """Make the folder's entries (files created, renamed or removed in it) durable."""
     fd = os.open(folder, os.O_RDONLY)

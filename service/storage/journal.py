@@ -45,7 +45,7 @@ from ingest.recording import (
     RecordingReader,
     format_tum_trajectory,
 )
-from service.storage.files import fsync_folder, write_all, write_atomic
+from service.storage.files import fsync_folder, make_folder, write_all, write_atomic
 from service.storage.frame_records import FRAMES_FILE, frame_record_line, matches_record, read_frame_records
 
 logger = logging.getLogger("scanfuse.journal")
@@ -238,7 +238,7 @@ class SessionJournal:
             sensor_id=frame.sensor_id, noise=frame.noise.to_dict(), provenance="pushed to scanfuse serve"
         )
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
+            make_folder(self.folder)
             write_atomic(self.folder / CALIBRATION, json.dumps(calibration.eepromToJson(), indent=4) + "\n")
             write_atomic(self.folder / MANIFEST, manifest.to_json())
             for name in (DEPTH_STREAM, FRAMES_FILE, POSES):  # kept open for the session

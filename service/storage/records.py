@@ -10,12 +10,14 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import shutil
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
-from service.storage.files import write_atomic
+from service.storage.files import fsync_folder, make_folder, write_atomic
 
 logger = logging.getLogger("scanfuse.journal")
 SESSION_FILE = "session.json"
@@ -23,8 +25,8 @@ JOB_FILE = "job.json"
 
 
 def save_session(folder: Path, data: dict[str, Any]) -> None:
-    """Write ``folder/session.json``: ``data`` and the time it was saved."""
-    folder.mkdir(parents=True, exist_ok=True)
+    """Write ``folder/session.json``: ``data`` and the time it was saved (a new folder made durable first)."""
+    make_folder(folder)
     write_atomic(folder / SESSION_FILE, json.dumps({**data, "saved": time.time()}, indent=2) + "\n")
 
 
@@ -41,7 +43,7 @@ def load_sessions(root: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 def save_job(folder: Path, record: dict[str, Any]) -> None:
     """Write ``folder/job.json``."""
-    folder.mkdir(parents=True, exist_ok=True)
+    make_folder(folder)
     write_atomic(folder / JOB_FILE, json.dumps(record))
 
 
@@ -63,3 +65,24 @@ def clear_job_outputs(folder: Path) -> None:
 def remove_folder(folder: Path) -> None:
     """Remove a session's or a job's folder with everything in it (what cannot be removed is left)."""
     shutil.rmtree(folder, ignore_errors=True)
+
+
+def discard_folder(folder: Path, trash: Path) -> None:
+    """Delete a session's folder so that a crash never leaves half of it: renamed into ``trash`` (both folders
+    fsync'ed), then removed from there; what a crash leaves in the trash, :func:`empty_trash` removes."""
+    make_folder(trash)
+    target = trash / f"{folder.name}-{uuid.uuid4().hex[:8]}"
+    try:
+        os.rename(folder, target)
+    except FileNotFoundError:
+        return
+    fsync_folder(folder.parent)
+    fsync_folder(trash)
+    shutil.rmtree(target, ignore_errors=True)
+
+
+def empty_trash(trash: Path) -> None:
+    """Remove what deletes interrupted by a crash left in ``trash``."""
+    if trash.is_dir():
+        for path in trash.iterdir():
+            shutil.rmtree(path, ignore_errors=True)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from service.sessions import SessionManager
 from service.storage.files import write_atomic
 from service.storage.records import JOB_FILE, SESSION_FILE, load_job, load_sessions, save_job, save_session
 
@@ -90,6 +91,7 @@ def test_the_file_is_synced_before_the_rename_and_the_folder_after(
     save_session(tmp_path / "s", {"id": "s", "state": "running"})
     folder = str((tmp_path / "s").resolve())
     assert events == [
+        ("fsync", str(tmp_path.resolve())),  # the new folder's entry
         ("fsync", f"{folder}/.{SESSION_FILE}.partial"),
         ("replace", f"{tmp_path / 's' / SESSION_FILE}"),
         ("fsync", folder),
@@ -109,3 +111,44 @@ def test_session_and_job_records_read_back_as_written(tmp_path: Path) -> None:
     assert isinstance(session["saved"], float)
     assert load_job(tmp_path / "jobs" / "b") == {"id": "b", "state": "done", "summary": {"points": 3}}
     assert (tmp_path / "jobs" / "b" / JOB_FILE).read_text() == '{"id": "b", "state": "done", "summary": {"points": 3}}'
+
+
+def test_new_folders_renames_and_deletes_are_made_durable_in_their_folders(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 15, item 10: a new session folder (and sessions/) is fsync'ed in the folder above it; a delete renames
+    the folder into the trash and fsyncs both folders before it removes anything; a restore empties the trash."""
+    events: list[tuple[str, str]] = []
+    real_fsync, real_rename = os.fsync, os.rename
+
+    def fsync(fd: int) -> None:
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def rename(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+        events.append(("rename", f"{os.fspath(src)} -> {os.fspath(dst)}"))
+        real_rename(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "rename", rename)
+    data = tmp_path.resolve() / "data"
+    data.mkdir()
+    manager = SessionManager(queue_size=2, region_options={}, points_options={}, data_dir=data)
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    folder = data / "sessions" / session.id
+    assert events[:2] == [("fsync", str(data)), ("fsync", str(data / "sessions"))]
+    assert ("fsync", str(folder)) in events
+
+    events.clear()
+    manager.delete(session.id, station="s")
+    [(_, moved)] = [event for event in events if event[0] == "rename"]
+    source, target = moved.split(" -> ")
+    assert source == str(folder) and Path(target).parent == data / "trash"
+    after = events[events.index(("rename", moved)) :]
+    assert after[1:] == [("fsync", str(data / "sessions")), ("fsync", str(data / "trash"))]
+    assert not folder.exists() and list((data / "trash").iterdir()) == []
+
+    (data / "trash" / "left-by-a-crash").mkdir()
+    (data / "trash" / "left-by-a-crash" / "depth.mcap").write_bytes(b"x")
+    SessionManager(queue_size=2, region_options={}, points_options={}, data_dir=data).restore()
+    assert list((data / "trash").iterdir()) == []
