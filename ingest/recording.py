@@ -363,11 +363,13 @@ def _count_frames(stream: IO[bytes]) -> int | None:
 
 def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
     """Decoded ImgFrame protobuf messages of one MCAP stream, in order; RecordingError on damage."""
+    from mcap.exceptions import EndOfFile
     from mcap.reader import NonSeekingReader
     from mcap_protobuf.decoder import DecoderFactory
 
+    watched = _EndWatch(stream)
     # chunk CRCs checked: a damaged byte inside an LZ4 chunk can still decompress, into a wrong frame
-    reader = NonSeekingReader(stream, validate_crcs=True, decoder_factories=[DecoderFactory()])
+    reader = NonSeekingReader(watched, validate_crcs=True, decoder_factories=[DecoderFactory()])  # type: ignore[arg-type]
     messages = reader.iter_decoded_messages(log_time_order=False)  # file order, streamed; sorting loads it all
     count = 0
     checked: set[int] = set()
@@ -376,6 +378,12 @@ def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
             schema, _channel, _message, decoded = next(messages)
         except StopIteration:
             break
+        except EndOfFile:
+            if not watched.at_record_boundary:
+                raise RecordingError(
+                    f"{where}: corrupt or truncated MCAP after {count} frames: a torn last record"
+                ) from None
+            break  # no footer: a journal still open (or its writer killed) ends after its last whole record
         except Exception as exc:  # mcap, lz4 and protobuf each raise their own types on damaged bytes
             raise RecordingError(
                 f"{where}: corrupt or truncated MCAP after {count} frames: {type(exc).__name__}: {exc}"
@@ -393,6 +401,19 @@ def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
         yield decoded
     if count == 0:
         raise RecordingError(f"{where}: the MCAP holds no frames")
+
+
+class _EndWatch:
+    """A stream that tells whether it ended where a record would begin (MCAP readers read an opcode byte there)."""
+
+    def __init__(self, stream: IO[bytes]) -> None:
+        self._stream = stream
+        self.at_record_boundary = False
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._stream.read(size)
+        self.at_record_boundary = size == 1 and not data  # a record's fields are never a lone trailing byte
+        return data
 
 
 _INT, _REAL, _ENUM, _BYTES, _MESSAGE = frozenset({1, 2, 3, 4}), frozenset({5, 6}), 8, 9, 10  # FieldDescriptor.CPPTYPE_*

@@ -81,7 +81,7 @@ class SessionManager(StationRegistry[Session]):
         if persist and self.root is not None:
             session.folder = self.root / session.id
             session.save()
-            if kind == "push":
+            if kind == "push" and not stopped:  # a stopped one's recording is finished: it takes no frames
                 session.journal = (
                     compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
                 )

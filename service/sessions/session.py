@@ -90,6 +90,8 @@ class Session:
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
         with self._push_lock:
+            if self.state != "running":  # stopped since the check above: its recording is finished
+                raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
             if self._queue.full():
                 raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
             if self.journal is not None:
@@ -102,8 +104,13 @@ class Session:
             self.frames_received += 1
 
     def stop(self) -> None:
+        """Stop taking frames (queued ones are still fused); a push session's recording is finished at once
+        (MCAP summary and footer), so that its folder is a complete recording from then on."""
         if self.state in ("running", "reconnecting"):  # a camera session may be waiting for its device
-            self.state = "stopping"
+            with self._push_lock:  # no push is half-way through the journal
+                self.state = "stopping"
+                if self.journal is not None:
+                    self.journal.close()
             try:
                 self._queue.put_nowait(_STOP)
             except queue.Full:

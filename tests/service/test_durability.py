@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import signal
 import time
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 from ingest import DepthFrame, StructuredLightNoise, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
+from service.sessions import SessionClosed
 from tests.utils.server import (
     ALPHA,
     BETA,
@@ -138,3 +140,38 @@ def test_stopped_source_sessions_come_back_with_the_same_cloud(tmp_path: Path) -
         finally:
             process.kill()
             process.wait(timeout=30)
+
+
+def test_a_stopped_session_folder_is_a_complete_recording(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 15, item 14: a stop finishes the journal's MCAP (summary and footer) while the server runs, so that
+    ``scanfuse replay`` of the folder (open_source) reads every frame with no error; an open journal (no footer
+    yet) reads to its last whole frame with no error and no warning."""
+    from ingest.recording import RecordingReader
+    from service.sessions import SessionManager
+    from service.storage.journal import SessionJournal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:3]]
+    open_journal = SessionJournal(tmp_path / "open")
+    for frame in frames:
+        open_journal.append(frame)
+    with caplog.at_level(logging.WARNING):
+        back = list(RecordingReader(tmp_path / "open", use_poses=False))
+    assert [f.seq for f in back] == [f.seq for f in frames] and caplog.records == []
+    assert all(np.array_equal(a.depth, b.depth) for a, b in zip(frames, back, strict=True))
+    open_journal.close()
+
+    manager = SessionManager(queue_size=4, region_options={}, points_options={}, data_dir=tmp_path / "data")
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    for frame in frames:
+        session.push(frame)
+    manager.stop(session.id, station="s")
+    folder = tmp_path / "data" / "sessions" / session.id
+    reader = RecordingReader(folder)
+    assert reader.frame_count == 3  # from the MCAP's summary: the footer is there
+    assert [f.seq for f in reader] == [f.seq for f in frames]
+    with caplog.at_level(logging.WARNING):  # what ``scanfuse replay`` reads
+        replayed = list(open_source("recording", path=folder))
+    assert [f.seq for f in replayed] == [f.seq for f in frames] and caplog.records == []
+    session.wait(30)
+    with pytest.raises(SessionClosed):
+        session.push(frames[0])
