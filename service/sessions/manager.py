@@ -9,11 +9,12 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from ingest import DepthFrame, Frame, IngestError, open_source
+from ingest import Frame, IngestError, open_source
 from service.pipeline import ScanSession
 from service.registry import StationRegistry
 from service.sessions.session import Session, SessionNotFound, source_options
-from service.storage.journal import SessionJournal, compact_journal, read_journal
+from service.storage.journal import JournalError, SessionJournal
+from service.storage.journal_scan import JournalScan, journal_frames, scan_journal
 from service.storage.records import discard_folder, empty_trash, load_sessions
 
 REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
@@ -51,13 +52,14 @@ class SessionManager(StationRegistry[Session]):
         fidelity: bool,
         persist: bool = True,
         session_id: str | None = None,
-        restored: list[DepthFrame] | None = None,
+        restored: JournalScan | None = None,
         replay_frames: int | None = None,
         stopped: bool = False,
     ) -> Session:
-        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``:
-        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read;
-        ``stopped``: a restored session its station had stopped (a push session fuses its frames, takes no more)."""
+        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``: a push
+        session's journal on disk (its frames read from there, one at a time); ``replay_frames``: a stopped source
+        session's frames read; ``stopped``: a restored session its station had stopped (a push session fuses its
+        frames, takes no more)."""
         kind = source.get("kind")
         frames: Iterable[Frame] | None = None
         if kind != "push":
@@ -78,18 +80,34 @@ class SessionManager(StationRegistry[Session]):
         )
         if stopped:  # before the first save, so that no crash ever finds "running" on disk
             session.stop()
+        # read from disk as they are fused; the files are opened now, before a repair replaces them
+        restored_frames = journal_frames(restored) if restored is not None else None
         if persist and self.root is not None:
             session.folder = self.root / session.id
             session.save()
             if kind == "push" and not stopped:  # a stopped one's recording is finished: it takes no frames
-                session.journal = (
-                    compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
-                )
-                if session.journal.pending_rewrite:  # no room to rewrite it yet: the next push tries again
-                    session.error = "the restored journal awaits room on the data disk to be rewritten"
+                session.journal = self._continue_journal(session.folder, restored, session)
+        if restored is not None and (restored.damaged or restored.torn):
+            quarantine = None if session.journal is None else session.journal.quarantine
+            session.journal_damage = {
+                "damaged_frames": restored.damaged,
+                "torn_write": restored.torn,
+                "quarantine": None if quarantine is None else str(quarantine),
+            }
         self._add(session)
-        session.start(frames, restored=restored)
+        session.start(frames, restored=restored_frames)
         return session
+
+    @staticmethod
+    def _continue_journal(folder: Path, scan: JournalScan | None, session: Session) -> SessionJournal:
+        """The session's journal in ``folder``, continuing what is on disk (repaired first when damaged)."""
+        journal = SessionJournal(folder, existing=scan)
+        try:
+            journal.take_over()
+        except JournalError as exc:  # no room to repair it yet: the next push tries again
+            logger.warning("%s: the restored journal is not repaired yet: %s", folder, exc)
+            session.error = "the restored journal awaits room on the data disk to be repaired"
+        return journal
 
     def restore(self) -> list[Session]:
         """Bring back every saved session: push sessions replay their journal; stopped sessions of a replayable
@@ -101,7 +119,7 @@ class SessionManager(StationRegistry[Session]):
         for folder, data in load_sessions(self.root):
             try:
                 source = data["source"]
-                frames = read_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
+                frames = scan_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
                 replay = data.get("frames_read") if data.get("state") in ("stopped", "stopping") else None
                 if source.get("kind") not in REPLAYABLE or not (isinstance(replay, int) and replay >= 0):
                     replay = None

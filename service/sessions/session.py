@@ -70,13 +70,15 @@ class Session:
     # a stopped source session being rebuilt after a restart from the first ``replay_frames`` frames of its source
     replay_frames: int | None = None
     ended: bool = False  # the worker is done: frames_received is final
+    # what a restore found damaged in the journal: damaged_frames (skipped), torn_write, quarantine (or None)
+    journal_damage: dict[str, Any] | None = None
     _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
 
-    def start(self, frames: Iterable[Frame] | None, *, restored: list[DepthFrame] | None = None) -> None:
+    def start(self, frames: Iterable[Frame] | None, *, restored: Iterable[DepthFrame] | None = None) -> None:
         """Run the worker: a source's frames, or pushed frames (after ``restored`` ones from the journal)."""
         target = self._run_push if frames is None else self._run_source
         args = (restored or [],) if frames is None else (frames,)
@@ -145,7 +147,7 @@ class Session:
     def queue_depth(self) -> int:
         return self._queue.qsize()
 
-    def _run_push(self, restored: list[DepthFrame]) -> None:
+    def _run_push(self, restored: Iterable[DepthFrame]) -> None:
         for frame in restored:
             self.frames_received += 1
             self._fuse(frame, time.monotonic())
@@ -256,6 +258,7 @@ class Session:
             "voxel_size_m": snapshot.voxel_size,
             "mean_confidence": float(confidence.mean()) if len(snapshot) else None,
             "queue_depth": self.queue_depth,
+            "journal_damage": self.journal_damage,
         }
 
 

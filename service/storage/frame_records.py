@@ -24,14 +24,18 @@ logger = logging.getLogger("scanfuse.journal")
 FRAMES_FILE = "frames.jsonl"
 
 
-def frame_record_line(frame: DepthFrame, raw: NDArray[np.uint16]) -> bytes:
-    """The frames.jsonl line of ``frame``, whose depth codes in the MCAP are ``raw`` (height, width)."""
+def frame_record_line(frame: DepthFrame, raw: NDArray[np.uint16], *, mcap_offset: int, mcap_length: int) -> bytes:
+    """The frames.jsonl line of ``frame``, whose depth codes in the MCAP are ``raw`` (height, width) and whose
+    MCAP message record is the ``mcap_length`` bytes at ``mcap_offset`` of depth.mcap (so that each frame is
+    read on its own, past damage to others)."""
     pose = None if frame.pose is None else frame.pose.ravel().tolist()
     record = {
         "seq": int(frame.seq),
         "timestamp": float(frame.timestamp),
         "pose": pose,
         "depth_crc32": depth_crc(raw, frame.K, frame.seq),
+        "mcap_offset": int(mcap_offset),
+        "mcap_length": int(mcap_length),
     }
     body = json.dumps(record, sort_keys=True)
     return (json.dumps({**record, "crc32": zlib.crc32(body.encode())}, sort_keys=True) + "\n").encode()
@@ -83,6 +87,25 @@ def read_frame_records(folder: Path) -> list[dict[str, Any]]:
             break
         records.append(record)
     return records
+
+
+def read_sealed_records(folder: Path) -> tuple[list[tuple[dict[str, Any], int]], int, int]:
+    """Every intact record of frames.jsonl with the byte offset where its line ends, past damaged lines:
+    (records, damaged lines, byte offset where the intact lines end, before a torn last line)."""
+    try:
+        data = (folder / FRAMES_FILE).read_bytes()
+    except OSError:
+        return [], 0, 0
+    records: list[tuple[dict[str, Any], int]] = []
+    damaged, start = 0, 0
+    while (end := data.find(b"\n", start)) >= 0:
+        record = _parse_record(data[start:end])
+        if record is None or "crc32" not in record:
+            damaged += 1
+        else:
+            records.append((record, end + 1))
+        start = end + 1
+    return records, damaged, start
 
 
 def _parse_record(line: bytes) -> dict[str, Any] | None:

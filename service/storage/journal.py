@@ -9,11 +9,13 @@ push sessions, a scanfuse recording (``ingest.recording``) that grows frame by f
 - ``poses.txt`` (TUM format) for the frames that came with a pose, and ``frames.jsonl`` with each frame's
   pose (or null), which a restore uses to rebuild the frames exactly (``service.storage.frame_records``).
 
-A crash can leave the last write torn: restore keeps the frames present in both the MCAP and frames.jsonl
-and drops the rest with a warning. Each frames.jsonl record carries a CRC-32 of itself and of its frame's depth,
-intrinsics and sequence number, so damage anywhere ends the journal there (with a warning) instead of
-restoring a wrong frame. The MCAP has no summary until the session is closed; the recording reader streams it
-anyway.
+Each frames.jsonl record carries a CRC-32 of itself and of its frame's depth, intrinsics and sequence number,
+and the byte range of its frame's MCAP message, so each frame is read back on its own
+(``service.storage.journal_scan``): a damaged frame is skipped (and reported), never restored wrong, and the
+intact frames after it still come back. A restart continues the journal in place (start cost grows with the
+damage, not the data): a torn last write is cut off, a damaged journal rewritten; what either replaces or cuts
+is kept in ``quarantine/`` beside it first, so no acknowledged byte is ever deleted. A stop finishes the MCAP
+(summary and footer); until then the recording reader ends it at its last whole record.
 
 A write that fails (ENOSPC, EDQUOT, EFBIG: ``JournalFull``; other errors: ``JournalError``) is undone, the
 files cut back to their size before it, so the journal still holds exactly the frames acknowledged before.
@@ -33,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ingest import DepthFrame, IngestError
+from ingest import DepthFrame
 from ingest.frame_codecs import check_stamps, encode_img_frame_raw, img_frame_schema
 from ingest.recording import (
     CALIBRATION,
@@ -42,11 +44,11 @@ from ingest.recording import (
     MANIFEST,
     POSES,
     Manifest,
-    RecordingReader,
     format_tum_trajectory,
 )
 from service.storage.files import fsync_folder, make_folder, write_all, write_atomic
-from service.storage.frame_records import FRAMES_FILE, frame_record_line, matches_record, read_frame_records
+from service.storage.frame_records import FRAMES_FILE, frame_record_line, read_sealed_records
+from service.storage.journal_scan import MESSAGE_HEAD, JournalScan, journal_frames, scan_journal
 
 logger = logging.getLogger("scanfuse.journal")
 
@@ -60,7 +62,9 @@ class JournalFull(JournalError):
 
 
 _FULL = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
-_REWRITE = ".rewrite"  # where a restored journal is rewritten before it replaces the old files
+_REWRITE = ".rewrite"  # where a damaged journal is rewritten before it replaces the old files
+QUARANTINE = "quarantine"  # beside the journal: the files a repair replaced and the torn tails it cut, never deleted
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 class _Sink:
@@ -92,7 +96,7 @@ class SessionJournal:
     replace only once complete; without room for that the old files stay and the next append tries again.
     """
 
-    def __init__(self, folder: Path, *, restored: list[DepthFrame] | None = None) -> None:
+    def __init__(self, folder: Path, *, existing: JournalScan | None = None) -> None:
         self.folder = folder
         self.count = 0
         self._files: dict[str, FileIO] = {}
@@ -103,12 +107,13 @@ class SessionJournal:
         self._committed: list[tuple[int, int]] = []  # (log time, seq) of every message in the MCAP
         self._manifest: Manifest | None = None
         self._broken = ""
-        self._restored: list[DepthFrame] = list(restored or [])
+        self._existing = existing if existing is not None and existing.records else None
+        self.quarantine: Path | None = None  # where the last repair put the files it replaced
 
     @property
     def pending_rewrite(self) -> bool:
-        """Restored frames still wait to be rewritten (no room for it so far)."""
-        return bool(self._restored)
+        """The journal on disk still waits to be taken over (no room to repair it so far)."""
+        return self._existing is not None
 
     def append(self, frame: DepthFrame) -> None:
         """Write one frame durably (fsync). The first frame fixes the session's sensor: a later frame with
@@ -118,34 +123,81 @@ class SessionJournal:
         check_stamps(frame)
         if self._broken:
             raise JournalError(self._broken)
-        if self._restored:
-            self.rewrite_restored()
+        if self._existing is not None:
+            self.take_over()
         self._append(frame)
 
-    def rewrite_restored(self) -> None:
-        """Rewrite the restored frames into fresh files (in ``.rewrite/``) that then replace the old ones."""
-        frames, final, staging = self._restored, self.folder, self.folder / _REWRITE
-        if not frames:
+    def take_over(self) -> None:
+        """Continue the journal found on disk: a damaged one is rewritten first (its intact frames, one at a
+        time, into ``.rewrite/``; the old files kept in ``quarantine/`` before the new ones replace them); an intact
+        one only loses what follows its last intact frame (a torn write, kept in ``quarantine/``, or a summary)."""
+        scan = self._existing
+        if scan is None:
             return
-        shutil.rmtree(staging, ignore_errors=True)
-        self.folder = staging
         try:
-            for frame in frames:
-                self._append(frame)
-            for name in (CALIBRATION, MANIFEST, FRAMES_FILE, POSES, DEPTH_STREAM):  # any mix of old and new is valid
-                os.replace(staging / name, final / name)
-            fsync_folder(final)
-        except (JournalError, OSError) as exc:
+            if scan.needs_rewrite:
+                self._rewrite(scan)
+            else:
+                self._trim(scan)
+            self._resume()
+        except OSError as exc:
             self._close_files()
             self._reset()
-            shutil.rmtree(staging, ignore_errors=True)
-            if isinstance(exc, JournalError):
-                raise type(exc)(f"rewriting the {len(frames)} restored frames: {exc}") from None
-            raise JournalError(f"{final}: cannot replace the journal with its rewrite: {exc}") from None
-        finally:
-            self.folder = final
-        self._restored = []
+            raise self._write_error(exc, 0, f"the {len(scan.records)} journaled frames' repair") from None
+        self._existing = None
+
+    def _rewrite(self, scan: JournalScan) -> None:
+        final, staging = self.folder, self.folder / _REWRITE
         shutil.rmtree(staging, ignore_errors=True)
+        rewrite = SessionJournal(staging)
+        try:
+            for frame in journal_frames(scan):
+                rewrite.append(frame)
+        except JournalError:
+            rewrite._close_files()
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        rewrite._close_files()
+        names = [name for name in (CALIBRATION, MANIFEST, FRAMES_FILE, POSES, DEPTH_STREAM) if (final / name).exists()]
+        self.quarantine = _keep(final, names)
+        for name in names:  # any mix of old and new is valid: both are whole journals
+            os.replace(staging / name, final / name)
+        fsync_folder(final)
+        shutil.rmtree(staging, ignore_errors=True)
+        logger.warning("%s: the damaged journal was rewritten; the old files are kept in %s", final, self.quarantine)
+
+    def _trim(self, scan: JournalScan) -> None:
+        """Cut depth.mcap and frames.jsonl after the last intact frame (what is cut is kept, unless it is only
+        the MCAP's summary)."""
+        cuts = {DEPTH_STREAM: scan.mcap_end, FRAMES_FILE: scan.frames_end}
+        tails = {}
+        for name, end in cuts.items():
+            with open(self.folder / name, "rb") as handle:
+                handle.seek(end)
+                tails[name] = handle.read()
+        summary = tails[DEPTH_STREAM][:1] == b"\x0f" and tails[DEPTH_STREAM].endswith(MCAP_MAGIC)  # DataEnd ... magic
+        if tails[FRAMES_FILE] or (tails[DEPTH_STREAM] and not summary):
+            self.quarantine = _keep(self.folder, [], tails={f"{n}.tail": t for n, t in tails.items() if t})
+        for name, end in cuts.items():
+            with open(self.folder / name, "r+b") as handle:
+                handle.truncate(end)
+                os.fsync(handle.fileno())
+        records = scan.records
+        poses = [r for r in records if r["pose"] is not None]
+        text = format_tum_trajectory([r["timestamp"] for r in poses], [np.reshape(r["pose"], (4, 4)) for r in poses])
+        header = "# timestamp tx ty tz qx qy qz qw  (camera to world, written by scanfuse serve)\n"
+        write_atomic(self.folder / POSES, header + "".join(line + "\n" for line in text.splitlines()[1:]))
+
+    def _resume(self) -> None:
+        """Open the (intact) journal on disk for appends after its last frame."""
+        records = [record for record, _ in read_sealed_records(self.folder)[0]]
+        self._manifest = Manifest.from_json((self.folder / MANIFEST).read_text(), str(self.folder / MANIFEST))
+        for name in (DEPTH_STREAM, FRAMES_FILE, POSES):
+            self._files[name] = open(self.folder / name, "r+b", buffering=0)
+            self._sizes[name] = self._files[name].seek(0, os.SEEK_END)
+        self._committed = [(round(r["timestamp"] * 1e9), int(r["seq"])) for r in records]
+        self.count = len(records)
+        self._new_writer()
 
     def _append(self, frame: DepthFrame) -> None:
         if self._manifest is None:
@@ -160,15 +212,15 @@ class SessionJournal:
         data, raw = encode_img_frame_raw(frame)
         stamp = round(frame.timestamp * 1e9)
         self._writer.add_message(self._channel, log_time=stamp, data=data, publish_time=stamp, sequence=frame.seq)
+        length = MESSAGE_HEAD.size + len(data)  # the message record ends the bytes written (its schema may precede it)
+        record = frame_record_line(frame, raw, mcap_offset=self._sink.tell() - length, mcap_length=length)
         poses = b""
         if self._sizes[POSES] == 0:
             poses += b"# timestamp tx ty tz qx qy qz qw  (camera to world, written by scanfuse serve)\n"
         if frame.pose is not None:
             poses += (format_tum_trajectory([frame.timestamp], [frame.pose]).splitlines()[1] + "\n").encode()
         try:
-            self._commit(
-                {DEPTH_STREAM: self._sink.take(), FRAMES_FILE: frame_record_line(frame, raw), POSES: poses}, frame
-            )
+            self._commit({DEPTH_STREAM: self._sink.take(), FRAMES_FILE: record, POSES: poses}, frame)
         except JournalError:
             if self.count == 0:  # not even the first frame is stored: start over with the next one
                 self._close_files()
@@ -296,56 +348,23 @@ class SessionJournal:
 
 
 def read_journal(folder: Path) -> list[DepthFrame]:
-    """The frames of a session's recording, in order, up to the first damage: a torn or corrupt record in
-    either file, or a frame that does not match its record, ends the journal there, with a warning. Never raises
-    for damaged files (an unreadable session comes back empty, with a warning)."""
-    if not (folder / DEPTH_STREAM).is_file():
-        return []
-    records = read_frame_records(folder)
-    out: list[DepthFrame] = []
-    extra = False
-    try:
-        for frame in RecordingReader(folder, use_poses=False):  # poses come from frames.jsonl
-            if len(out) == len(records):
-                extra = True
-                break
-            record = records[len(out)]
-            if not matches_record(frame, record):
-                logger.warning(
-                    "%s: frame %d (#%s) differs from its record in %s: damaged; kept the %d frames before it",
-                    folder, len(out), frame.seq, FRAMES_FILE, len(out),
-                )  # fmt: skip
-                return out
-            pose = record["pose"]
-            out.append(
-                DepthFrame(
-                    depth=frame.depth,
-                    K=frame.K,
-                    pose=None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4),
-                    timestamp=float(record["timestamp"]),
-                    seq=frame.seq,
-                    sensor_id=frame.sensor_id,
-                    noise=frame.noise,
-                )
-            )
-    except (IngestError, OSError) as exc:
-        logger.warning("%s: the recording ends in a torn or damaged write, kept %d frames (%s)", folder, len(out), exc)
-        return out
-    if extra or len(out) < len(records):
-        logger.warning(
-            "%s: %s frames in the MCAP than records in %s: keeping %d",
-            folder, "more" if extra else "fewer", FRAMES_FILE, len(out),
-        )  # fmt: skip
-    return out
+    """The intact frames of a session's recording, in order, past damaged ones (skipped, with a warning).
+    Never raises for damaged files (an unreadable session comes back empty, with a warning)."""
+    return list(journal_frames(scan_journal(folder)))
 
 
-def compact_journal(folder: Path, frames: list[DepthFrame]) -> SessionJournal:
-    """A journal in ``folder`` holding exactly ``frames`` (after a restore), ready for appends: the frames are
-    rewritten beside the old files, which they replace once complete (a crash meanwhile keeps the old ones).
-    Without room for the rewrite the old files stay and the journal tries again at its next append."""
-    journal = SessionJournal(folder, restored=frames)
-    try:
-        journal.rewrite_restored()
-    except JournalError as exc:
-        logger.warning("%s: the restored journal is not rewritten yet: %s", folder, exc)
-    return journal
+def _keep(folder: Path, names: list[str], *, tails: dict[str, bytes] | None = None) -> Path:
+    """A new ``quarantine/<n>/`` beside the journal holding ``names`` (hard links to the files as they are now) and
+    ``tails`` (name -> bytes), made durable before anything of the journal is replaced or cut."""
+    root = folder / QUARANTINE
+    make_folder(root)
+    number = 1 + max((int(p.name) for p in root.iterdir() if p.name.isdigit()), default=0)
+    target = root / str(number)
+    target.mkdir()
+    for name in names:
+        os.link(folder / name, target / name)
+    for name, data in (tails or {}).items():
+        write_atomic(target / name, data)
+    fsync_folder(target)
+    fsync_folder(root)
+    return target

@@ -175,3 +175,86 @@ def test_a_stopped_session_folder_is_a_complete_recording(tmp_path: Path, caplog
     session.wait(30)
     with pytest.raises(SessionClosed):
         session.push(frames[0])
+
+
+def _pushed_session(data: Path, frames: list[DepthFrame]) -> str:
+    """A push session holding ``frames``, left as kill -9 leaves it (no clean shutdown, the journal open)."""
+    from service.sessions import SessionManager
+
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data)
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    for frame in frames:
+        session.push(frame)
+    deadline = time.monotonic() + 120
+    while session.status()["frames_integrated"] < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return session.id
+
+
+def _restored(data: Path, frames: int) -> Any:
+    from service.sessions import SessionManager
+
+    [session] = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data).restore()
+    deadline = time.monotonic() + 120
+    while session.status()["frames_integrated"] < frames and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return session
+
+
+def test_damage_in_the_middle_of_a_journal_skips_only_the_damaged_frames(tmp_path: Path) -> None:
+    """Issue 15, item 8: a flipped byte in frame 1's pixels and one in frame 3's frames.jsonl record used to end the
+    journal at frame 0, and the restart's rewrite deleted frames 2-5 from disk. Now the intact frames after the
+    damage come back (the same cloud as fusing them directly), the status reports the damage, and the files as they
+    were are kept byte for byte in quarantine/ beside the repaired journal."""
+    from ingest.frame_codecs import encode_img_frame_raw
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:7]]
+    session_id = _pushed_session(tmp_path / "data", frames[:6])
+    folder = tmp_path / "data" / "sessions" / session_id
+    mcap = bytearray((folder / "depth.mcap").read_bytes())
+    pixels = encode_img_frame_raw(frames[1])[1].tobytes()  # frame 1's depth codes, as its message holds them
+    mcap[mcap.index(pixels) + len(pixels) // 2] ^= 0x10
+    (folder / "depth.mcap").write_bytes(bytes(mcap))
+    lines = (folder / "frames.jsonl").read_bytes().split(b"\n")
+    lines[3] = lines[3].replace(b'"seq": 3', b'"seq": 8')
+    (folder / "frames.jsonl").write_bytes(b"\n".join(lines))
+    damaged = {name: (folder / name).read_bytes() for name in ("depth.mcap", "frames.jsonl")}
+
+    session = _restored(tmp_path / "data", 4)
+    status = session.status()
+    assert status["journal_damage"]["damaged_frames"] == 2 and status["frames_integrated"] == 4
+    reference = ScanSession(voxel_size=0.01, points_options={})
+    for index in (0, 2, 4, 5):
+        reference.add_frame(frames[index])
+    assert status["points"] == reference.summary.points and status["cells"] == len(reference.snapshot())
+    quarantine = Path(status["journal_damage"]["quarantine"])
+    assert quarantine.parent == folder / "quarantine"
+    assert {name: (quarantine / name).read_bytes() for name in damaged} == damaged  # nothing acknowledged deleted
+    back = read_journal(folder)
+    assert [f.seq for f in back] == [0, 2, 4, 5]
+    assert all(np.array_equal(b.depth, frames[b.seq].depth) for b in back)
+    session.push(frames[6])  # and the repaired journal takes frames again
+    assert [f.seq for f in read_journal(folder)] == [0, 2, 4, 5, 6]
+    session.stop()
+
+
+def test_an_intact_journal_is_continued_in_place_and_streamed(tmp_path: Path) -> None:
+    """Issue 15, item 11: a restart rewrote every journal (fsync per frame) and kept every frame in memory for the
+    session's life; now an intact journal is appended to where it ends (the same files, nothing rewritten, no
+    quarantine) and its frames are fused from disk, one at a time."""
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:4]]
+    session_id = _pushed_session(tmp_path / "data", frames[:3])
+    folder = tmp_path / "data" / "sessions" / session_id
+    inodes = {name: (folder / name).stat().st_ino for name in ("depth.mcap", "frames.jsonl")}
+    before = (folder / "depth.mcap").read_bytes()
+    session = _restored(tmp_path / "data", 3)
+    assert session.status()["frames_integrated"] == 3 and session.status()["journal_damage"] is None
+    session.push(frames[3])
+    assert {name: (folder / name).stat().st_ino for name in inodes} == inodes
+    assert (folder / "depth.mcap").read_bytes()[: len(before)] == before  # appended, not rewritten
+    assert not (folder / "quarantine").exists() and not (folder / ".rewrite").exists()
+    assert [f.seq for f in read_journal(folder)] == [0, 1, 2, 3]
+    session.stop()

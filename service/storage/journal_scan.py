@@ -1,0 +1,190 @@
+"""Reading a session journal back: which acknowledged frames are intact, which are damaged, one frame at a time.
+
+Each frames.jsonl record (``service.storage.frame_records``) names the byte range of its frame's MCAP message
+record in depth.mcap, so a frame is read on its own: a damaged record or message is skipped (and counted) and the
+intact frames after it are still read. Journals written before records carried that range are read in file order
+up to the first damage, as before.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from ingest import DepthFrame, IngestError
+from ingest.frame_codecs import decode_img_frame
+from ingest.recording import DEPTH_STREAM, RecordingReader
+from service.storage.frame_records import FRAMES_FILE, matches_record, read_frame_records, read_sealed_records
+
+logger = logging.getLogger("scanfuse.journal")
+_MESSAGE_OPCODE = 0x05
+MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+
+
+@dataclass
+class JournalScan:
+    """What a journal on disk holds: the records of its intact frames (in order) and its damage.
+
+    ``frames_end`` / ``mcap_end``: where the last intact frame ends in frames.jsonl / depth.mcap (what follows
+    is a torn write or, in the MCAP, a summary); ``damaged``: acknowledged frames that cannot be read back
+    (skipped); ``indexed``: records name their MCAP message (else the journal is read in file order).
+    """
+
+    folder: Path
+    records: list[dict[str, Any]] = field(default_factory=list)
+    damaged: int = 0
+    indexed: bool = True
+    frames_end: int = 0
+    mcap_end: int = 0
+    torn: bool = False  # a last write that never finished (not acknowledged) follows the last intact frame
+
+    @property
+    def needs_rewrite(self) -> bool:
+        """Damage before intact frames, or a journal without message ranges: only a rewrite makes it whole."""
+        return bool(self.damaged) or (not self.indexed and bool(self.records))
+
+
+def scan_journal(folder: Path) -> JournalScan:
+    """Check every frame of the journal in ``folder`` against its record, one frame at a time (none kept).
+    Never raises for damaged files: an unreadable journal has no intact frames, with a warning."""
+    scan = JournalScan(folder)
+    if not (folder / DEPTH_STREAM).is_file():
+        return scan
+    lines, damaged_lines, lines_end = read_sealed_records(folder)
+    scan.torn = lines_end < (folder / FRAMES_FILE).stat().st_size if (folder / FRAMES_FILE).is_file() else False
+    if any("mcap_offset" not in record for record, _ in lines):
+        return _scan_in_file_order(folder)
+    try:
+        reader = _FrameReader(folder)
+    except (IngestError, OSError) as exc:
+        logger.warning("%s: the journal cannot be read (%s); none of its %d frames restored", folder, exc, len(lines))
+        scan.damaged = len(lines) + damaged_lines
+        return scan
+    size = (folder / DEPTH_STREAM).stat().st_size
+    with reader:
+        for record, line_end in lines:
+            end = record["mcap_offset"] + record["mcap_length"]
+            if end > size:  # its message was never written whole: a torn write, never acknowledged
+                scan.torn = True
+                continue
+            if reader.frame(record) is None:
+                scan.damaged += 1
+                continue
+            scan.records.append(record)
+            scan.frames_end, scan.mcap_end = line_end, end
+    scan.damaged += damaged_lines
+    if scan.damaged:
+        logger.warning(
+            "%s: %d damaged frame record(s) skipped; %d intact frames read", folder, scan.damaged, len(scan.records)
+        )
+    return scan
+
+
+def journal_frames(scan: JournalScan) -> Iterator[DepthFrame]:
+    """The intact frames of a scanned journal, read from disk one at a time (the files opened now, so that a
+    later rewrite that replaces them does not move the bytes under this reader)."""
+    if not scan.records:
+        return iter(())
+    if not scan.indexed:
+        return _frames_in_file_order(scan.folder, len(scan.records))
+    reader = _FrameReader(scan.folder)
+    return _frames_by_record(reader, list(scan.records))
+
+
+def _frames_by_record(reader: _FrameReader, records: list[dict[str, Any]]) -> Iterator[DepthFrame]:
+    with reader:
+        for record in records:
+            frame = reader.frame(record)
+            if frame is not None:
+                yield frame
+
+
+class _FrameReader:
+    """Reads single frames of a journal's depth.mcap by their records' byte ranges."""
+
+    def __init__(self, folder: Path) -> None:
+        recording = RecordingReader(folder, use_poses=False)  # the journal's sensor, noise model and depth unit
+        self.noise, self.sensor_id, self.unit_m = (
+            recording.noise,
+            recording.manifest.sensor_id,
+            recording.manifest.depth_unit_m,
+        )
+        self._stream: IO[bytes] = (folder / DEPTH_STREAM).open("rb")
+
+    def __enter__(self) -> _FrameReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stream.close()
+
+    def frame(self, record: dict[str, Any]) -> DepthFrame | None:
+        """The frame ``record`` describes, or None when its message is damaged or is another frame."""
+        offset, length = record["mcap_offset"], record["mcap_length"]
+        if not (isinstance(offset, int) and isinstance(length, int) and length > MESSAGE_HEAD.size):
+            return None
+        self._stream.seek(offset)
+        data = self._stream.read(length)
+        if len(data) != length:
+            return None
+        opcode, body_length, _channel, sequence, _log, _publish = MESSAGE_HEAD.unpack_from(data)
+        if opcode != _MESSAGE_OPCODE or body_length != length - 9 or sequence != record["seq"]:
+            return None
+        pose = record["pose"]
+        try:
+            frame = decode_img_frame(
+                data[MESSAGE_HEAD.size :],
+                noise=self.noise,
+                sensor_id=self.sensor_id,
+                unit_m=self.unit_m,
+                pose=None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4),
+            )
+        except (ValueError, IngestError):
+            return None
+        if not matches_record(frame, record):
+            return None
+        return DepthFrame(**{**frame.__dict__, "timestamp": float(record["timestamp"])})
+
+
+def _scan_in_file_order(folder: Path) -> JournalScan:
+    """A journal whose records do not name their messages: frames paired with records in file order, up to
+    the first damage (which ends it there, with a warning)."""
+    scan = JournalScan(folder, indexed=False)
+    records = read_frame_records(folder)
+    for index, _frame in enumerate(_frames_in_file_order(folder, len(records), records=records)):
+        scan.records.append(records[index])
+    return scan
+
+
+def _frames_in_file_order(
+    folder: Path, count: int, *, records: list[dict[str, Any]] | None = None
+) -> Iterator[DepthFrame]:
+    records = read_frame_records(folder) if records is None else records
+    out = 0
+    try:
+        for frame in RecordingReader(folder, use_poses=False):  # poses come from frames.jsonl
+            if out >= min(count, len(records)):
+                break
+            record = records[out]
+            if not matches_record(frame, record):
+                logger.warning(
+                    "%s: frame %d (#%s) differs from its record in %s: damaged; kept the %d frames before it",
+                    folder, out, frame.seq, FRAMES_FILE, out,
+                )  # fmt: skip
+                return
+            pose = record["pose"]
+            out += 1
+            yield DepthFrame(
+                **{
+                    **frame.__dict__,
+                    "pose": None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4),
+                    "timestamp": float(record["timestamp"]),
+                }
+            )
+    except (IngestError, OSError) as exc:
+        logger.warning("%s: the recording ends in a torn or damaged write, kept %d frames (%s)", folder, out, exc)
