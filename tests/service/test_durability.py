@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import signal
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -258,3 +260,82 @@ def test_an_intact_journal_is_continued_in_place_and_streamed(tmp_path: Path) ->
     assert not (folder / "quarantine").exists() and not (folder / ".rewrite").exists()
     assert [f.seq for f in read_journal(folder)] == [0, 1, 2, 3]
     session.stop()
+
+
+_STRACE = ["strace", "-f", "-qq", "-yy", "-s", "48", "-e", "signal=none", "-e"]
+_TRACED = "write,pwrite64,writev,fsync,fdatasync,rename,renameat,renameat2,mkdir,mkdirat,sendto,sendmsg"
+
+
+def _syscalls(trace: Path) -> list[tuple[str, str]]:
+    """(syscall, its arguments with file descriptors as paths) in the order they finished, from ``strace -f -yy``
+    output (a call another thread interrupted is split into "<unfinished ...>" and "<... resumed>" lines)."""
+    events: list[tuple[str, str]] = []
+    pending: dict[str, tuple[str, str]] = {}
+    for line in trace.read_text(errors="replace").splitlines():
+        pid, _, rest = line.partition(" ")
+        rest = rest.lstrip()
+        if rest.startswith("<..."):
+            name, args = pending.pop(pid, ("?", ""))
+            events.append((name, args + rest))
+            continue
+        name, _, args = rest.partition("(")
+        if rest.endswith("<unfinished ...>"):
+            pending[pid] = (name, args)
+            if name in ("sendto", "sendmsg", "write", "writev"):  # a response counts from when it is sent
+                events.append((name, args))
+                pending[pid] = ("resumed", args)
+        else:
+            events.append((name, args))
+    return events
+
+
+def _index(events: list[tuple[str, str]], name: str, *parts: str, after: int = -1) -> int:
+    for index, (event, args) in enumerate(events):
+        if index > after and event.startswith(name) and all(part in args for part in parts):
+            return index
+    raise AssertionError(f"no {name} with {parts} after event {after}")
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
+def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
+    """The durability protocol itself, from the server's real system calls (strace): kill -9 cannot show that
+    fsync happens (the page cache survives SIGKILL), a power loss would. Creating a session: session.json written,
+    fsync'ed, renamed into place, its folder fsync'ed (and the new folder's entry in sessions/) before the 201; a
+    push: the frame's bytes written to depth.mcap and frames.jsonl and both fsync'ed before the 202."""
+    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+    data, port, trace = tmp_path / "data", free_port(), tmp_path / "strace.txt"
+    base = f"http://127.0.0.1:{port}"
+    with (tmp_path / "serve.log").open("w") as log:
+        server = start_server(data, port, log)
+        tracer = subprocess.Popen(
+            [*_STRACE, f"trace={_TRACED}", "-o", str(trace), "-p", str(server.pid)],
+            stderr=log,
+        )
+        try:
+            deadline = time.monotonic() + 60
+            while "HTTP/1.1 200" not in (trace.read_text(errors="replace") if trace.exists() else ""):
+                assert time.monotonic() < deadline and tracer.poll() is None, "strace could not attach"
+                call("GET", f"{base}/health")
+                time.sleep(0.2)
+            status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+            assert status == 201
+            url = f"{base}/sessions/{created['id']}/frames?{frame_query(frame)}"
+            assert call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")[0] == 202
+        finally:
+            tracer.send_signal(signal.SIGINT)  # detaches
+            tracer.wait(timeout=30)
+            server.terminate()
+            server.wait(timeout=30)
+    events = _syscalls(trace)
+    folder = str((data / "sessions" / created["id"]).resolve())
+    created_at = _index(events, "send", "HTTP/1.1 201")
+    entry = _index(events, "mkdir", folder)
+    assert entry < _index(events, "fsync", f"{folder.rsplit('/', 1)[0]}>", after=entry) < created_at
+    written = _index(events, "write", f"{folder}/.session.json.partial>")
+    synced = _index(events, "fsync", f"{folder}/.session.json.partial>", after=written)
+    renamed = _index(events, "rename", ".session.json.partial", after=synced)
+    assert _index(events, "fsync", f"{folder}>", after=renamed) < created_at
+    accepted_at = _index(events, "send", "HTTP/1.1 202", after=created_at)
+    for name in ("depth.mcap", "frames.jsonl"):
+        written = _index(events, "write", f"{folder}/{name}>", after=created_at)
+        assert _index(events, "fsync", f"{folder}/{name}>", after=written) < accepted_at, name
