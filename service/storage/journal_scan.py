@@ -8,18 +8,21 @@ up to the first damage, as before.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+from google.protobuf.message import DecodeError
 
 from ingest import DepthFrame, IngestError
-from ingest.frame_codecs import decode_img_frame
-from ingest.recording import DEPTH_STREAM, RecordingReader
+from ingest.frame_codecs import img_frame_message_class
+from ingest.recording import DEPTH_STREAM, RecordingReader, depth_frame_from_message
 from service.storage.frame_records import FRAMES_FILE, matches_record, read_frame_records, read_sealed_records
 
 logger = logging.getLogger("scanfuse.journal")
@@ -73,7 +76,7 @@ def scan_journal(folder: Path) -> JournalScan:
             if end > size:  # its message was never written whole: a torn write, never acknowledged
                 scan.torn = True
                 continue
-            if reader.frame(record) is None:
+            if not reader.intact(record):
                 scan.damaged += 1
                 continue
             scan.records.append(record)
@@ -123,8 +126,30 @@ class _FrameReader:
     def __exit__(self, *exc: object) -> None:
         self._stream.close()
 
+    def intact(self, record: dict[str, Any]) -> bool:
+        """Whether the frame ``record`` describes is intact (checked on its message's bytes, not decoded)."""
+        return self._message(record) is not None
+
     def frame(self, record: dict[str, Any]) -> DepthFrame | None:
         """The frame ``record`` describes, or None when its message is damaged or is another frame."""
+        message = self._message(record)
+        if message is None:
+            return None
+        pose = record["pose"]
+        try:
+            frame = depth_frame_from_message(
+                message,
+                noise=self.noise,
+                sensor_id=self.sensor_id,
+                unit_m=self.unit_m,
+                pose=None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4),
+            )
+        except (ValueError, IngestError):
+            return None
+        return dataclasses.replace(frame, timestamp=float(record["timestamp"]))
+
+    def _message(self, record: dict[str, Any]) -> Any:
+        """The decoded ImgFrame message of ``record`` when its bytes match the record's checksum, else None."""
         offset, length = record["mcap_offset"], record["mcap_length"]
         if not (isinstance(offset, int) and isinstance(length, int) and length > MESSAGE_HEAD.size):
             return None
@@ -135,20 +160,19 @@ class _FrameReader:
         opcode, body_length, _channel, sequence, _log, _publish = MESSAGE_HEAD.unpack_from(data)
         if opcode != _MESSAGE_OPCODE or body_length != length - 9 or sequence != record["seq"]:
             return None
-        pose = record["pose"]
         try:
-            frame = decode_img_frame(
-                data[MESSAGE_HEAD.size :],
-                noise=self.noise,
-                sensor_id=self.sensor_id,
-                unit_m=self.unit_m,
-                pose=None if pose is None else np.array(pose, dtype=np.float64).reshape(4, 4),
-            )
-        except (ValueError, IngestError):
+            message = img_frame_message_class().FromString(data[MESSAGE_HEAD.size :])
+            rows = [list(row.values) for row in message.transformation.sourceIntrinsicMatrix.arrays]
+            K = np.array(rows, dtype=np.float64)
+        except (DecodeError, ValueError):
             return None
-        if not matches_record(frame, record):
+        fb = message.fb
+        if fb.stride != 2 * fb.width or len(message.data) != 2 * fb.width * fb.height or K.shape != (3, 3):
             return None
-        return DepthFrame(**{**frame.__dict__, "timestamp": float(record["timestamp"])})
+        crc = zlib.crc32(K.tobytes(), zlib.crc32(message.data))
+        if zlib.crc32(str(int(message.sequenceNum)).encode(), crc) != record.get("depth_crc32"):
+            return None
+        return message
 
 
 def _scan_in_file_order(folder: Path) -> JournalScan:

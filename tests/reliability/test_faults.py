@@ -310,7 +310,7 @@ def test_a_full_data_disk_refuses_frames_with_507_and_resumes_when_space_returns
 
     Checked: the push is refused with 507 naming the data directory and the bytes; nothing of the refused frame
     is counted or left in the journal, which still loads with exactly the acknowledged frames; a clean shutdown
-    on the full disk and a restart on it (where the journal cannot be rewritten yet) keep every frame; once
+    on the full disk and a restart on it (the intact journal continued in place, not rewritten) keep every frame; once
     the ballast is gone the session takes the refused frames, and its fused state equals an uninterrupted run.
     """
     disk = tmp_path / "disk"
@@ -361,11 +361,11 @@ def _disk_full_scenario(tmp_path: Path, disk: Path, recorded: list[DepthFrame], 
             server.wait(timeout=30)
     assert [f.seq for f in read_journal(folder)] == list(range(acked))
     with (logs / "b.log").open("w") as log:
-        server = start_server(data, port, log)  # restart on the full disk: no room to rewrite the journal
+        server = start_server(data, port, log)  # restart on the full disk: the intact journal is continued in place
         try:
             Expected.of(frames[:acked]).check(base, session)
             status, answer = push(base, session, frames[acked])
-            assert status == 507 and "rewriting the 3 restored frames" in answer["detail"], answer
+            assert status == 507 and f"frame #{acked} " in answer["detail"], answer
             ballast.unlink()  # space returns
             for frame in frames[acked:]:
                 assert push(base, session, frame)[0] == 202
@@ -526,8 +526,8 @@ def test_session_journals_damaged_at_random_offsets_restore_up_to_the_damage(
 ) -> None:
     """A session journal (12 frames; as a crash leaves it, or cleanly closed) with its depth.mcap or frames.jsonl
     truncated or overwritten with random bytes at a random offset: read_journal (what a restart uses) never
-    raises and returns the original frames, unaltered, up to the damage: at least every frame whose MCAP
-    message and record both end before it. Damage it cannot place ends the journal with a warning."""
+    raises and returns original frames only, unaltered and in order: at least every frame whose MCAP message and
+    record both end before the damage, and the intact frames after it (each record names its own message)."""
     trials = sized(150, 20)
     rng = np.random.default_rng(82)
     frames = [as_the_server_sees_it(f) for f in numbered([shrunk(f, 4) for f in recorded], 12)]
@@ -560,7 +560,10 @@ def test_session_journals_damaged_at_random_offsets_restore_up_to_the_damage(
         slowest = max(slowest, time.monotonic() - started)
         assert slowest < 10.0
         assert intact <= len(back) <= len(frames), (state, name, what, offset, len(back))
-        for a, b in zip(back, frames, strict=False):
+        seqs = [a.seq for a in back]
+        assert seqs == sorted(set(seqs)), (state, name, what, offset, seqs)  # in order, none twice
+        for a in back:  # frames after the damage come back too (issue 15, item 8), each its own, unaltered
+            b = frames[a.seq]
             assert _same(a, dataclasses.replace(b, sensor_id=a.sensor_id)), (state, name, what, offset, a.seq)
         kept_all += len(back) == len(frames)
         fewer += len(back) < len(frames)
@@ -568,9 +571,9 @@ def test_session_journals_damaged_at_random_offsets_restore_up_to_the_damage(
         "faults",
         "session journals (depth.mcap or frames.jsonl) truncated or corrupted at random offsets",
         amount=f"{trials} trials over open and closed journals of 12 frames",
-        result=f"never raised; every frame before the damage restored unaltered, no wrong frame; {fewer} ended at "
-        f"the damage with a warning, {kept_all} lost nothing (damage in unused bytes); slowest {slowest:.2f} s",
-        lost="only frames at or after the damage",
+        result=f"never raised; every intact frame restored unaltered, no wrong frame; {fewer} skipped damaged "
+        f"frames with a warning, {kept_all} lost nothing (damage in unused bytes); slowest {slowest:.2f} s",
+        lost="only the damaged frames (and a torn last write)",
     )
 
 
@@ -589,9 +592,10 @@ def test_a_journal_frame_damaged_in_its_pixels_is_not_restored(tmp_path: Path, r
     data[middle] ^= 0xFF
     mcap.write_bytes(bytes(data))
     back = read_journal(tmp_path / "j")
-    assert [f.seq for f in back] == [0, 1]
+    assert [f.seq for f in back] == [0, 1, 3]  # frame 2 skipped, frame 3 after it still read (issue 15, item 8)
+    assert all(np.array_equal(b.depth, frames[b.seq].depth) for b in back)
     record = json.loads((tmp_path / "j" / FRAMES_FILE).read_text().splitlines()[0])
-    assert {"seq", "timestamp", "pose", "depth_crc32", "crc32"} <= set(record)
+    assert {"seq", "timestamp", "pose", "depth_crc32", "crc32", "mcap_offset", "mcap_length"} <= set(record)
 
 
 # --------------------------------------------------------------------------------- OAK disconnects
