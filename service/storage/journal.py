@@ -107,7 +107,8 @@ class SessionJournal:
         self._committed: list[tuple[int, int]] = []  # (log time, seq) of every message in the MCAP
         self._manifest: Manifest | None = None
         self._broken = ""
-        self._existing = existing if existing is not None and existing.records else None
+        keep = existing is not None and (existing.records or existing.damaged or existing.torn)
+        self._existing = existing if keep else None
         self.quarantine: Path | None = None  # where the last repair put the files it replaced
 
     @property
@@ -135,6 +136,10 @@ class SessionJournal:
         if scan is None:
             return
         try:
+            if not scan.records:  # nothing intact to continue: the files go to quarantine/ whole, a new journal starts
+                self.quarantine = _keep(self.folder, _names(self.folder), move=True)
+                self._existing = None
+                return
             if scan.needs_rewrite:
                 self._rewrite(scan)
             else:
@@ -158,7 +163,7 @@ class SessionJournal:
             shutil.rmtree(staging, ignore_errors=True)
             raise
         rewrite._close_files()
-        names = [name for name in (CALIBRATION, MANIFEST, FRAMES_FILE, POSES, DEPTH_STREAM) if (final / name).exists()]
+        names = _names(final)
         self.quarantine = _keep(final, names)
         for name in names:  # any mix of old and new is valid: both are whole journals
             os.replace(staging / name, final / name)
@@ -353,18 +358,26 @@ def read_journal(folder: Path) -> list[DepthFrame]:
     return list(journal_frames(scan_journal(folder)))
 
 
-def _keep(folder: Path, names: list[str], *, tails: dict[str, bytes] | None = None) -> Path:
-    """A new ``quarantine/<n>/`` beside the journal holding ``names`` (hard links to the files as they are now) and
-    ``tails`` (name -> bytes), made durable before anything of the journal is replaced or cut."""
+def _names(folder: Path) -> list[str]:
+    """The journal's files present in ``folder``."""
+    return [name for name in (CALIBRATION, MANIFEST, FRAMES_FILE, POSES, DEPTH_STREAM) if (folder / name).exists()]
+
+
+def _keep(folder: Path, names: list[str], *, tails: dict[str, bytes] | None = None, move: bool = False) -> Path:
+    """A new ``quarantine/<n>/`` beside the journal holding ``names`` (hard links to the files as they are now, or
+    the files themselves with ``move``) and ``tails`` (name -> bytes), made durable before anything of the journal
+    is replaced or cut."""
     root = folder / QUARANTINE
     make_folder(root)
     number = 1 + max((int(p.name) for p in root.iterdir() if p.name.isdigit()), default=0)
     target = root / str(number)
     target.mkdir()
     for name in names:
-        os.link(folder / name, target / name)
+        (os.rename if move else os.link)(folder / name, target / name)
     for name, data in (tails or {}).items():
         write_atomic(target / name, data)
     fsync_folder(target)
     fsync_folder(root)
+    if move:
+        fsync_folder(folder)
     return target

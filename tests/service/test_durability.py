@@ -339,3 +339,24 @@ def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
     for name in ("depth.mcap", "frames.jsonl"):
         written = _index(events, "write", f"{folder}/{name}>", after=created_at)
         assert _index(events, "fsync", f"{folder}/{name}>", after=written) < accepted_at, name
+
+
+def test_a_journal_with_no_intact_frame_goes_to_quarantine_whole(tmp_path: Path) -> None:
+    """A journal whose only frame is damaged: the restart used to open its files anew over it (deleting the
+    acknowledged, damaged bytes); now they are moved into quarantine/ as they were and a new journal starts."""
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:2]]
+    session_id = _pushed_session(tmp_path / "data", frames[:1])
+    folder = tmp_path / "data" / "sessions" / session_id
+    mcap = bytearray((folder / "depth.mcap").read_bytes())
+    mcap[len(mcap) // 2] ^= 0x01
+    (folder / "depth.mcap").write_bytes(bytes(mcap))
+    session = _restored(tmp_path / "data", 0)
+    damage = session.status()["journal_damage"]
+    assert damage["damaged_frames"] == 1 and session.status()["frames_integrated"] == 0
+    assert (Path(damage["quarantine"]) / "depth.mcap").read_bytes() == bytes(mcap)
+    session.push(frames[1])
+    assert [f.seq for f in read_journal(folder)] == [frames[1].seq]
+    assert (Path(damage["quarantine"]) / "depth.mcap").read_bytes() == bytes(mcap)
+    session.stop()
