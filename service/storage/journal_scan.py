@@ -96,7 +96,11 @@ def journal_frames(scan: JournalScan) -> Iterator[DepthFrame]:
         return iter(())
     if not scan.indexed:
         return _frames_in_file_order(scan.folder, len(scan.records))
-    reader = _FrameReader(scan.folder)
+    try:
+        reader = _FrameReader(scan.folder)
+    except (IngestError, OSError) as exc:  # changed on disk since the scan: what cannot be read is not restored
+        logger.warning("%s: the journal cannot be read (%s); none of its frames restored", scan.folder, exc)
+        return iter(())
     return _frames_by_record(reader, list(scan.records))
 
 
