@@ -73,4 +73,13 @@ if [ "${1:-}" = "--browser" ]; then
       exit 1
     fi
   fi
+  # strace: the durability protocol test watches a real server's write, fsync, rename and reply order with it
+  if ! command -v strace >/dev/null 2>&1; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+      echo "scanfuse set-up: installing strace (for the durability protocol test) with apt-get"
+      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq strace >/dev/null
+    else
+      echo "scanfuse set-up: the durability protocol test needs strace (it is skipped without). Debian: sudo apt-get install strace" >&2
+    fi
+  fi
 fi

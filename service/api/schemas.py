@@ -167,6 +167,14 @@ class SessionSource(BaseModel):
     max_frames: int | None = Field(None, exclude_if=_is_none)
 
 
+class JournalDamage(BaseModel):
+    """Damage a restart found in a push session's journal; the intact frames were restored, nothing was deleted."""
+
+    damaged_frames: int = Field(..., description="acknowledged frames that could not be read back")
+    torn_write: bool = Field(..., description="the last write was cut short by the crash (that frame was never acked)")
+    quarantine: str | None = Field(None, description="folder beside the journal holding the unreadable bytes")
+
+
 class SessionStatus(BaseModel):
     id: str
     station: str
@@ -182,6 +190,9 @@ class SessionStatus(BaseModel):
     voxel_size_m: float
     mean_confidence: float | None
     queue_depth: int
+    journal_damage: JournalDamage | None = Field(
+        None, description="what a restart found damaged in the session's journal (null: nothing)"
+    )
 
 
 class FrameAccepted(BaseModel):

@@ -9,12 +9,13 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from ingest import DepthFrame, Frame, IngestError, open_source
+from ingest import Frame, IngestError, open_source
 from service.pipeline import ScanSession
 from service.registry import StationRegistry
 from service.sessions.session import Session, SessionNotFound, source_options
-from service.storage.journal import SessionJournal, compact_journal, read_journal
-from service.storage.records import load_sessions, remove_folder
+from service.storage.journal import JournalError, SessionJournal
+from service.storage.journal_scan import JournalScan, journal_frames, scan_journal
+from service.storage.records import discard_folder, empty_trash, load_sessions
 
 REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
 logger = logging.getLogger("scanfuse.sessions")
@@ -40,6 +41,7 @@ class SessionManager(StationRegistry[Session]):
         self.region_options = region_options
         self.points_options = points_options
         self.root = None if data_dir is None else data_dir / "sessions"
+        self.trash = None if data_dir is None else data_dir / "trash"  # deleted session folders on their way out
 
     def create(
         self,
@@ -50,11 +52,14 @@ class SessionManager(StationRegistry[Session]):
         fidelity: bool,
         persist: bool = True,
         session_id: str | None = None,
-        restored: list[DepthFrame] | None = None,
+        restored: JournalScan | None = None,
         replay_frames: int | None = None,
+        stopped: bool = False,
     ) -> Session:
-        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``:
-        a push session's journaled frames; ``replay_frames``: a stopped source session's frames read."""
+        """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``: a push
+        session's journal on disk (its frames read from there, one at a time); ``replay_frames``: a stopped source
+        session's frames read; ``stopped``: a restored session its station had stopped (a push session fuses its
+        frames, takes no more)."""
         kind = source.get("kind")
         frames: Iterable[Frame] | None = None
         if kind != "push":
@@ -73,29 +78,48 @@ class SessionManager(StationRegistry[Session]):
             parameters={"voxel_size": voxel_size, "fidelity": fidelity},
             replay_frames=replay_frames,
         )
+        if stopped:  # before the first save, so that no crash ever finds "running" on disk
+            session.stop()
+        # read from disk as they are fused; the files are opened now, before a repair replaces them
+        restored_frames = journal_frames(restored) if restored is not None else None
         if persist and self.root is not None:
             session.folder = self.root / session.id
             session.save()
-            if kind == "push":
-                session.journal = (
-                    compact_journal(session.folder, restored) if restored else SessionJournal(session.folder)
-                )
-                if session.journal.pending_rewrite:  # no room to rewrite it yet: the next push tries again
-                    session.error = "the restored journal awaits room on the data disk to be rewritten"
+            if kind == "push" and not stopped:  # a stopped one's recording is finished: it takes no frames
+                session.journal = self._continue_journal(session.folder, restored, session)
+        if restored is not None and (restored.damaged or restored.torn):
+            quarantine = None if session.journal is None else session.journal.quarantine
+            session.journal_damage = {
+                "damaged_frames": restored.damaged,
+                "torn_write": restored.torn,
+                "quarantine": None if quarantine is None else str(quarantine),
+            }
         self._add(session)
-        session.start(frames, restored=restored)
+        session.start(frames, restored=restored_frames)
         return session
+
+    @staticmethod
+    def _continue_journal(folder: Path, scan: JournalScan | None, session: Session) -> SessionJournal:
+        """The session's journal in ``folder``, continuing what is on disk (repaired first when damaged)."""
+        journal = SessionJournal(folder, existing=scan)
+        try:
+            journal.take_over()
+        except JournalError as exc:  # no room to repair it yet: the next push tries again
+            logger.warning("%s: the restored journal is not repaired yet: %s", folder, exc)
+            session.error = "the restored journal awaits room on the data disk to be repaired"
+        return journal
 
     def restore(self) -> list[Session]:
         """Bring back every saved session: push sessions replay their journal; stopped sessions of a replayable
         source (recording, dataset, synthetic) fuse again the frames they had read; others restart."""
-        if self.root is None:
+        if self.root is None or self.trash is None:
             return []
+        empty_trash(self.trash)
         restored = []
         for folder, data in load_sessions(self.root):
             try:
                 source = data["source"]
-                frames = read_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
+                frames = scan_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
                 replay = data.get("frames_read") if data.get("state") in ("stopped", "stopping") else None
                 if source.get("kind") not in REPLAYABLE or not (isinstance(replay, int) and replay >= 0):
                     replay = None
@@ -107,13 +131,12 @@ class SessionManager(StationRegistry[Session]):
                     session_id=data["id"],
                     restored=frames,
                     replay_frames=replay,
+                    stopped=data.get("state") in ("stopped", "stopping") and replay is None,
                 )
             except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
                 # a damaged session.json or an unusable source: the other sessions still come back
                 logger.warning("%s: cannot restore this session: %s: %s", folder, type(exc).__name__, exc)
                 continue
-            if data.get("state") in ("stopped", "stopping") and replay is None:
-                session.stop()
             restored.append(session)
         return restored
 
@@ -132,8 +155,8 @@ class SessionManager(StationRegistry[Session]):
         if session.journal is not None:
             session.journal.close()
         folder = session.forget_folder()  # before its worker (if still busy) records its end
-        if folder is not None:
-            remove_folder(folder)
+        if folder is not None and self.trash is not None:
+            discard_folder(folder, self.trash)
 
     def close(self) -> None:
         """Clean shutdown: stop the workers (queued frames are fused), finish the journals."""

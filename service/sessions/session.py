@@ -70,13 +70,15 @@ class Session:
     # a stopped source session being rebuilt after a restart from the first ``replay_frames`` frames of its source
     replay_frames: int | None = None
     ended: bool = False  # the worker is done: frames_received is final
+    # what a restore found damaged in the journal: damaged_frames (skipped), torn_write, quarantine (or None)
+    journal_damage: dict[str, Any] | None = None
     _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
 
-    def start(self, frames: Iterable[Frame] | None, *, restored: list[DepthFrame] | None = None) -> None:
+    def start(self, frames: Iterable[Frame] | None, *, restored: Iterable[DepthFrame] | None = None) -> None:
         """Run the worker: a source's frames, or pushed frames (after ``restored`` ones from the journal)."""
         target = self._run_push if frames is None else self._run_source
         args = (restored or [],) if frames is None else (frames,)
@@ -90,6 +92,8 @@ class Session:
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
         with self._push_lock:
+            if self.state != "running":  # stopped since the check above: its recording is finished
+                raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
             if self._queue.full():
                 raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
             if self.journal is not None:
@@ -102,8 +106,13 @@ class Session:
             self.frames_received += 1
 
     def stop(self) -> None:
+        """Stop taking frames (queued ones are still fused); a push session's recording is finished at once
+        (MCAP summary and footer), so that its folder is a complete recording from then on."""
         if self.state in ("running", "reconnecting"):  # a camera session may be waiting for its device
-            self.state = "stopping"
+            with self._push_lock:  # no push is half-way through the journal
+                self.state = "stopping"
+                if self.journal is not None:
+                    self.journal.close()
             try:
                 self._queue.put_nowait(_STOP)
             except queue.Full:
@@ -115,7 +124,9 @@ class Session:
         with self._save_lock:  # the worker (at its end) and the API (stop, shutdown) both save
             if self.folder is None:
                 return
-            data: dict[str, Any] = {"id": self.id, "station": self.station, "source": self.source, "state": self.state}
+            # "stopping" is the station's stop, saved as what it comes to: its frames are on disk already
+            state = "stopped" if self.state == "stopping" else self.state
+            data: dict[str, Any] = {"id": self.id, "station": self.station, "source": self.source, "state": state}
             if self.replay_frames is not None:  # still being rebuilt (or stopped meanwhile): it had stopped
                 data.update(state="stopped", frames_read=self.replay_frames)
             elif self.ended and self.source.get("kind") != "push":
@@ -136,7 +147,7 @@ class Session:
     def queue_depth(self) -> int:
         return self._queue.qsize()
 
-    def _run_push(self, restored: list[DepthFrame]) -> None:
+    def _run_push(self, restored: Iterable[DepthFrame]) -> None:
         for frame in restored:
             self.frames_received += 1
             self._fuse(frame, time.monotonic())
@@ -247,6 +258,7 @@ class Session:
             "voxel_size_m": snapshot.voxel_size,
             "mean_confidence": float(confidence.mean()) if len(snapshot) else None,
             "queue_depth": self.queue_depth,
+            "journal_damage": self.journal_damage,
         }
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import logging
+import shutil
 import signal
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -13,6 +16,7 @@ import pytest
 from ingest import DepthFrame, StructuredLightNoise, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
+from service.sessions import SessionClosed
 from tests.utils.server import (
     ALPHA,
     BETA,
@@ -138,3 +142,221 @@ def test_stopped_source_sessions_come_back_with_the_same_cloud(tmp_path: Path) -
         finally:
             process.kill()
             process.wait(timeout=30)
+
+
+def test_a_stopped_session_folder_is_a_complete_recording(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 15, item 14: a stop finishes the journal's MCAP (summary and footer) while the server runs, so that
+    ``scanfuse replay`` of the folder (open_source) reads every frame with no error; an open journal (no footer
+    yet) reads to its last whole frame with no error and no warning."""
+    from ingest.recording import RecordingReader
+    from service.sessions import SessionManager
+    from service.storage.journal import SessionJournal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:3]]
+    open_journal = SessionJournal(tmp_path / "open")
+    for frame in frames:
+        open_journal.append(frame)
+    with caplog.at_level(logging.WARNING):
+        back = list(RecordingReader(tmp_path / "open", use_poses=False))
+    assert [f.seq for f in back] == [f.seq for f in frames] and caplog.records == []
+    assert all(np.array_equal(a.depth, b.depth) for a, b in zip(frames, back, strict=True))
+    open_journal.close()
+
+    manager = SessionManager(queue_size=4, region_options={}, points_options={}, data_dir=tmp_path / "data")
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    for frame in frames:
+        session.push(frame)
+    manager.stop(session.id, station="s")
+    folder = tmp_path / "data" / "sessions" / session.id
+    reader = RecordingReader(folder)
+    assert reader.frame_count == 3  # from the MCAP's summary: the footer is there
+    assert [f.seq for f in reader] == [f.seq for f in frames]
+    with caplog.at_level(logging.WARNING):  # what ``scanfuse replay`` reads
+        replayed = list(open_source("recording", path=folder))
+    assert [f.seq for f in replayed] == [f.seq for f in frames] and caplog.records == []
+    session.wait(30)
+    with pytest.raises(SessionClosed):
+        session.push(frames[0])
+
+
+def _pushed_session(data: Path, frames: list[DepthFrame]) -> str:
+    """A push session holding ``frames``, left as kill -9 leaves it (no clean shutdown, the journal open)."""
+    from service.sessions import SessionManager
+
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data)
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    for frame in frames:
+        session.push(frame)
+    deadline = time.monotonic() + 120
+    while session.status()["frames_integrated"] < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return session.id
+
+
+def _restored(data: Path, frames: int) -> Any:
+    from service.sessions import SessionManager
+
+    [session] = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data).restore()
+    deadline = time.monotonic() + 120
+    while session.status()["frames_integrated"] < frames and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return session
+
+
+def test_damage_in_the_middle_of_a_journal_skips_only_the_damaged_frames(tmp_path: Path) -> None:
+    """Issue 15, item 8: a flipped byte in frame 1's pixels and one in frame 3's frames.jsonl record used to end the
+    journal at frame 0, and the restart's rewrite deleted frames 2-5 from disk. Now the intact frames after the
+    damage come back (the same cloud as fusing them directly), the status reports the damage, and the files as they
+    were are kept byte for byte in quarantine/ beside the repaired journal."""
+    from ingest.frame_codecs import encode_img_frame_raw
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:7]]
+    session_id = _pushed_session(tmp_path / "data", frames[:6])
+    folder = tmp_path / "data" / "sessions" / session_id
+    mcap = bytearray((folder / "depth.mcap").read_bytes())
+    pixels = encode_img_frame_raw(frames[1])[1].tobytes()  # frame 1's depth codes, as its message holds them
+    mcap[mcap.index(pixels) + len(pixels) // 2] ^= 0x10
+    (folder / "depth.mcap").write_bytes(bytes(mcap))
+    lines = (folder / "frames.jsonl").read_bytes().split(b"\n")
+    lines[3] = lines[3].replace(b'"seq": 3', b'"seq": 8')
+    (folder / "frames.jsonl").write_bytes(b"\n".join(lines))
+    damaged = {name: (folder / name).read_bytes() for name in ("depth.mcap", "frames.jsonl")}
+
+    session = _restored(tmp_path / "data", 4)
+    status = session.status()
+    assert status["journal_damage"]["damaged_frames"] == 2 and status["frames_integrated"] == 4
+    reference = ScanSession(voxel_size=0.01, points_options={})
+    for index in (0, 2, 4, 5):
+        reference.add_frame(frames[index])
+    assert status["points"] == reference.summary.points and status["cells"] == len(reference.snapshot())
+    quarantine = Path(status["journal_damage"]["quarantine"])
+    assert quarantine.parent == folder / "quarantine"
+    assert {name: (quarantine / name).read_bytes() for name in damaged} == damaged  # nothing acknowledged deleted
+    back = read_journal(folder)
+    assert [f.seq for f in back] == [0, 2, 4, 5]
+    assert all(np.array_equal(b.depth, frames[b.seq].depth) for b in back)
+    session.push(frames[6])  # and the repaired journal takes frames again
+    assert [f.seq for f in read_journal(folder)] == [0, 2, 4, 5, 6]
+    session.stop()
+
+
+def test_an_intact_journal_is_continued_in_place_and_streamed(tmp_path: Path) -> None:
+    """Issue 15, item 11: a restart rewrote every journal (fsync per frame) and kept every frame in memory for the
+    session's life; now an intact journal is appended to where it ends (the same files, nothing rewritten, no
+    quarantine) and its frames are fused from disk, one at a time."""
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:4]]
+    session_id = _pushed_session(tmp_path / "data", frames[:3])
+    folder = tmp_path / "data" / "sessions" / session_id
+    inodes = {name: (folder / name).stat().st_ino for name in ("depth.mcap", "frames.jsonl")}
+    before = (folder / "depth.mcap").read_bytes()
+    session = _restored(tmp_path / "data", 3)
+    assert session.status()["frames_integrated"] == 3 and session.status()["journal_damage"] is None
+    session.push(frames[3])
+    assert {name: (folder / name).stat().st_ino for name in inodes} == inodes
+    assert (folder / "depth.mcap").read_bytes()[: len(before)] == before  # appended, not rewritten
+    assert not (folder / "quarantine").exists() and not (folder / ".rewrite").exists()
+    assert [f.seq for f in read_journal(folder)] == [0, 1, 2, 3]
+    session.stop()
+
+
+_STRACE = ["strace", "-f", "-qq", "-yy", "-s", "48", "-e", "signal=none", "-e"]
+_TRACED = "write,pwrite64,writev,fsync,fdatasync,rename,renameat,renameat2,mkdir,mkdirat,sendto,sendmsg"
+
+
+def _syscalls(trace: Path) -> list[tuple[str, str]]:
+    """(syscall, its arguments with file descriptors as paths) in the order they finished, from ``strace -f -yy``
+    output (a call another thread interrupted is split into "<unfinished ...>" and "<... resumed>" lines)."""
+    events: list[tuple[str, str]] = []
+    pending: dict[str, tuple[str, str]] = {}
+    for line in trace.read_text(errors="replace").splitlines():
+        pid, _, rest = line.partition(" ")
+        rest = rest.lstrip()
+        if rest.startswith("<..."):
+            name, args = pending.pop(pid, ("?", ""))
+            events.append((name, args + rest))
+            continue
+        name, _, args = rest.partition("(")
+        if rest.endswith("<unfinished ...>"):
+            pending[pid] = (name, args)
+            if name in ("sendto", "sendmsg", "write", "writev"):  # a response counts from when it is sent
+                events.append((name, args))
+                pending[pid] = ("resumed", args)
+        else:
+            events.append((name, args))
+    return events
+
+
+def _index(events: list[tuple[str, str]], name: str, *parts: str, after: int = -1) -> int:
+    for index, (event, args) in enumerate(events):
+        if index > after and event.startswith(name) and all(part in args for part in parts):
+            return index
+    raise AssertionError(f"no {name} with {parts} after event {after}")
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
+def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
+    """The durability protocol itself, from the server's real system calls (strace): kill -9 cannot show that
+    fsync happens (the page cache survives SIGKILL), a power loss would. Creating a session: session.json written,
+    fsync'ed, renamed into place, its folder fsync'ed (and the new folder's entry in sessions/) before the 201; a
+    push: the frame's bytes written to depth.mcap and frames.jsonl and both fsync'ed before the 202."""
+    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+    data, port, trace = tmp_path / "data", free_port(), tmp_path / "strace.txt"
+    base = f"http://127.0.0.1:{port}"
+    with (tmp_path / "serve.log").open("w") as log:
+        server = start_server(data, port, log)
+        tracer = subprocess.Popen(
+            [*_STRACE, f"trace={_TRACED}", "-o", str(trace), "-p", str(server.pid)],
+            stderr=log,
+        )
+        try:
+            deadline = time.monotonic() + 60
+            while "HTTP/1.1 200" not in (trace.read_text(errors="replace") if trace.exists() else ""):
+                assert time.monotonic() < deadline and tracer.poll() is None, "strace could not attach"
+                call("GET", f"{base}/health")
+                time.sleep(0.2)
+            status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+            assert status == 201
+            url = f"{base}/sessions/{created['id']}/frames?{frame_query(frame)}"
+            assert call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")[0] == 202
+        finally:
+            tracer.send_signal(signal.SIGINT)  # detaches
+            tracer.wait(timeout=30)
+            server.terminate()
+            server.wait(timeout=30)
+    events = _syscalls(trace)
+    folder = str((data / "sessions" / created["id"]).resolve())
+    created_at = _index(events, "send", "HTTP/1.1 201")
+    entry = _index(events, "mkdir", folder)
+    assert entry < _index(events, "fsync", f"{folder.rsplit('/', 1)[0]}>", after=entry) < created_at
+    written = _index(events, "write", f"{folder}/.session.json.partial>")
+    synced = _index(events, "fsync", f"{folder}/.session.json.partial>", after=written)
+    renamed = _index(events, "rename", ".session.json.partial", after=synced)
+    assert _index(events, "fsync", f"{folder}>", after=renamed) < created_at
+    accepted_at = _index(events, "send", "HTTP/1.1 202", after=created_at)
+    for name in ("depth.mcap", "frames.jsonl"):
+        written = _index(events, "write", f"{folder}/{name}>", after=created_at)
+        assert _index(events, "fsync", f"{folder}/{name}>", after=written) < accepted_at, name
+
+
+def test_a_journal_with_no_intact_frame_goes_to_quarantine_whole(tmp_path: Path) -> None:
+    """A journal whose only frame is damaged: the restart used to open its files anew over it (deleting the
+    acknowledged, damaged bytes); now they are moved into quarantine/ as they were and a new journal starts."""
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:2]]
+    session_id = _pushed_session(tmp_path / "data", frames[:1])
+    folder = tmp_path / "data" / "sessions" / session_id
+    mcap = bytearray((folder / "depth.mcap").read_bytes())
+    mcap[len(mcap) // 2] ^= 0x01
+    (folder / "depth.mcap").write_bytes(bytes(mcap))
+    session = _restored(tmp_path / "data", 0)
+    damage = session.status()["journal_damage"]
+    assert damage["damaged_frames"] == 1 and session.status()["frames_integrated"] == 0
+    assert (Path(damage["quarantine"]) / "depth.mcap").read_bytes() == bytes(mcap)
+    session.push(frames[1])
+    assert [f.seq for f in read_journal(folder)] == [frames[1].seq]
+    assert (Path(damage["quarantine"]) / "depth.mcap").read_bytes() == bytes(mcap)
+    session.stop()

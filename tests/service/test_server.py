@@ -54,7 +54,7 @@ def test_a_push_session_fuses_real_frames_and_serves_cloud_maps_and_regions(
 ) -> None:
     session, frames = pushed
     status, info = call("GET", f"{server}/sessions/{session}", token=ALPHA)
-    assert status == 200 and info["state"] == "running"
+    assert status == 200 and info["state"] == "running" and info["journal_damage"] is None  # a clean journal
     assert info["frames_integrated"] == 5 and info["frames_rejected"] == 0
     expected = sum(len(frame_to_points(f, min_depth_m=0.1, max_depth_m=8.0)) for f in frames)
     assert info["points"] == expected  # PNG in millimetres is exact for these Kinect frames
