@@ -18,6 +18,18 @@ def sized(full: int, reduced: int) -> int:
     return full if FULL else reduced
 
 
+KILL_9_CANNOT_SHOW = (
+    "What the kill -9 rows cannot show: that anything reached the disk. SIGKILL ends the process, not the kernel, so "
+    "the page cache survives it and a restart reads back even writes that were never fsync'ed; only a power loss or "
+    "a kernel crash would lose those. The durability protocol itself is therefore tested on its own, from the "
+    "server's real system calls (`strace` attached to a running `scanfuse serve`): "
+    "`tests/service/test_durability.py::test_nothing_is_acknowledged_before_it_is_durable` checks that session.json "
+    "is written, fsync'ed, renamed into place and its folder fsync'ed (and a new session folder's entry fsync'ed in "
+    "sessions/) before the 201, and that a pushed frame's bytes in depth.mcap and frames.jsonl are written and "
+    "fsync'ed before the 202; it fails if any of those fsyncs is removed."
+)
+
+
 @dataclass
 class Report:
     """Rows of the reliability table: what was tried, how much of it, what happened, what was lost."""
@@ -43,6 +55,8 @@ class Report:
             f"{'Full' if FULL else 'Reduced'} run of `tests/reliability/` on {datetime.date.today()}, {cpu}, "
             f"{os.cpu_count()} cores, Python {platform.python_version()}. `make reliability` runs the full suite and "
             "rewrites this file; `make test` runs the reduced one (out/reliability/RELIABILITY.md).",
+            "",
+            KILL_9_CANNOT_SHOW,
             "",
             "| area | check | amount | result | lost |",
             "| --- | --- | --- | --- | --- |",
