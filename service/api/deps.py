@@ -81,12 +81,19 @@ def api_state(request: Request) -> ApiState:
 State = Annotated[ApiState, Depends(api_state)]
 
 
-def token_station(tokens: dict[str, str], token: str) -> str | None:
-    """The station of ``token`` (compared in constant time), or None."""
+def token_station(tokens: dict[str, str], token: bytes) -> str | None:
+    """The station of ``token``, its bytes as sent, or None. Compared as bytes (``compare_digest`` refuses
+    ``str`` with characters beyond ASCII), in constant time, against every known token."""
+    found = None
     for known, name in tokens.items():
-        if secrets.compare_digest(known, token):
-            return name
-    return None
+        if secrets.compare_digest(known.encode(), token):
+            found = name
+    return found
+
+
+def header_bytes(value: str) -> bytes:
+    """A header value's bytes as they were sent (ASGI servers decode headers as latin-1)."""
+    return value.encode("latin-1", errors="replace")
 
 
 def current_station(state: State, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
@@ -95,7 +102,7 @@ def current_station(state: State, credentials: Annotated[HTTPAuthorizationCreden
         return LOCAL_STATION
     if credentials is None or not credentials.credentials:
         raise HTTPException(401, "missing bearer token", headers={"WWW-Authenticate": "Bearer"})
-    name = token_station(state.tokens, credentials.credentials)
+    name = token_station(state.tokens, header_bytes(credentials.credentials))
     if name is None:
         raise HTTPException(401, "unknown token", headers={"WWW-Authenticate": "Bearer"})
     return name
@@ -107,9 +114,10 @@ def websocket_station(websocket: WebSocket) -> str | None:
     if not tokens:
         return LOCAL_STATION
     scheme, _, token = websocket.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not token:
-        token = websocket.query_params.get("token", "")
-    return token_station(tokens, token) if token else None
+    if scheme.lower() == "bearer" and token:
+        return token_station(tokens, header_bytes(token))
+    token = websocket.query_params.get("token", "")  # percent-decoded as UTF-8
+    return token_station(tokens, token.encode("utf-8", errors="replace")) if token else None
 
 
 Station = Annotated[str, Depends(current_station)]

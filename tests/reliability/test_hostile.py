@@ -33,6 +33,8 @@ from tests.utils.server import ALPHA, BETA, call, frame_query, png16, running_se
 
 pytestmark = pytest.mark.timeout(1800 if FULL else 300)
 GAMMA_WRONG = "gamma-token-9999"
+# wrong tokens beyond ASCII: latin-1 characters, and UTF-8 sent as its bytes (http.client writes headers as latin-1)
+NON_ASCII_WRONG = ("gamma-tökén-9999", "gamma-✓-token-9999".encode().decode("latin-1"))
 HEADER_TIMEOUT_S, BODY_TIMEOUT_S, MAX_BODY = 2.0, 3.0, 2_000_000
 FUZZ_TARGETS = ("png", "raw", "imgframe", "mcap", "ply")
 CORPUS = Path(__file__).with_name("corpus")
@@ -683,7 +685,8 @@ def test_no_station_reaches_another_stations_sessions_on_any_route(
                 cells += 1
             continue
         url, body, content_type = valid_request(method, path, ids, frames[1])
-        for token, expected in ((None, {401}), (GAMMA_WRONG, {401}), (BETA, {404} if "{" in path else {200, 201})):
+        wrong = [(token, {401}) for token in (None, GAMMA_WRONG, *NON_ASCII_WRONG)]
+        for token, expected in (*wrong, (BETA, {404} if "{" in path else {200, 201})):
             status, answer = call(method, f"{server}{url}", token=token, body=body, content_type=content_type)
             cells += 1
             assert status in expected, (method, path, token, status, answer)
@@ -698,11 +701,18 @@ def test_no_station_reaches_another_stations_sessions_on_any_route(
 
     status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
     live = f"{server.replace('http', 'ws')}/sessions/{created['id']}/live"
-    for token, code in ((None, 1008), (GAMMA_WRONG, 1008), (BETA, 4404)):
+    utf8_wrong = urllib.parse.quote("gamma-✓-token-9999")
+    for token, code in ((None, 1008), (GAMMA_WRONG, 1008), (utf8_wrong, 1008), (BETA, 4404)):
         with connect(live + (f"?token={token}" if token else ""), open_timeout=10) as ws:
             with pytest.raises(ConnectionClosed) as closed:
                 ws.recv(timeout=10)
         assert closed.value.rcvd is not None and closed.value.rcvd.code == code, (token, closed.value)
+        cells += 1
+    for token in NON_ASCII_WRONG:  # in the Authorization header
+        with connect(live, open_timeout=10, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008, (token, closed.value)
         cells += 1
     with connect(live, open_timeout=10, additional_headers={"Authorization": f"Bearer {ALPHA}"}) as ws:
         hello = json.loads(ws.recv(timeout=10))
@@ -716,6 +726,6 @@ def test_no_station_reaches_another_stations_sessions_on_any_route(
         "hostile input",
         "tokens x routes (every route of the app, the WebSocket, /static, /): none, wrong, another station's, own",
         amount=f"{len(http)} HTTP routes + 1 WebSocket + /static, {cells} requests",
-        result="no token / wrong token: 401 (WebSocket 1008); other station: 404 / close 4404 or only its own "
-        f"data; owner: 2xx; {len(PUBLIC & {p for _, p in http})} public routes hold no station data",
+        result="no token / wrong token (ASCII or not): 401 (WebSocket 1008); other station: 404 / close 4404 or "
+        f"only its own data; owner: 2xx; {len(PUBLIC & {p for _, p in http})} public routes hold no station data",
     )

@@ -298,3 +298,37 @@ def test_the_live_page_and_its_vendored_javascript_are_served_without_a_cdn(serv
         assert status == 200 and len(body) > 1000, path
     status, script = call("GET", f"{server}/static/app.js")
     assert b"https://" not in script and b"from 'three'" in script
+
+
+# wrong tokens with characters beyond ASCII: latin-1 (one byte each on the wire) and UTF-8 (sent as its bytes)
+NON_ASCII_TOKENS = ("gamma-tökén-9999", "gamma-✓-token-9999".encode().decode("latin-1"))
+
+
+def protected_routes() -> list[tuple[str, str]]:
+    """(method, path with every path parameter 'x') of every HTTP route that needs a token, read from the app."""
+    from fastapi.routing import APIRoute
+
+    from service.api.routes import ROUTERS
+
+    public = {"/health", "/", "/view/{session_id}"}
+    routes = [r for router in ROUTERS for r in router.routes if isinstance(r, APIRoute) and r.path not in public]
+    return [(m, r.path.replace("{kind}", "confidence").format_map({"session_id": "x", "job_id": "x"})) for r in routes
+            for m in sorted(r.methods) if m != "HEAD"]  # fmt: skip
+
+
+def test_non_ascii_tokens_are_refused_with_401_on_every_protected_route(server: str) -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    routes = protected_routes()
+    assert len(routes) >= 18
+    for token in NON_ASCII_TOKENS:
+        for method, path in routes:
+            status, answer = call(method, f"{server}{path}", token=token, body=b"{}", content_type="application/json")
+            assert status == 401, (method, path, token, status, answer)
+    live = f"{server.replace('http', 'ws')}/sessions/x/live"
+    for headers, query in (({"Authorization": f"Bearer {NON_ASCII_TOKENS[0]}"}, ""), ({}, "?token=gamma-%E2%9C%93-9")):
+        with connect(live + query, open_timeout=10, additional_headers=headers) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008, (headers, query, closed.value)
