@@ -34,22 +34,35 @@ class BodyTimeout(HTTPException):
 class BodyTooLarge(HTTPException):
     """A request body (chunked, without Content-Length) grew past the limit (answered 413)."""
 
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"request body exceeds the limit of {limit} bytes", headers={"Connection": "close"})
+    def __init__(self, limit: int, setting: str) -> None:
+        detail = f"request body exceeds the limit of {limit} bytes ({setting})"
+        super().__init__(413, detail, headers={"Connection": "close"})
 
 
 class BodyLimits:
-    """ASGI middleware on request bodies: a declared Content-Length over ``max_bytes`` is answered 413 without
+    """ASGI middleware on request bodies: a declared Content-Length over the limit is answered 413 without
     keeping the body (it is drained, so the client reads the answer rather than a broken pipe); a body without
-    one (chunked) is counted as it arrives (413 past ``max_bytes``); and a body must be complete within
-    ``seconds`` of the request's start (408)."""
+    one (chunked) is counted as it arrives (413 past the limit); and a body must be complete within
+    ``seconds`` of the request's start (408). Frames (``POST .../frames``) may have ``max_bytes``, every other
+    body (JSON) ``max_json_bytes``: parsing JSON costs far more memory and time per byte than a frame."""
 
-    def __init__(self, app: ASGIApp, *, seconds: float, max_bytes: int) -> None:
-        if not seconds > 0 or max_bytes < 1:
-            raise ValueError(f"the body deadline and size limit must be positive, got {seconds!r}, {max_bytes!r}")
+    def __init__(self, app: ASGIApp, *, seconds: float, max_bytes: int, max_json_bytes: int | None = None) -> None:
+        max_json_bytes = max_bytes if max_json_bytes is None else max_json_bytes
+        if not seconds > 0 or max_bytes < 1 or max_json_bytes < 1:
+            raise ValueError(
+                f"the body deadline and size limits must be positive, got {seconds!r}, {max_bytes!r}, "
+                f"{max_json_bytes!r}"
+            )
         self.app = app
         self.seconds = seconds
         self.max_bytes = max_bytes
+        self.max_json_bytes = max_json_bytes
+
+    def limit_of(self, path: str) -> tuple[int, str]:
+        """(bytes, setting) of the body limit of a request to ``path``."""
+        if path.endswith("/frames"):
+            return self.max_bytes, "SCANFUSE_SERVER__MAX_FRAME_BYTES"
+        return self.max_json_bytes, "SCANFUSE_SERVER__MAX_JSON_BYTES"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -60,6 +73,7 @@ class BodyLimits:
         started = False
         received = 0
         declared = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"content-length"), None)
+        limit, setting = self.limit_of(scope["path"])
 
         async def timed_receive() -> Message:
             nonlocal body_done, received
@@ -71,8 +85,8 @@ class BodyLimits:
                 raise BodyTimeout(self.seconds) from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > self.max_bytes and declared is None:
-                    raise BodyTooLarge(self.max_bytes)
+                if received > limit and declared is None:
+                    raise BodyTooLarge(limit, setting)
             if message["type"] != "http.request" or not message.get("more_body", False):
                 body_done = True
             return message
@@ -83,8 +97,8 @@ class BodyLimits:
                 started = True
             await send(message)
 
-        if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
-            detail = f"request body of {declared} bytes exceeds the limit of {self.max_bytes} bytes"
+        if declared is not None and (not declared.isdigit() or int(declared) > limit):
+            detail = f"request body of {declared} bytes exceeds the limit of {limit} bytes ({setting})"
             try:
                 while not body_done:
                     await timed_receive()

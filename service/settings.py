@@ -68,6 +68,9 @@ class ServerSettings(BaseModel):
     port: int = Field(8000, ge=1, le=65535)
     queue_size: int = Field(8, ge=1, description="frames a session may hold waiting for fusion (then 429)")
     max_frame_bytes: int = Field(16 * 2**20, ge=1024, description="largest frame body accepted")
+    max_json_bytes: int = Field(
+        2**20, ge=1024, description="largest JSON body accepted (every body but a frame's; parsing costs ~10x its size)"
+    )
     job_workers: int = Field(1, ge=1, le=64, description="threads running background jobs (resample, reconstruct)")
     jobs_pending: int = Field(8, ge=1, description="jobs that may wait or run at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")

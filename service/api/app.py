@@ -32,6 +32,7 @@ from fastapi.staticfiles import StaticFiles
 
 from service.api.deps import LOCAL_STATION, ApiState
 from service.api.errors import install_error_handlers
+from service.api.guard import TokenFirst
 from service.api.routes import ROUTERS
 from service.api.routes.page import WEB_STATIC
 from service.api.routes.sessions import source_roots
@@ -81,7 +82,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.api = state
     # Content-Length over the limit: 413 without keeping the body; a chunked body is counted as it arrives (413);
     # a body trickled byte by byte gets 408 after body_timeout_s (slowloris). See service.deadlines.
-    app.add_middleware(BodyLimits, seconds=settings.server.body_timeout_s, max_bytes=settings.server.max_frame_bytes)
+    server = settings.server
+    app.add_middleware(
+        BodyLimits,
+        seconds=server.body_timeout_s,
+        max_bytes=server.max_frame_bytes,
+        max_json_bytes=server.max_json_bytes,
+    )
+    # outermost: a request with a body and no known token is refused (401) before any of its body is read
+    app.add_middleware(
+        TokenFirst,
+        tokens=state.tokens,
+        seconds=server.body_timeout_s,
+        drain_bytes=max(server.max_frame_bytes, server.max_json_bytes),
+    )
     for router in ROUTERS:
         app.include_router(router)
     install_error_handlers(app, ROUTERS)

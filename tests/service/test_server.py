@@ -12,6 +12,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ from PIL import Image
 
 from ingest import frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from tests.utils.server import ALPHA, BETA, call, frame_query, free_port, png16
+from tests.utils.server import ALPHA, BETA, call, frame_query, free_port, png16, server_process
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -332,3 +333,36 @@ def test_non_ascii_tokens_are_refused_with_401_on_every_protected_route(server: 
             with pytest.raises(ConnectionClosed) as closed:
                 ws.recv(timeout=10)
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008, (headers, query, closed.value)
+
+
+def peak_rss_bytes(pid: int) -> int:
+    """The process's peak resident memory (VmHWM), bytes."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    line = next(x for x in status.splitlines() if x.startswith("VmHWM:"))
+    return int(line.split()[1]) * 1024
+
+
+def test_an_unauthenticated_large_body_is_refused_before_it_is_read_and_json_has_its_own_limit(tmp_path: Any) -> None:
+    env = {"SCANFUSE_TOKENS": f"alpha={ALPHA}", "SCANFUSE_DATA_DIR": str(tmp_path / "data")}
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (process, base):
+        body = json.dumps({"vertices": [[0.123456, 0.123456, 0.123456]] * 400_000, "weights": [1.0] * 400_000}).encode()
+        assert 14e6 < len(body) < 16e6  # under the 16 MiB frame limit
+        call("GET", f"{base}/sessions", token=ALPHA)  # the server's own memory, warmed up
+        before = peak_rss_bytes(process.pid)
+        for token in (None, "gamma-token-9999", "gamma-tökén-9999"):
+            start = time.perf_counter()
+            status, answer = call(
+                "POST", f"{base}/sessions/x/compare", token=token, body=body, content_type="application/json"
+            )
+            elapsed = time.perf_counter() - start
+            assert status == 401, (token, status, answer)
+            assert elapsed < 0.5, (token, elapsed)  # parsing it first took ~1.8 s
+        png = b"\x89PNG" + b"\0" * 15_000_000  # a frame of the same size: also refused from its headers
+        status, _ = call("POST", f"{base}/sessions/x/frames", token=None, body=png, content_type="image/png")
+        assert status == 401
+        assert peak_rss_bytes(process.pid) - before < 40e6  # parsing it first took ~195 MB
+        status, answer = call(
+            "POST", f"{base}/sessions/x/compare", token=ALPHA, body=body, content_type="application/json"
+        )
+        assert status == 413 and "SCANFUSE_SERVER__MAX_JSON_BYTES" in answer["detail"], answer
+        assert call("GET", f"{base}/health")[0] == 200
