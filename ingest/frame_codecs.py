@@ -22,6 +22,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ingest.errors import FrameError
 from ingest.frames import DepthFrame
 from ingest.images import decode_depth_png, depth_units_to_metres, metres_to_depth_units
 from ingest.noise import LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise, noise_model_from_dict
@@ -74,6 +75,12 @@ MAX_TIMESTAMP_S = 1e10  # seconds; the MCAP stores unsigned 64-bit nanoseconds
 
 
 MAX_SEQ = 2**32 - 1  # the ImgFrame's sequence number is a uint32
+
+# pinhole intrinsics a PNG frame may give, pixels: the journal stores them as DepthAI's float32 calibration,
+# where 1e-300 rounds to 0 and 1e300 to infinity (and a real camera's lie far inside these bounds)
+FOCAL_RANGE_PX = (1.0, 1e6)
+PRINCIPAL_RANGE_PX = (0.0, 1e6)
+DEPTH_SCALE_RANGE = (1e-3, 1e9)  # depth units per metre: from kilometres to nanometres
 
 
 def img_frame_message_class() -> Any:
@@ -148,7 +155,17 @@ def decode_png_frame(
 ) -> DepthFrame:
     """A DepthFrame from a 16-bit single-channel PNG; ``depth_scale`` in depth units per metre (1000: mm).
 
-    ``FrameError`` (a ValueError) naming what is wrong with the image."""
+    ``FrameError`` (a ValueError) naming what is wrong with the image or the intrinsic out of its range
+    (:data:`FOCAL_RANGE_PX`, :data:`PRINCIPAL_RANGE_PX`, :data:`DEPTH_SCALE_RANGE`)."""
+    for name, value, (low, high) in (
+        ("fx", fx, FOCAL_RANGE_PX),
+        ("fy", fy, FOCAL_RANGE_PX),
+        ("cx", cx, PRINCIPAL_RANGE_PX),
+        ("cy", cy, PRINCIPAL_RANGE_PX),
+        ("depth_scale", depth_scale, DEPTH_SCALE_RANGE),
+    ):
+        if not low <= value <= high:  # NaN fails too
+            raise FrameError(f"{name} must lie in [{low:g}, {high:g}], got {value!r}")
     raw = decode_depth_png(body, name="the frame")
     return DepthFrame(
         depth=depth_units_to_metres(raw, metres_per_unit=1.0 / depth_scale),

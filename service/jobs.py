@@ -16,6 +16,7 @@ comes back failed, saying so, to be submitted again.
 from __future__ import annotations
 
 import logging
+import math
 import re
 import secrets
 import tempfile
@@ -232,6 +233,12 @@ class JobManager(StationRegistry[Job]):
             logger.exception("job %s (%s of session %s) failed", job.id, job.kind, job.session_id)
             self._finish(job, "failed", error=f"{type(exc).__name__}: {exc}", error_kind="internal")
         else:
+            not_finite = non_finite_fields(result.summary)
+            if not_finite:  # JSON has no NaN or infinity: the input could not be computed
+                self._finish(
+                    job, "failed", error=f"the result is not finite: {', '.join(not_finite)}", error_kind="input"
+                )
+                return
             job.result = result
             job.progress = 1.0
             self._finish(job, "done")
@@ -299,3 +306,14 @@ class JobManager(StationRegistry[Job]):
         for job in finished[: max(0, len(self._by_id) - self.keep)]:
             self._remove(job.id)
             remove_folder(job.folder)
+
+
+def non_finite_fields(value: Any, path: str = "") -> list[str]:
+    """The dotted paths of the NaN or infinite floats in a JSON-like ``value`` (dicts, lists, numbers)."""
+    if isinstance(value, float):
+        return [] if math.isfinite(value) else [path or "the result"]
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in non_finite_fields(v, f"{path}.{k}" if path else str(k))]
+    if isinstance(value, list | tuple):
+        return [p for i, v in enumerate(value) for p in non_finite_fields(v, f"{path}[{i}]")]
+    return []

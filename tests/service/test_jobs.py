@@ -229,3 +229,27 @@ def test_jobs_outlive_a_restart_and_those_cut_short_say_so(tmp_path: Path) -> No
         assert call("GET", f"{third}{done['result_url']}", token=ALPHA)[1] == result
         assert call("DELETE", f"{third}{done['status_url']}", token=ALPHA)[0] == 200  # forgotten with its files
     assert not (data / "jobs" / done["id"]).exists()
+
+
+def test_a_job_whose_result_is_not_finite_fails_as_an_input_error_and_no_nan_is_stored(tmp_path: Path) -> None:
+    import json
+
+    from service.jobs import JobManager, JobResult
+
+    def work(progress: Any, folder: Path) -> JobResult:
+        return JobResult({"likelihood": float("nan"), "area_m2": float("inf"), "cells": 3})
+
+    manager = JobManager(folder=tmp_path)
+    try:
+        job = manager.submit(station="a", session_id="s", kind="compare", params={}, work=work)
+        deadline = time.monotonic() + 30
+        while job.state in ("queued", "running"):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert job.state == "failed" and job.error_kind == "input", job.status()
+        assert job.error is not None and "likelihood" in job.error and "area_m2" in job.error
+        json.dumps(job.status(), allow_nan=False)  # what the API answers
+        stored = (tmp_path / "jobs" / job.id / "job.json").read_text()
+        json.loads(stored, parse_constant=lambda name: pytest.fail(f"job.json holds {name}"))
+    finally:
+        manager.close()

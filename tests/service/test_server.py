@@ -366,3 +366,30 @@ def test_an_unauthenticated_large_body_is_refused_before_it_is_read_and_json_has
         )
         assert status == 413 and "SCANFUSE_SERVER__MAX_JSON_BYTES" in answer["detail"], answer
         assert call("GET", f"{base}/health")[0] == 200
+
+
+def test_hostile_floats_get_a_4xx_naming_the_parameter(server: str, pushed: tuple[str, list[Any]]) -> None:
+    session, frames = pushed
+    maps = f"{server}/sessions/{session}/maps/confidence?origin=0,0,1&resolution=8&extent=2"
+    status, answer = call("GET", f"{maps}&normal=1e-170,0,0", token=ALPHA)
+    assert status == 422 and "normal" in answer["detail"], answer
+    status, tiny = call("GET", f"{maps}&normal=1e-99,0,0", token=ALPHA)  # a short direction: the x axis
+    assert status == 200, tiny
+    assert tiny["values"] == call("GET", f"{maps}&axis=x", token=ALPHA)[1]["values"]
+    status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    url = f"{server}/sessions/{created['id']}/frames?{frame_query(frames[0])}"
+    for name, value in (("fx", "1e-300"), ("fy", "1e-300"), ("fx", "1e300"), ("cx", "1e300")):
+        status, answer = call(
+            "POST", f"{url}&{name}={value}", token=ALPHA, body=png16(frames[0].depth), content_type="image/png"
+        )  # the query's last value wins
+        assert status == 422 and name in answer["detail"], (name, value, status, answer)
+    for body in (
+        {"vertices": [[1e200, 1e200, 1e200], [0, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2]]},
+        {"vertices": [[1e200, 0, 1]], "weights": [1.0]},
+    ):
+        status, answer = call("POST", f"{server}/sessions/{session}/compare", token=ALPHA, body=body)
+        assert status == 422 and "vertices" in answer["detail"], (status, answer)
+    status, answer = call(
+        "POST", f"{server}/sessions/{session}/compare", token=ALPHA, body={"vertices": [[0, 0, 1]], "weights": [1e300]}
+    )
+    assert status == 422 and "weights" in answer["detail"], (status, answer)

@@ -19,6 +19,8 @@ from service.jobs import Job, JobNotFound, JobResult, JobsBusy, Progress, Work
 from service.sessions import Session
 
 START_RESPONSES = error_responses(401, 404, 429, 503, *BODY_ERRORS)
+MAX_COORDINATE_M = 1e6  # a surface's vertices lie within this of the origin (the likelihood of farther ones overflows)
+MAX_WEIGHT_M2 = 1e12  # a sample's area
 
 router = APIRouter(tags=["jobs"])
 
@@ -55,16 +57,18 @@ def compare_session(session: SessionDep, state: State, body: CompareRequest) -> 
     """Start a job computing L(S) (Sec. 6) of a surface against the session's cloud: a triangle mesh
     (vertices + faces) or surface samples (vertices + weights, their areas). Result: JSON with the value."""
     vertices = np.asarray(body.vertices, dtype=np.float64)
-    if not np.isfinite(vertices).all():
-        raise HTTPException(422, "vertices must be finite")
+    if not (np.abs(vertices) <= MAX_COORDINATE_M).all():  # NaN fails too
+        raise HTTPException(422, f"vertices must be finite coordinates within {MAX_COORDINATE_M:g} m of the origin")
     if (body.faces is None) == (body.weights is None):
         raise HTTPException(422, "give faces (a triangle mesh) or weights (surface samples), one of them")
     faces = None if body.faces is None else np.asarray(body.faces, dtype=np.int64).reshape(-1, 3)
     if faces is not None and (faces.size == 0 or faces.min() < 0 or faces.max() >= len(vertices)):
         raise HTTPException(422, f"faces must be a non-empty list of triangles indexing the {len(vertices)} vertices")
     weights = None if body.weights is None else np.asarray(body.weights, dtype=np.float64)
-    if weights is not None and (len(weights) != len(vertices) or not (np.isfinite(weights) & (weights >= 0)).all()):
-        raise HTTPException(422, "weights must be one finite, non-negative area per vertex")
+    if weights is not None and (
+        len(weights) != len(vertices) or not ((weights >= 0) & (weights <= MAX_WEIGHT_M2)).all()
+    ):
+        raise HTTPException(422, f"weights must be one non-negative area per vertex, at most {MAX_WEIGHT_M2:g} m^2")
     snapshot = session.snapshot()
 
     def work(progress: Progress, folder: Path) -> JobResult:
