@@ -241,6 +241,11 @@ def _all_null(*names: str) -> dict[str, Any]:
     return {"properties": {name: {"type": "null"} for name in names}}
 
 
+# the smallest global scale of Eq. 11 a job takes: below it the kernels' supports hold no neighbour (5e-324 gave
+# an empty reduction in fusion.resampling: a 500)
+MIN_SCALE = 0.05
+
+
 class ResampleRequest(_Request):
     # at least one of target and max_variation (a JSON Schema that code generators read as one model)
     model_config = ConfigDict(strict=True, json_schema_extra={"not": _all_null("target", "max_variation")})
@@ -250,7 +255,7 @@ class ResampleRequest(_Request):
         None, gt=0, le=1 / 3, description="error bound on lambda_i: remove while none rises above it (up: insert)"
     )
     up: bool = Field(False, description="with max_variation alone: insert points instead of removing them")
-    scale: float = Field(1.5, gt=0, le=10, description="global scale of Eq. 11")
+    scale: float = Field(1.5, ge=MIN_SCALE, le=10, description="global scale of Eq. 11")
 
     @model_validator(mode="after")
     def _target_or_bound(self) -> ResampleRequest:
@@ -296,7 +301,7 @@ class CompareRequest(_Request):
 
 class ReconstructRequest(_Request):
     resolution: int = Field(128, ge=8, le=512, description="grid cells along the cloud's longest side")
-    scale: float = Field(1.5, gt=0, le=10, description="kernel width in voxels (Eq. 11)")
+    scale: float = Field(1.5, ge=MIN_SCALE, le=10, description="kernel width in voxels (Eq. 11)")
     iterations: int = Field(300, ge=1, le=5000, description="at most this many level-set steps")
 
 

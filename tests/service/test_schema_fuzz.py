@@ -10,7 +10,9 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -104,3 +106,76 @@ def test_every_check_of_schemathesis_passes(server: str, tmp_path: Path) -> None
         call("DELETE", f"{server}/jobs/{job['id']}", token=ALPHA)
     for session in call("GET", f"{server}/sessions", token=ALPHA)[1]:
         call("DELETE", f"{server}/sessions/{session['id']}", token=ALPHA)
+
+
+# Floats that broke the server before: huge (products overflow to inf, inf - inf = NaN), tiny (underflow to 0,
+# float32 rounding to 0), the extremes, and NaN / infinity, which Python's JSON parser accepts as literals.
+HOSTILE_FLOATS = (1e308, -1e308, 1e200, -1e200, 1e-170, 1e-300, 5e-324, -5e-324, 0.0, -0.0, 1.0, 1e6, 3.4e38)
+HOSTILE_WITH_NAN = (*HOSTILE_FLOATS, float("nan"), float("inf"), float("-inf"))
+
+
+def test_hostile_floats_in_every_float_parameter_give_no_server_error(server: str) -> None:
+    """A targeted hypothesis run: every float a route takes (query or JSON body) drawn from hostile values,
+    against a session with a fused cloud; every answer is below 500 and every JSON answer is strict JSON."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from ingest import open_source
+    from ingest.sample_data import DEFAULT_RECORDING, sample_path
+    from tests.utils.server import frame_query, png16
+
+    status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    session = f"{server}/sessions/{created['id']}"
+    frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:2]
+    for frame in frames:
+        status, _ = call("POST", f"{session}/frames?{frame_query(frame)}", token=ALPHA, body=png16(frame.depth),
+                         content_type="image/png")  # fmt: skip
+        assert status == 202
+    query, body = st.sampled_from(HOSTILE_FLOATS), st.sampled_from(HOSTILE_WITH_NAN)
+    vector = st.lists(query, min_size=3, max_size=3).map(lambda v: ",".join(repr(x) for x in v))
+    point = st.lists(body, min_size=3, max_size=3)
+    requests = st.one_of(
+        st.tuples(st.just("GET"), st.builds(lambda o, n, e: f"/maps/confidence?origin={o}&normal={n}&extent={e!r}"
+                                            "&resolution=4", vector, vector, query), st.none()),
+        st.tuples(st.just("POST"), st.just("/maps/likelihood/query"), st.builds(lambda p: {"points": [p]}, point)),
+        st.tuples(st.just("POST"), st.just("/compare"),
+                  st.builds(lambda a, b, c: {"vertices": [a, b, c], "faces": [[0, 1, 2]]}, point, point, point)),
+        st.tuples(st.just("POST"), st.just("/compare"),
+                  st.builds(lambda a, w: {"vertices": [a], "weights": [w]}, point, body)),
+        st.tuples(st.just("POST"), st.just("/resample"),
+                  st.builds(lambda b, s: {"max_variation": b, "scale": s}, body, body)),
+        st.tuples(st.just("POST"), st.just("/reconstruct"),
+                  st.builds(lambda s: {"scale": s, "resolution": 8, "iterations": 2}, body)),
+        st.tuples(st.just("POST"), st.just(""),
+                  st.builds(lambda v: {"source": {"kind": "push"}, "voxel_size_m": v}, body)),
+        st.tuples(st.just("POST"), st.builds(
+            lambda fx, fy, cx, cy, d, t: f"/frames?fx={fx!r}&fy={fy!r}&cx={cx!r}&cy={cy!r}&depth_scale={d!r}"
+            f"&timestamp={t!r}", query, query, query, query, query, query), st.just("frame")),
+    )  # fmt: skip
+    jobs: list[str] = []
+
+    @settings(max_examples=120, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    @given(requests)
+    def one(request: tuple[str, str, Any]) -> None:
+        method, path, payload = request
+        url = f"{server}/sessions" if path == "" else f"{session}{path}"
+        if payload == "frame":
+            status, answer = call(method, url, token=ALPHA, body=png16(frames[0].depth), content_type="image/png")
+        elif payload is None:
+            status, answer = call(method, url, token=ALPHA)
+        else:
+            data = json.dumps(payload).encode()  # NaN and Infinity as Python writes them
+            status, answer = call(method, url, token=ALPHA, body=data, content_type="application/json")
+        assert status < 500, (method, path, payload, status, answer)
+        if isinstance(answer, dict) and "result_url" in answer:
+            jobs.append(answer["result_url"])
+        if path == "" and status == 201:
+            call("DELETE", f"{server}/sessions/{answer['id']}", token=ALPHA)
+
+    one()
+    for result_url in jobs:  # the jobs' results: never a 5xx, never NaN in JSON
+        while (answer := call("GET", f"{server}{result_url}", token=ALPHA))[0] == 409:
+            time.sleep(0.2)
+        assert answer[0] < 500, (result_url, answer, call("GET", f"{server}{result_url[:-7]}", token=ALPHA))
+        if isinstance(answer[1], dict):
+            json.dumps(answer[1], allow_nan=False)
