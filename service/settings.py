@@ -181,3 +181,16 @@ def station_tokens(settings: Settings) -> dict[str, str]:
             raise ValueError(f"SCANFUSE_TOKENS: {pair!r} is not 'station=token' with a token of 8 or more characters")
         out[token.strip()] = name.strip()
     return out
+
+
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` (a name or an address, IPv6 with or without brackets) names this machine's loopback."""
+    import ipaddress
+
+    name = host.strip().strip("[]").lower().rstrip(".")
+    if name == "localhost" or name.endswith(".localhost"):  # RFC 6761: always loopback
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:  # any other name may resolve anywhere (DNS rebinding)
+        return False

@@ -3,13 +3,15 @@ OpenAPI at /openapi.json, docs at /docs.
 
 Stations authenticate with bearer tokens (``SCANFUSE_TOKENS="station=token,..."``); a session belongs to
 the station that created it and is invisible (404) to the others. With no tokens configured every caller
-is the station ``local`` (``scanfuse serve`` then refuses to bind beyond loopback). Every error answer is
-``{"detail": "..."}``; a request that fails validation (422) also lists its fields in ``errors``.
+is the station ``local``: the app then refuses a non-loopback ``server.host`` and serves only loopback peers,
+loopback ``Host`` names and (WebSockets, state changes) loopback ``Origin``s (``service.api.guard``). Every
+error answer is ``{"detail": "..."}``; a request that fails validation (422) also lists its fields in ``errors``.
 
 ``GET /metrics``: Prometheus text format of the caller's sessions (a token is needed as on every route but
 /health: session ids are private to their station). ``WS /sessions/{id}/live``: frame, statistics and region
 updates of a session as JSON messages; the token goes in the ``Authorization`` header or, for browsers, in a
-``token`` query parameter (see ``service.live`` for the messages and close codes).
+subprotocol (``service.api.deps.websocket_station``; a ``token`` query parameter is still accepted); see
+``service.live`` for the messages and close codes.
 
 Long computations on a session's cloud (``POST /sessions/{id}/resample``, ``/compare``, ``/reconstruct``) are
 background jobs: 202 with the job's status, then ``GET /jobs/{id}`` (progress) and ``GET /jobs/{id}/result``.
@@ -32,7 +34,7 @@ from fastapi.staticfiles import StaticFiles
 
 from service.api.deps import LOCAL_STATION, ApiState
 from service.api.errors import install_error_handlers
-from service.api.guard import TokenFirst
+from service.api.guard import LoopbackOnly, TokenFirst
 from service.api.routes import ROUTERS
 from service.api.routes.page import WEB_STATIC
 from service.api.routes.sessions import source_roots
@@ -40,7 +42,7 @@ from service.deadlines import BodyLimits
 from service.jobs import JobManager
 from service.live import LiveHubs, ServerMetrics
 from service.sessions import SessionManager
-from service.settings import Settings, points_options, station_tokens
+from service.settings import Settings, is_loopback_host, points_options, station_tokens
 from service.web.vendor import THREE_VERSION, is_vendored
 
 logger = logging.getLogger("scanfuse.app")
@@ -50,6 +52,11 @@ JOB_STARTS = ("/resample", "/compare", "/reconstruct")
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The application with its own session manager; ``settings`` default to the environment."""
     settings = settings or Settings()
+    if not station_tokens(settings) and not is_loopback_host(settings.server.host):
+        raise ValueError(
+            f"refusing to serve {settings.server.host} (SCANFUSE_SERVER__HOST) without station tokens: set "
+            "SCANFUSE_TOKENS='station=token,...' or serve 127.0.0.1"
+        )
     manager = SessionManager(
         queue_size=settings.server.queue_size,
         region_options=settings.regions.model_dump(),
@@ -89,6 +96,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_bytes=server.max_frame_bytes,
         max_json_bytes=server.max_json_bytes,
     )
+    if not state.tokens:  # every caller is the station "local": only this machine's, and no other site's pages
+        app.add_middleware(LoopbackOnly)
     # outermost: a request with a body and no known token is refused (401) before any of its body is read
     app.add_middleware(
         TokenFirst,

@@ -3,6 +3,7 @@ hubs, metrics), the caller's station from its bearer token, the caller's session
 
 from __future__ import annotations
 
+import base64
 import secrets
 import threading
 from collections.abc import Iterator
@@ -108,14 +109,28 @@ def current_station(state: State, credentials: Annotated[HTTPAuthorizationCreden
     return name
 
 
+TOKEN_SUBPROTOCOL = "scanfuse"  # offered with "scanfuse.token.<the token's bytes in base64url>" (browsers)
+TOKEN_SUBPROTOCOL_PREFIX = "scanfuse.token."
+
+
 def websocket_station(websocket: WebSocket) -> str | None:
-    """The station of a WebSocket's bearer header or ``token`` query parameter; None without a known one."""
+    """The station of a WebSocket's token: the ``Authorization: Bearer`` header, a subprotocol
+    ``scanfuse.token.<base64url>`` (browsers: nothing in the URL) or the ``token`` query parameter (kept for
+    older clients); None without a known one."""
     tokens: dict[str, str] = websocket.app.state.api.tokens
     if not tokens:
         return LOCAL_STATION
     scheme, _, token = websocket.headers.get("authorization", "").partition(" ")
     if scheme.lower() == "bearer" and token:
         return token_station(tokens, header_bytes(token))
+    for protocol in websocket.scope.get("subprotocols", []):
+        if protocol.startswith(TOKEN_SUBPROTOCOL_PREFIX):
+            encoded = protocol[len(TOKEN_SUBPROTOCOL_PREFIX) :]
+            try:
+                raw = base64.urlsafe_b64decode(encoded + "=" * (-len(encoded) % 4))
+            except ValueError:  # binascii.Error
+                return None
+            return token_station(tokens, raw)
     token = websocket.query_params.get("token", "")  # percent-decoded as UTF-8
     return token_station(tokens, token.encode("utf-8", errors="replace")) if token else None
 

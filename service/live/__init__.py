@@ -1,7 +1,8 @@
 """Live session updates over WebSocket and the server's Prometheus metrics.
 
-``WS /sessions/{id}/live`` (token in the ``Authorization: Bearer`` header, or ``?token=`` for browsers,
-which cannot set headers on a WebSocket). The server sends JSON text messages:
+``WS /sessions/{id}/live`` (token in the ``Authorization: Bearer`` header, or for browsers, which cannot set
+headers on a WebSocket, a subprotocol ``scanfuse.token.<base64url>`` offered with ``scanfuse``; ``?token=`` is
+still accepted). The server sends JSON text messages:
 
 - ``{"type": "hello", "session", "state", "frames_integrated", "frames_rejected", "points", "queue_depth",
   "ack", "regions_limit"}`` once, when subscribed: frames fused from then on are reported.

@@ -257,3 +257,26 @@ def test_without_acks_a_blocked_send_is_followed_by_the_newest_frame_not_a_backl
     frames = [m["seq"] for m in sent if m["type"] == "frame"]
     assert sent[0]["type"] == "hello" and frames[-1] == 49 and len(frames) <= 2  # 1 may have been stuck in send
     assert hubs.clients(session.id) == 0 and len(session.listeners) == 0
+
+
+def test_browsers_send_the_token_in_a_subprotocol_not_the_url(server: str) -> None:
+    import base64
+
+    from websockets.typing import Subprotocol
+
+    session = new_session(server)
+    url = server.replace("http://", "ws://") + f"/sessions/{session}/live"
+
+    def offered(token: str) -> list[Subprotocol]:
+        encoded = base64.urlsafe_b64encode(token.encode()).decode().rstrip("=")
+        return [Subprotocol("scanfuse"), Subprotocol(f"scanfuse.token.{encoded}")]
+
+    with connect(url, subprotocols=offered(ALPHA), proxy=None, open_timeout=10) as ws:
+        assert ws.subprotocol == "scanfuse"  # a browser fails the connection unless one it offered is chosen
+        assert receive(ws)["type"] == "hello"
+    for token, code in (("gamma-token-9999", 1008), ("gamma-✓-token", 1008), (BETA, 4404)):
+        with connect(url, subprotocols=offered(token), proxy=None, open_timeout=10) as ws:
+            assert close_code(ws)[0] == code, token
+    bad = [Subprotocol("scanfuse"), Subprotocol("scanfuse.token.%%%")]
+    with connect(url, subprotocols=bad, proxy=None, open_timeout=10) as ws:
+        assert close_code(ws)[0] == 1008

@@ -237,3 +237,26 @@ def test_without_webgl_counters_regions_and_the_slice_still_update(browser: Brow
         assert 1 <= len(log.errors) <= 3, log.errors
     finally:
         plain.close()
+
+
+def test_the_token_stays_out_of_every_address_and_the_page_still_works(browser: Browser, replaying_server: str) -> None:
+    page = browser.new_page()
+    addresses: list[str] = []
+    page.on("request", lambda request: addresses.append(request.url))
+    page.on("websocket", lambda socket: addresses.append(socket.url))
+    try:
+        page.goto(f"{replaying_server}/?token={ALPHA}")  # a bookmarked address with the token, for compatibility
+        wait_for(page, "() => window.scanfuse.state.counters.points > 0")
+        wait_for(page, "() => window.scanfuse.debug.frameMessages > 0")  # the WebSocket's frame messages
+        assert ALPHA not in page.url and "token" not in page.url, page.url  # stripped from the address bar
+        assert page.evaluate("() => sessionStorage.getItem('scanfuse-token')") == ALPHA
+        assert page.evaluate("() => localStorage.getItem('scanfuse-token')") is None
+        wait_for(page, "() => window.scanfuse.state.sessionId !== null")
+        assert any(a.startswith("ws") for a in addresses), addresses
+        assert [a for a in addresses[1:] if ALPHA in a or "token=" in a] == [], addresses  # but the first: goto's
+        page.reload()  # the same tab keeps its token: the page works without asking again
+        wait_for(page, "() => window.scanfuse.state.counters.points > 0 && window.scanfuse.debug.frameMessages > 0")
+        assert page.evaluate("() => document.getElementById('token-box').hidden") is True
+        assert [a for a in addresses[1:] if ALPHA in a or "token=" in a] == [], addresses
+    finally:
+        page.close()

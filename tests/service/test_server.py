@@ -393,3 +393,55 @@ def test_hostile_floats_get_a_4xx_naming_the_parameter(server: str, pushed: tupl
         "POST", f"{server}/sessions/{session}/compare", token=ALPHA, body={"vertices": [[0, 0, 1]], "weights": [1e300]}
     )
     assert status == 422 and "weights" in answer["detail"], (status, answer)
+
+
+def raw_status(base: str, method: str, path: str, headers: dict[str, str]) -> int:
+    """The status of a request sent with exactly ``headers`` (Host included), over http.client."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(base)
+    connection = http.client.HTTPConnection(parts.hostname or "", parts.port, timeout=30)
+    try:
+        connection.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
+        for name, value in {"Content-Length": "0", **headers}.items():
+            connection.putheader(name, value)
+        connection.endheaders()
+        response = connection.getresponse()
+        response.read()
+        return response.status
+    finally:
+        connection.close()
+
+
+def test_without_tokens_only_this_machine_and_its_pages_are_served(tmp_path: Any) -> None:
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from service.api import create_app
+    from service.settings import ServerSettings, Settings
+
+    for host in ("0.0.0.0", "192.168.1.10", "scanner.example"):  # the app refuses, whatever started it
+        with pytest.raises(ValueError, match="SCANFUSE_TOKENS"):
+            create_app(Settings(data_dir=None, tokens="", server=ServerSettings(host=host)))
+    create_app(Settings(data_dir=None, tokens="", server=ServerSettings(host="::1")))
+    env = {"SCANFUSE_TOKENS": "", "SCANFUSE_DATA_DIR": str(tmp_path / "data")}
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (_, base):
+        port = base.rsplit(":", 1)[1]
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}", "localhost"):
+            assert raw_status(base, "GET", "/sessions", {"Host": host}) == 200, host
+        for host in (f"rebound.example:{port}", "rebound.example", f"127.0.0.1.nip.io:{port}", ""):
+            assert raw_status(base, "GET", "/sessions", {"Host": host}) == 403, host  # DNS rebinding
+        loopback = {"Host": f"127.0.0.1:{port}"}
+        assert raw_status(base, "POST", "/sessions/x/stop", {**loopback, "Origin": f"http://localhost:{port}"}) == 404
+        for origin in ("http://evil.example", "null", f"http://127.0.0.1.evil.example:{port}"):
+            assert raw_status(base, "POST", "/sessions/x/stop", {**loopback, "Origin": origin}) == 403, origin
+        assert raw_status(base, "GET", "/sessions", {**loopback, "Origin": "http://evil.example"}) == 200  # reads: CORS
+        status, created = call("POST", f"{base}/sessions", body={"source": {"kind": "push"}})
+        assert status == 201, created
+        live = f"{base.replace('http', 'ws')}/sessions/{created['id']}/live"
+        with connect(live, open_timeout=10, origin=f"http://127.0.0.1:{port}") as ws:  # type: ignore[arg-type]
+            assert json.loads(ws.recv(timeout=10))["type"] == "hello"
+        with pytest.raises(InvalidStatus) as refused:
+            connect(live, open_timeout=10, origin="http://evil.example")  # type: ignore[arg-type]
+        assert refused.value.response.status_code == 403

@@ -40,8 +40,31 @@ const debug = {
   messages: 0, frameMessages: 0, domUpdates: 0, renders: 0, acks: 0,
   cloudFetches: 0, cloudPointsDrawn: 0, sliceRenders: 0, lastSliceMax: null,
 };
+// The station token lives in sessionStorage, never in an address: a `?token=` the page was opened with is moved
+// there and stripped from the address bar (browser history, proxy logs); the WebSocket gets it in a subprotocol.
+function takeToken() {
+  const params = new URLSearchParams(location.search);
+  const given = params.get('token');
+  localStorage.removeItem('scanfuse-token'); // where older pages kept it, for good
+  if (given) {
+    sessionStorage.setItem('scanfuse-token', given);
+    params.delete('token');
+    const rest = params.toString();
+    history.replaceState(null, '', `${location.pathname}${rest ? `?${rest}` : ''}${location.hash}`);
+  }
+  return sessionStorage.getItem('scanfuse-token') || '';
+}
+
+// the WebSocket subprotocols carrying a token (service.api.deps: "scanfuse", then the token in base64url)
+function tokenProtocols(token) {
+  if (!token) return [];
+  const bytes = new TextEncoder().encode(token);
+  const base64 = btoa(String.fromCharCode(...bytes)).replace(/\+/g, '-').replace(/\//g, '_').replace(/=+$/, '');
+  return ['scanfuse', `scanfuse.token.${base64}`];
+}
+
 const state = {
-  token: new URLSearchParams(location.search).get('token') || localStorage.getItem('scanfuse-token') || '',
+  token: takeToken(),
   sessionId: null,
   sessionState: null,
   counters: { frames: 0, rejected: 0, points: 0, cells: 0, meanConfidence: null },
@@ -511,8 +534,8 @@ function connect(sessionId) {
     state.socket.close();
   }
   const scheme = location.protocol === 'https:' ? 'wss' : 'ws';
-  const token = state.token ? `&token=${encodeURIComponent(state.token)}` : '';
-  const socket = new WebSocket(`${scheme}://${location.host}/sessions/${sessionId}/live?ack=1&regions=${REGIONS_SHOWN}${token}`);
+  const url = `${scheme}://${location.host}/sessions/${sessionId}/live?ack=1&regions=${REGIONS_SHOWN}`;
+  const socket = new WebSocket(url, tokenProtocols(state.token));
   state.socket = socket;
   socket.onmessage = (event) => onMessage(JSON.parse(event.data));
   socket.onclose = (event) => {
@@ -632,8 +655,7 @@ function selectSession(id, status) {
   cloudGeometry.deleteAttribute('color');
   debug.cloudPointsDrawn = 0;
   updateMarkers();
-  const search = state.token && new URLSearchParams(location.search).get('token') ? location.search : '';
-  history.replaceState(null, '', `/view/${encodeURIComponent(id)}${search}`);
+  history.replaceState(null, '', `/view/${encodeURIComponent(id)}`);
   showBanner('');
   connect(id);
 }
@@ -688,7 +710,7 @@ $('stop-capture').addEventListener('click', async () => {
 $('token-form').addEventListener('submit', (event) => {
   event.preventDefault();
   state.token = $('token-input').value.trim();
-  localStorage.setItem('scanfuse-token', state.token);
+  sessionStorage.setItem('scanfuse-token', state.token);
   $('token-box').hidden = true;
   state.sessionId = null;
   loadSources();
