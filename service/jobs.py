@@ -2,9 +2,10 @@
 API starts and the station polls, with progress, a result URL, cancellation and bounded resources.
 
 A job runs on the manager's worker threads (default 1, so jobs queue rather than compete with fusion for the
-cores); at most ``max_pending`` wait or run at once (beyond: ``JobsBusy``, HTTP 429). Results are files in the
-job's folder (``$SCANFUSE_DATA_DIR/jobs/<id>/``, or a temporary folder without a data dir) or small JSON
-documents; the oldest finished jobs beyond ``keep`` are forgotten with their files.
+cores); at most ``max_pending`` of a station wait or run at once (beyond: ``JobsBusy``, HTTP 429), and the
+stations take turns, so that one station's queue never holds up another's. Results are files in the job's
+folder (``$SCANFUSE_DATA_DIR/jobs/<id>/``, or a temporary folder without a data dir) or small JSON documents;
+the oldest finished jobs beyond ``keep`` are forgotten with their files.
 
 With a data dir each job's folder holds its record (``job.json``, replaced atomically at each change of state,
 ``service.storage.records``),
@@ -22,6 +23,7 @@ import secrets
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -167,14 +169,18 @@ class JobManager(StationRegistry[Job]):
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="job")
         super().__init__(JobNotFound)  # its lock also guards each job's state
         self._closing = threading.Event()
+        self._waiting: dict[str, deque[tuple[Job, Work]]] = {}  # per station, in the order of their turns
         if not self._own_folder:
             self._restore()
 
     def submit(self, *, station: str, session_id: str, kind: str, params: dict[str, Any], work: Work) -> Job:
-        with self._lock:
-            pending = sum(j.state in ("queued", "running") for j in self._by_id.values())
+        with self._lock:  # a quota per station: one station's jobs never refuse another's, nor show their count
+            pending = sum(j.state in ("queued", "running") and j.station == station for j in self._by_id.values())
             if pending >= self.max_pending:
-                raise JobsBusy(f"{pending} jobs are waiting or running (at most {self.max_pending}); retry later")
+                raise JobsBusy(
+                    f"this station has {pending} jobs waiting or running (at most {self.max_pending}, "
+                    "SCANFUSE_SERVER__JOBS_PENDING); retry later"
+                )
             job_id = secrets.token_hex(6)
             while job_id in self._by_id:
                 job_id = secrets.token_hex(6)
@@ -182,7 +188,8 @@ class JobManager(StationRegistry[Job]):
             self._save(job)  # before it is listed: an unwritable data dir refuses the job (OSError)
             self._add(job)
             self._forget_oldest()
-        self._pool.submit(self._run, job, work)
+            self._waiting.setdefault(station, deque()).append((job, work))
+        self._pool.submit(self._run_next)  # one turn per job: the stations take turns (round robin)
         return job
 
     def delete(self, job_id: str, *, station: str) -> Job:
@@ -206,6 +213,16 @@ class JobManager(StationRegistry[Job]):
         self._pool.shutdown(wait=True, cancel_futures=True)
         if self._own_folder:
             remove_folder(self.folder)
+
+    def _run_next(self) -> None:
+        """Run the next job of the station whose turn it is; that station then goes to the back of the line."""
+        with self._lock:
+            station = next(iter(self._waiting))
+            queue = self._waiting.pop(station)
+            job, work = queue.popleft()
+            if queue:
+                self._waiting[station] = queue  # re-inserted: last in the dict's order
+        self._run(job, work)
 
     def _run(self, job: Job, work: Work) -> None:
         with self._lock:

@@ -72,7 +72,7 @@ class ServerSettings(BaseModel):
         2**20, ge=1024, description="largest JSON body accepted (every body but a frame's; parsing costs ~10x its size)"
     )
     job_workers: int = Field(1, ge=1, le=64, description="threads running background jobs (resample, reconstruct)")
-    jobs_pending: int = Field(8, ge=1, description="jobs that may wait or run at once (then 429)")
+    jobs_pending: int = Field(8, ge=1, description="jobs a station may have waiting or running at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")
     default_session: bool = Field(True, description="start one session replaying the shipped recording in a loop")
     source: Literal["recording", "oak"] = Field("recording", description="the default session's source")

@@ -253,3 +253,38 @@ def test_a_job_whose_result_is_not_finite_fails_as_an_input_error_and_no_nan_is_
         json.loads(stored, parse_constant=lambda name: pytest.fail(f"job.json holds {name}"))
     finally:
         manager.close()
+
+
+def test_each_station_has_its_own_job_quota_and_the_stations_take_turns(tmp_path: Path) -> None:
+    import threading
+
+    from service.jobs import JobManager, JobResult, JobsBusy
+
+    release, ran = threading.Event(), []
+
+    def work_of(name: str) -> Any:
+        def work(progress: Any, folder: Path) -> JobResult:
+            release.wait(30)
+            ran.append(name)
+            return JobResult({"name": name})
+
+        return work
+
+    manager = JobManager(folder=tmp_path, workers=1, max_pending=4)
+    try:
+        for i in range(4):
+            manager.submit(station="a", session_id="s", kind="compare", params={}, work=work_of(f"a{i}"))
+        with pytest.raises(JobsBusy) as busy:
+            manager.submit(station="a", session_id="s", kind="compare", params={}, work=work_of("a4"))
+        assert "this station has 4" in str(busy.value) and "SCANFUSE_SERVER__JOBS_PENDING" in str(busy.value)
+        for i in range(2):  # another station is not refused, and is not told how many jobs a has
+            manager.submit(station="b", session_id="t", kind="compare", params={}, work=work_of(f"b{i}"))
+        release.set()
+        deadline = time.monotonic() + 30
+        while len(ran) < 6:
+            assert time.monotonic() < deadline, ran
+            time.sleep(0.05)
+        assert ran == ["a0", "a1", "b0", "a2", "b1", "a3"], ran  # a0 was running; then turn by turn
+    finally:
+        release.set()
+        manager.close()
