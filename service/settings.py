@@ -74,6 +74,21 @@ class ServerSettings(BaseModel):
     job_workers: int = Field(1, ge=1, le=64, description="threads running background jobs (resample, reconstruct)")
     jobs_pending: int = Field(8, ge=1, description="jobs a station may have waiting or running at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")
+    sessions_per_station: int = Field(16, ge=1, description="sessions a station may hold at once (then 429)")
+    min_voxel_size_m: float = Field(
+        0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"
+    )
+    max_compare_samples: int = Field(
+        2_000_000,
+        ge=1,
+        description="quadrature samples a compare job may take (its faces split to a quarter of the cell size, at "
+        "most 64 per side; ~64 bytes each: 2 M ~ 130 MB)",
+    )
+    resample_growth: float = Field(4.0, ge=1, description="a resample target may be at most this many times the cells")
+    max_resample_points: int = Field(2_000_000, ge=1, description="largest resample target")
+    max_reconstruct_resolution: int = Field(
+        256, ge=8, le=512, description="largest reconstruct resolution (a grid of resolution^3 cells)"
+    )
     default_session: bool = Field(True, description="start one session replaying the shipped recording in a loop")
     source: Literal["recording", "oak"] = Field("recording", description="the default session's source")
     recording: Path | None = Field(None, description="recording of the default session (default: the shipped one)")

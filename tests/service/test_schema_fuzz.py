@@ -45,6 +45,14 @@ include-path = "/sessions/{session_id}/compare"
 checks.positive_data_acceptance.enabled = false
 
 [[operations]]
+# Quotas from the server's settings that a static schema cannot carry: a voxel_size_m under
+# SCANFUSE_SERVER__MIN_VOXEL_SIZE_M, a resample target over SCANFUSE_SERVER__RESAMPLE_GROWTH x the cloud's cells,
+# a reconstruct resolution over SCANFUSE_SERVER__MAX_RECONSTRUCT_RESOLUTION: 422 naming the limit.
+include-method = "POST"
+include-path-regex = '^/sessions(/[^/]+/(resample|reconstruct))?$'
+checks.positive_data_acceptance.enabled = false
+
+[[operations]]
 # 422 here says the job's input (the session's cloud at submission) could not be computed, e.g. a generated
 # compare on an empty cloud: a property of the job the stateful phase started, not of this request.
 include-method = "GET"

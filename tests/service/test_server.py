@@ -445,3 +445,41 @@ def test_without_tokens_only_this_machine_and_its_pages_are_served(tmp_path: Any
         with pytest.raises(InvalidStatus) as refused:
             connect(live, open_timeout=10, origin="http://evil.example")  # type: ignore[arg-type]
         assert refused.value.response.status_code == 403
+
+
+def test_quotas_per_station_and_job_costs_are_refused_with_a_4xx_naming_the_limit(tmp_path: Any) -> None:
+    env = {
+        "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
+        "SCANFUSE_DATA_DIR": str(tmp_path / "data"),
+        "SCANFUSE_SERVER__SESSIONS_PER_STATION": "3",
+    }
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (_, base):
+        status, answer = call("POST", f"{base}/sessions", token=ALPHA, body={"voxel_size_m": 0.0005})
+        assert status == 422 and "SCANFUSE_SERVER__MIN_VOXEL_SIZE_M" in answer["detail"], answer
+        synthetic = {"source": {"kind": "synthetic", "scene": "sphere", "frames": 4}}
+        ids = [call("POST", f"{base}/sessions", token=ALPHA, body=synthetic)[1]["id"]]
+        ids += [call("POST", f"{base}/sessions", token=ALPHA, body={})[1]["id"] for _ in range(2)]
+        status, answer = call("POST", f"{base}/sessions", token=ALPHA, body={})
+        assert status == 429 and "SCANFUSE_SERVER__SESSIONS_PER_STATION" in answer["detail"], answer
+        assert call("POST", f"{base}/sessions", token=BETA, body={})[0] == 201  # another station does not notice
+        assert call("DELETE", f"{base}/sessions/{ids.pop()}", token=ALPHA)[0] == 204
+        assert call("POST", f"{base}/sessions", token=ALPHA, body={})[0] == 201
+        sphere = f"{base}/sessions/{ids[0]}"
+        deadline = time.monotonic() + 60
+        while (info := call("GET", sphere, token=ALPHA)[1])["state"] != "stopped":
+            assert time.monotonic() < deadline, info
+            time.sleep(0.2)
+        cells = info["cells"]
+        status, answer = call("POST", f"{sphere}/resample", token=ALPHA, body={"target": 4 * cells + 1})
+        assert status == 422 and "SCANFUSE_SERVER__RESAMPLE_GROWTH" in answer["detail"], answer
+        assert call("POST", f"{sphere}/resample", token=ALPHA, body={"target": 2 * cells})[0] == 202
+        status, answer = call("POST", f"{sphere}/reconstruct", token=ALPHA, body={"resolution": 512})
+        assert status == 422 and "SCANFUSE_SERVER__MAX_RECONSTRUCT_RESOLUTION" in answer["detail"], answer
+        # 3,000 faces a metre wide: 64^2 samples each, 12 M in all (770 MB measured); a 33 KB body
+        rng = np.random.default_rng(0)
+        vertices = rng.uniform(-1, 1, size=(3000, 3)).round(3).tolist()
+        faces = [[i, (i + 1) % 3000, (i + 2) % 3000] for i in range(3000)]
+        status, answer = call("POST", f"{sphere}/compare", token=ALPHA, body={"vertices": vertices, "faces": faces})
+        assert status == 422 and "SCANFUSE_SERVER__MAX_COMPARE_SAMPLES" in answer["detail"], answer
+        small = {"vertices": [[0, 0, 1], [0.01, 0, 1], [0, 0.01, 1]], "faces": [[0, 1, 2]]}
+        assert call("POST", f"{sphere}/compare", token=ALPHA, body=small)[0] == 202

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import FileResponse, JSONResponse
+from numpy.typing import NDArray
 
 from service.api.deps import SessionDep, State, Station
 from service.api.errors import BODY_ERRORS, error_responses
@@ -18,7 +19,7 @@ from service.applications import compare_surface, reconstruct_points, resample_s
 from service.jobs import Job, JobNotFound, JobResult, JobsBusy, Progress, Work
 from service.sessions import Session
 
-START_RESPONSES = error_responses(401, 404, 429, 503, *BODY_ERRORS)
+START_RESPONSES = error_responses(401, 404, 429, 503, *BODY_ERRORS)  # 422 also: a job's estimated cost
 MAX_COORDINATE_M = 1e6  # a surface's vertices lie within this of the origin (the likelihood of farther ones overflows)
 MAX_WEIGHT_M2 = 1e12  # a sample's area
 
@@ -43,6 +44,16 @@ def resample_session(session: SessionDep, state: State, body: ResampleRequest) -
     """Start a job re-sampling the session's fused cloud (Sec. 6.1): fewer points where the confidence is
     high or more where it is low, to ``target`` points or the ``max_variation`` bound. Result: a PLY cloud."""
     snapshot = session.snapshot()  # the cloud as it is now
+    server = state.settings.server
+    if body.target is not None:
+        largest = min(server.max_resample_points, int(server.resample_growth * len(snapshot)))
+        if body.target > largest:
+            raise HTTPException(
+                422,
+                f"target must be at most {largest} points: {server.resample_growth:g} x the cloud's {len(snapshot)} "
+                f"cells (SCANFUSE_SERVER__RESAMPLE_GROWTH), at most SCANFUSE_SERVER__MAX_RESAMPLE_POINTS "
+                f"({server.max_resample_points})",
+            )
 
     def work(progress: Progress, folder: Path) -> JobResult:
         path = folder / "resampled.ply"
@@ -70,6 +81,14 @@ def compare_session(session: SessionDep, state: State, body: CompareRequest) -> 
     ):
         raise HTTPException(422, f"weights must be one non-negative area per vertex, at most {MAX_WEIGHT_M2:g} m^2")
     snapshot = session.snapshot()
+    samples = compare_samples(vertices, faces, voxel_size=snapshot.voxel_size) if faces is not None else len(vertices)
+    if samples > state.settings.server.max_compare_samples:
+        raise HTTPException(
+            422,
+            f"the surface needs ~{samples} quadrature samples at this cloud's cell size, over the limit of "
+            f"{state.settings.server.max_compare_samples} (SCANFUSE_SERVER__MAX_COMPARE_SAMPLES): send fewer or "
+            "smaller faces",
+        )
 
     def work(progress: Progress, folder: Path) -> JobResult:
         return JobResult(compare_surface(snapshot, vertices=vertices, faces=faces, weights=weights, progress=progress))
@@ -82,6 +101,13 @@ def compare_session(session: SessionDep, state: State, body: CompareRequest) -> 
 def reconstruct_session(session: SessionDep, state: State, body: ReconstructRequest) -> JSONResponse:
     """Start a job reconstructing a watertight mesh from the session's cloud by geodesic active contours on
     its likelihood map (Sec. 6.3). Result: a binary PLY mesh."""
+    largest = state.settings.server.max_reconstruct_resolution
+    if body.resolution > largest:
+        raise HTTPException(
+            422,
+            f"resolution must be at most {largest} (SCANFUSE_SERVER__MAX_RECONSTRUCT_RESOLUTION), "
+            f"got {body.resolution}",
+        )
     snapshot = session.snapshot()
 
     def work(progress: Progress, folder: Path) -> JobResult:
@@ -94,6 +120,16 @@ def reconstruct_session(session: SessionDep, state: State, body: ReconstructRequ
         return JobResult(summary, path, "application/octet-stream")
 
     return start_job(state, session, "reconstruct", body.model_dump(), work)
+
+
+def compare_samples(vertices: NDArray[np.float64], faces: NDArray[np.int64], *, voxel_size: float) -> int:
+    """An upper estimate of the quadrature samples of a mesh (V, 3), (F, 3) (``fusion.surface_quadrature``: each
+    triangle split n times per side into n^2, n = its longest side / step, at most 64) with the step a quarter
+    of the cell size (the kernels are at least a cell wide, so the real step is larger)."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    longest = np.max([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)], 0)
+    splits = np.clip(np.ceil(longest / (0.25 * voxel_size)), 1, 64)
+    return int(np.sum(splits**2))
 
 
 def job_of(state: State, job_id: str, who: str) -> Job:

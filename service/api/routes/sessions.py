@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Response
@@ -24,6 +25,7 @@ from service.sessions import SessionNotFound
 from service.settings import Settings
 
 router = APIRouter(tags=["sessions"])
+_creating = threading.Lock()
 
 
 @router.get("/sources", response_model=list[SourceOption], responses=error_responses(401))
@@ -44,7 +46,7 @@ def list_sources(state: State, who: Station) -> list[SourceOption]:
     "/sessions",
     status_code=201,
     response_model=SessionCreated,
-    responses=error_responses(401, 403, *BODY_ERRORS),
+    responses=error_responses(401, 403, 429, *BODY_ERRORS),
 )
 def create_session(body: SessionCreate, state: State, who: Station) -> SessionCreated:
     """Start a session: frames pushed by the station, or a recording, dataset, synthetic or OAK source.
@@ -53,15 +55,28 @@ def create_session(body: SessionCreate, state: State, who: Station) -> SessionCr
     if isinstance(source.get("path"), str):
         source["path"] = str(allowed_source_path(source["path"], state.source_roots))
     settings = state.settings
-    try:
-        session = state.manager.create(
-            station=who,
-            source=source,
-            voxel_size=body.voxel_size_m or settings.fusion.voxel_size_m,
-            fidelity=settings.fusion.fidelity if body.fidelity is None else body.fidelity,
+    voxel_size = body.voxel_size_m or settings.fusion.voxel_size_m
+    if voxel_size < settings.server.min_voxel_size_m:
+        raise HTTPException(
+            422,
+            f"voxel_size_m must be at least {settings.server.min_voxel_size_m:g} m "
+            f"(SCANFUSE_SERVER__MIN_VOXEL_SIZE_M), got {voxel_size:g}",
         )
-    except (IngestError, ValueError) as exc:
-        raise HTTPException(422, str(exc)) from None
+    limit = settings.server.sessions_per_station
+    with _creating:  # counted and created at once: concurrent requests cannot pass the limit together
+        if len(state.manager.list(station=who)) >= limit:
+            raise HTTPException(
+                429, f"this station holds {limit} sessions (SCANFUSE_SERVER__SESSIONS_PER_STATION): delete one first"
+            )
+        try:
+            session = state.manager.create(
+                station=who,
+                source=source,
+                voxel_size=voxel_size,
+                fidelity=settings.fusion.fidelity if body.fidelity is None else body.fidelity,
+            )
+        except (IngestError, ValueError) as exc:
+            raise HTTPException(422, str(exc)) from None
     state.metrics.watch(session)
     return SessionCreated(id=session.id)
 
