@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import secrets
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +58,28 @@ class FrameAdmission:
                     del self._receiving[session.id]
 
 
+class ReceiveClock:
+    """Receive times for frames pushed without a timestamp: Unix seconds, strictly increasing per session (two
+    frames in the same clock tick, or a clock stepped back, still get distinct, ordered stamps), so that a
+    recording of the session pairs its poses with its frames by time as the live session did."""
+
+    TICK_S = 1e-6  # the journal stores nanoseconds: a microsecond apart survives the rounding
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+
+    def stamp(self, session_id: str) -> float:
+        with self._lock:
+            now = max(time.time(), self._last.get(session_id, 0.0) + self.TICK_S)
+            self._last[session_id] = now
+            return now
+
+    def forget(self, session_id: str) -> None:
+        with self._lock:
+            self._last.pop(session_id, None)
+
+
 @dataclass
 class ApiState:
     """Everything one app's routes share (``app.state.api``)."""
@@ -69,6 +92,7 @@ class ApiState:
     metrics: ServerMetrics
     source_roots: list[Path]
     admission: FrameAdmission = field(init=False)
+    clock: ReceiveClock = field(init=False, default_factory=ReceiveClock)
 
     def __post_init__(self) -> None:
         self.admission = FrameAdmission(self.settings.server.queue_size)

@@ -483,3 +483,24 @@ def test_quotas_per_station_and_job_costs_are_refused_with_a_4xx_naming_the_limi
         assert status == 422 and "SCANFUSE_SERVER__MAX_COMPARE_SAMPLES" in answer["detail"], answer
         small = {"vertices": [[0, 0, 1], [0.01, 0, 1], [0, 0.01, 1]], "faces": [[0, 1, 2]]}
         assert call("POST", f"{sphere}/compare", token=ALPHA, body=small)[0] == 202
+
+
+def test_unstamped_frames_get_the_servers_receive_time_increasing_and_never_repeated(tmp_path: Any) -> None:
+    env = {"SCANFUSE_TOKENS": f"alpha={ALPHA}", "SCANFUSE_DATA_DIR": str(tmp_path / "data")}
+    frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:4]
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (_, base):
+        status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+        before = time.time()
+        for i, frame in enumerate(frames):  # as fast as they go: several may arrive within one clock tick
+            query = "&".join(p for p in frame_query(frame).split("&") if not p.startswith("timestamp="))
+            query += "&timestamp=5.0" if i == 2 else ""  # a station's own stamp is kept
+            url = f"{base}/sessions/{created['id']}/frames?{query}"
+            status, answer = call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")
+            assert status == 202, answer
+        after = time.time()
+        lines = (tmp_path / "data" / "sessions" / created["id"] / "frames.jsonl").read_text().splitlines()
+    stamps = [json.loads(line)["timestamp"] for line in lines]
+    assert len(stamps) == 4 and stamps[2] == 5.0, stamps
+    received = [stamps[0], stamps[1], stamps[3]]
+    assert all(before - 1 <= t <= after + 1 for t in received), (before, received, after)
+    assert received == sorted(received) and len(set(received)) == 3, received

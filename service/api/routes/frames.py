@@ -59,7 +59,13 @@ async def push_frame(
     ] = None,
     timestamp: Annotated[
         float | None,
-        Query(ge=0, le=MAX_TIMESTAMP_S, allow_inf_nan=False, description="seconds (ImgFrame: its own timestamp)"),
+        Query(
+            ge=0,
+            le=MAX_TIMESTAMP_S,
+            allow_inf_nan=False,
+            description="seconds (ImgFrame: its own timestamp; PNG without one: the server's receive time, Unix "
+            "seconds, increasing within the session)",
+        ),
     ] = None,
     seq: Annotated[int | None, Query(ge=0, le=MAX_SEQ, description="sequence number (ImgFrame: its own)")] = None,
     sensor: Literal["stereo", "structured_light", "laser"] = "structured_light",
@@ -92,9 +98,8 @@ async def push_frame(
         else:
             png = PngIntrinsics(fx, fy, cx, cy, depth_scale)
             seq = session.frames_received if seq is None else seq
-            frame = await _decode_png(
-                body, sensor_id, noise, png, pose_matrix, 0.0 if timestamp is None else timestamp, seq
-            )
+            stamp = state.clock.stamp(session.id) if timestamp is None else timestamp  # unstamped: received at
+            frame = await _decode_png(body, sensor_id, noise, png, pose_matrix, stamp, seq)
         await run_in_threadpool(session.push, frame)  # journal + fsync: off the event loop
     except (IngestError, ValueError) as exc:
         raise HTTPException(422, str(exc)) from None

@@ -111,6 +111,7 @@ def delete_session(session_id: str, state: State, who: Station) -> Response:
         state.manager.delete(session_id, station=who)
     except SessionNotFound:
         raise HTTPException(404, f"no session {session_id!r}") from None
+    state.clock.forget(session_id)
     return Response(status_code=204)
 
 
