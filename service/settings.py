@@ -71,6 +71,9 @@ class ServerSettings(BaseModel):
     max_json_bytes: int = Field(
         2**20, ge=1024, description="largest JSON body accepted (every body but a frame's; parsing costs ~10x its size)"
     )
+    frame_workers: int = Field(
+        4, ge=1, le=64, description="threads decoding and journaling pushed frames (their own: never starved)"
+    )
     job_workers: int = Field(1, ge=1, le=64, description="threads running background jobs (resample, reconstruct)")
     jobs_pending: int = Field(8, ge=1, description="jobs a station may have waiting or running at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")

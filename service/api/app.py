@@ -143,6 +143,7 @@ def _lifespan(state: ApiState) -> Any:
         state.jobs.close()
         state.hubs.close()
         manager.close()
+        state.frame_pool.shutdown(wait=True)
 
     return lifespan
 

@@ -3,15 +3,18 @@ hubs, metrics), the caller's station from its bearer token, the caller's session
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import secrets
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Callable, Generator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TypeVar
 
+import anyio
 from fastapi import Depends, HTTPException, Request, WebSocket
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
@@ -21,6 +24,7 @@ from service.sessions import Session, SessionManager, SessionNotFound
 from service.settings import Settings
 
 LOCAL_STATION = "local"
+T = TypeVar("T")
 
 # documents the scheme in OpenAPI; the token itself is checked by current_station (auto_error would answer 403)
 bearer = HTTPBearer(auto_error=False, description="a station token (SCANFUSE_TOKENS); none needed without tokens")
@@ -36,7 +40,7 @@ class FrameAdmission:
         self._lock = threading.Lock()
         self._receiving: dict[str, int] = {}
 
-    def admit(self, session: Session) -> Iterator[None]:
+    def admit(self, session: Session) -> Generator[None, None, None]:
         """Hold one of ``session``'s places while the request is handled; 429 when none is free."""
         with self._lock:
             busy = self._receiving.get(session.id, 0) + session.queue_depth
@@ -93,12 +97,26 @@ class ApiState:
     source_roots: list[Path]
     admission: FrameAdmission = field(init=False)
     clock: ReceiveClock = field(init=False, default_factory=ReceiveClock)
+    frame_pool: ThreadPoolExecutor = field(init=False)
+    heavy_reads: anyio.CapacityLimiter = field(init=False)  # a session's whole cloud: a few at once
 
     def __post_init__(self) -> None:
         self.admission = FrameAdmission(self.settings.server.queue_size)
+        # frames are decoded and journaled on their own threads: the sync routes' shared pool (anyio's 40), busy
+        # with slow cloud or map answers, never holds up a push
+        self.frame_pool = ThreadPoolExecutor(self.settings.server.frame_workers, thread_name_prefix="frame")
+        self.heavy_reads = anyio.CapacityLimiter(4)
+
+    async def in_frame_pool(self, work: Callable[[], T]) -> T:
+        """``work()`` on the frame pool, awaited."""
+        return await asyncio.get_running_loop().run_in_executor(self.frame_pool, work)
 
 
-def api_state(request: Request) -> ApiState:
+# the dependencies are async (cheap, on the event loop): sync ones would each wait for a thread of the shared
+# pool, where slow sync routes (a large cloud as JSON) would hold up every push and request behind them
+
+
+async def api_state(request: Request) -> ApiState:
     state: ApiState = request.app.state.api
     return state
 
@@ -121,7 +139,9 @@ def header_bytes(value: str) -> bytes:
     return value.encode("latin-1", errors="replace")
 
 
-def current_station(state: State, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
+async def current_station(
+    state: State, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+) -> str:
     """The station a request's bearer token belongs to; 401 without a known token."""
     if not state.tokens:
         return LOCAL_STATION
@@ -162,7 +182,7 @@ def websocket_station(websocket: WebSocket) -> str | None:
 Station = Annotated[str, Depends(current_station)]
 
 
-def session_of(session_id: str, state: State, who: Station) -> Session:
+async def session_of(session_id: str, state: State, who: Station) -> Session:
     """The caller's session ``session_id``; 404 when it does not exist or belongs to another station."""
     try:
         return state.manager.get(session_id, station=who)
@@ -173,9 +193,14 @@ def session_of(session_id: str, state: State, who: Station) -> Session:
 SessionDep = Annotated[Session, Depends(session_of)]
 
 
-def admitted_frame(session: SessionDep, state: State) -> Iterator[None]:
+async def admitted_frame(session: SessionDep, state: State) -> AsyncIterator[None]:
     """A place for one more frame of ``session`` (429 when its queue and the frames arriving fill it)."""
-    yield from state.admission.admit(session)
+    place = state.admission.admit(session)
+    next(place)  # 429 here when no place is free
+    try:
+        yield
+    finally:
+        place.close()  # gives the place back
 
 
 Admitted = Annotated[None, Depends(admitted_frame)]

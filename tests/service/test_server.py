@@ -504,3 +504,44 @@ def test_unstamped_frames_get_the_servers_receive_time_increasing_and_never_repe
     received = [stamps[0], stamps[1], stamps[3]]
     assert all(before - 1 <= t <= after + 1 for t in received), (before, received, after)
     assert received == sorted(received) and len(set(received)) == 3, received
+
+
+def test_slow_cloud_downloads_do_not_starve_health_or_pushes(server: str, pushed: tuple[str, list[Any]]) -> None:
+    import threading
+
+    session, frames = pushed
+    cloud = f"{server}/sessions/{session}/cloud?format=json&max_points=5000000"
+    start = time.perf_counter()
+    assert call("GET", cloud, token=ALPHA)[0] == 200
+    one = time.perf_counter() - start
+    stop, errors = threading.Event(), []
+
+    def download() -> None:
+        while not stop.is_set():
+            try:
+                call("GET", cloud, token=ALPHA)
+            except OSError as exc:
+                errors.append(exc)
+
+    downloads = [threading.Thread(target=download) for _ in range(48)]  # more than the sync routes' 40 threads
+    for thread in downloads:
+        thread.start()
+    try:
+        time.sleep(max(1.0, 2 * one))  # every thread of the shared pool busy
+        health, push = [], []
+        for frame in frames[:2]:
+            start = time.perf_counter()
+            assert call("GET", f"{server}/health")[0] == 200
+            health.append(time.perf_counter() - start)
+            url = f"{server}/sessions/{session}/frames?{frame_query(frame)}"
+            start = time.perf_counter()
+            status, answer = call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")
+            assert status in (202, 429), answer  # admitted or shed, but answered
+            push.append(time.perf_counter() - start)
+    finally:
+        stop.set()
+        for thread in downloads:
+            thread.join(timeout=120)
+    assert errors == []
+    assert max(health) < 5.0, (health, one)  # 12-19 s before, on 2 shared cores; ~0.5-3 s now
+    assert max(push) < max(3.0, 2 * one), (push, one)

@@ -6,14 +6,16 @@ import io
 import math
 from typing import Annotated, Literal
 
+import anyio.to_thread
 import numpy as np
 from fastapi import APIRouter, Query, Response
 
 from fusion import CloudSnapshot
 from ingest.ply import write_snapshot_ply
-from service.api.deps import SessionDep
+from service.api.deps import SessionDep, State
 from service.api.errors import with_binary_forms
 from service.api.schemas import CloudJson, string_headers
+from service.sessions import Session
 
 BIN_HEADERS = string_headers({"X-Cells": "cells in the cloud", "X-Step": "every n-th was kept", "X-Voxel-Size": "m"})
 
@@ -24,16 +26,24 @@ router = APIRouter(tags=["cloud"])
 
 
 @router.get("/sessions/{session_id}/cloud", response_model=CloudJson, responses=CLOUD_ANSWERS)
-def read_cloud(
+async def read_cloud(
     session: SessionDep,
+    state: State,
     format: Literal["json", "ply", "bin"] = "json",
     max_points: Annotated[int, Query(ge=1, le=5_000_000)] = 200_000,
-) -> CloudJson | Response:
+) -> Response:
     """The fused cloud: positions, normals, confidence, count (every n-th cell beyond max_points).
 
     ``format=bin`` (what the live page draws): little-endian float32 rows ``x, y, z, confidence`` (16 bytes a
     cell), with the headers ``X-Cells`` (cells in the cloud), ``X-Step`` (every n-th was kept) and
     ``X-Voxel-Size`` (metres)."""
+    # at most a few at once, on threads of their own: forty large clouds rendered together starved the event
+    # loop of the GIL (/health took 15 s); the others wait here, costing nothing
+    return await anyio.to_thread.run_sync(lambda: cloud_answer(session, format, max_points), limiter=state.heavy_reads)
+
+
+def cloud_answer(session: Session, format: str, max_points: int) -> Response:
+    """The answer of :func:`read_cloud`, rendered."""
     snapshot = session.snapshot()
     step = max(1, math.ceil(len(snapshot) / max_points))
     if format == "bin":
@@ -44,7 +54,7 @@ def read_cloud(
         return Response(rows.tobytes(), media_type="application/octet-stream", headers=headers)
     if format == "ply":
         return Response(cloud_ply(snapshot, step=step), media_type="application/octet-stream")
-    return CloudJson(
+    body = CloudJson(
         cells=len(snapshot),
         step=step,
         positions=np.round(snapshot.positions[::step], 5).tolist(),
@@ -52,6 +62,9 @@ def read_cloud(
         confidence=np.round(snapshot.confidence[::step].astype(np.float64), 4).tolist(),
         count=snapshot.count[::step].tolist(),
     )
+    # rendered here, on this route's thread: FastAPI would render a returned model on the event loop, where a
+    # large cloud's JSON holds up every other request (forty at once: /health took 15 s)
+    return Response(body.model_dump_json(), media_type="application/json")
 
 
 def cloud_ply(snapshot: CloudSnapshot, *, step: int) -> bytes:

@@ -9,11 +9,10 @@ from typing import Annotated, Literal
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request
 from numpy.typing import NDArray
-from starlette.concurrency import run_in_threadpool
 
 from ingest import DepthFrame, IngestError, NoiseModel
 from ingest.frame_codecs import MAX_SEQ, MAX_TIMESTAMP_S, decode_img_frame, decode_png_frame, sensor_noise_model
-from service.api.deps import Admitted, SessionDep, State
+from service.api.deps import Admitted, ApiState, SessionDep, State
 from service.api.errors import BODY_ERRORS, error_responses
 from service.api.params import MATRIX4, parse_pose, pattern_query
 from service.api.schemas import BINARY, FrameAccepted
@@ -94,13 +93,13 @@ async def push_frame(
     sensor_id = f"{session.station}-{sensor}"
     try:
         if content_type == PROTOBUF:
-            frame = await _decode_img_frame(body, sensor_id, noise, depth_scale, pose_matrix, timestamp, seq)
+            frame = await _decode_img_frame(state, body, sensor_id, noise, depth_scale, pose_matrix, timestamp, seq)
         else:
             png = PngIntrinsics(fx, fy, cx, cy, depth_scale)
             seq = session.frames_received if seq is None else seq
             stamp = state.clock.stamp(session.id) if timestamp is None else timestamp  # unstamped: received at
-            frame = await _decode_png(body, sensor_id, noise, png, pose_matrix, stamp, seq)
-        await run_in_threadpool(session.push, frame)  # journal + fsync: off the event loop
+            frame = await _decode_png(state, body, sensor_id, noise, png, pose_matrix, stamp, seq)
+        await state.in_frame_pool(lambda: session.push(frame))  # journal + fsync: off the event loop
     except (IngestError, ValueError) as exc:
         raise HTTPException(422, str(exc)) from None
     except SessionBusy as exc:
@@ -115,6 +114,7 @@ async def push_frame(
 
 
 async def _decode_img_frame(
+    state: ApiState,
     body: bytes,
     sensor_id: str,
     noise: NoiseModel,
@@ -124,13 +124,8 @@ async def _decode_img_frame(
     seq: int | None,
 ) -> DepthFrame:
     """An ImgFrame's depth frame; ``seq`` and ``timestamp``, when given, replace the frame's own."""
-    frame = await run_in_threadpool(
-        decode_img_frame,
-        body,
-        noise=noise,
-        sensor_id=sensor_id,
-        unit_m=1.0 / depth_scale,
-        pose=pose,
+    frame = await state.in_frame_pool(
+        lambda: decode_img_frame(body, noise=noise, sensor_id=sensor_id, unit_m=1.0 / depth_scale, pose=pose)
     )
     if seq is not None or timestamp is not None:
         frame = dataclasses.replace(
@@ -142,13 +137,20 @@ async def _decode_img_frame(
 
 
 async def _decode_png(
-    body: bytes, sensor_id: str, noise: NoiseModel, png: PngIntrinsics, pose: Pose, timestamp: float, seq: int
+    state: ApiState,
+    body: bytes,
+    sensor_id: str,
+    noise: NoiseModel,
+    png: PngIntrinsics,
+    pose: Pose,
+    timestamp: float,
+    seq: int,
 ) -> DepthFrame:
     """A 16-bit PNG's depth frame with the query's intrinsics; 422 when any of fx, fy, cx, cy is missing."""
     if png.fx is None or png.fy is None or png.cx is None or png.cy is None:
         raise HTTPException(422, "PNG frames need the intrinsics fx, fy, cx and cy (pixels)")
     intrinsics = {"fx": png.fx, "fy": png.fy, "cx": png.cx, "cy": png.cy, "depth_scale": png.depth_scale}
-    return await run_in_threadpool(
+    return await state.in_frame_pool(
         lambda: decode_png_frame(
             body, **intrinsics, pose=pose, timestamp=timestamp, seq=seq, sensor_id=sensor_id, noise=noise
         )

@@ -10,6 +10,6 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", response_model=HealthStatus)
-def health() -> HealthStatus:
-    """Liveness: always answers, without a token."""
+async def health() -> HealthStatus:
+    """Liveness: always answers, without a token (on the event loop: no thread pool can hold it up)."""
     return HealthStatus(status="ok")
