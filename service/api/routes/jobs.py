@@ -79,7 +79,9 @@ def compare_session(session: SessionDep, state: State, body: CompareRequest) -> 
     if weights is not None and (
         len(weights) != len(vertices) or not ((weights >= 0) & (weights <= MAX_WEIGHT_M2)).all()
     ):
-        raise HTTPException(422, f"weights must be one non-negative area per vertex, at most {MAX_WEIGHT_M2:g} m^2")
+        raise HTTPException(
+            422, f"weights must be one finite, non-negative area per vertex, at most {MAX_WEIGHT_M2:g} m^2"
+        )
     snapshot = session.snapshot()
     samples = compare_samples(vertices, faces, voxel_size=snapshot.voxel_size) if faces is not None else len(vertices)
     if samples > state.settings.server.max_compare_samples:
