@@ -68,9 +68,30 @@ class ServerSettings(BaseModel):
     port: int = Field(8000, ge=1, le=65535)
     queue_size: int = Field(8, ge=1, description="frames a session may hold waiting for fusion (then 429)")
     max_frame_bytes: int = Field(16 * 2**20, ge=1024, description="largest frame body accepted")
+    max_json_bytes: int = Field(
+        2**20, ge=1024, description="largest JSON body accepted (every body but a frame's; parsing costs ~10x its size)"
+    )
+    frame_workers: int = Field(
+        4, ge=1, le=64, description="threads decoding and journaling pushed frames (their own: never starved)"
+    )
     job_workers: int = Field(1, ge=1, le=64, description="threads running background jobs (resample, reconstruct)")
-    jobs_pending: int = Field(8, ge=1, description="jobs that may wait or run at once (then 429)")
+    jobs_pending: int = Field(8, ge=1, description="jobs a station may have waiting or running at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")
+    sessions_per_station: int = Field(16, ge=1, description="sessions a station may hold at once (then 429)")
+    min_voxel_size_m: float = Field(
+        0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"
+    )
+    max_compare_samples: int = Field(
+        2_000_000,
+        ge=1,
+        description="quadrature samples a compare job may take (its faces split to a quarter of the cell size, at "
+        "most 64 per side; ~64 bytes each: 2 M ~ 130 MB)",
+    )
+    resample_growth: float = Field(4.0, ge=1, description="a resample target may be at most this many times the cells")
+    max_resample_points: int = Field(2_000_000, ge=1, description="largest resample target")
+    max_reconstruct_resolution: int = Field(
+        256, ge=8, le=512, description="largest reconstruct resolution (a grid of resolution^3 cells)"
+    )
     default_session: bool = Field(True, description="start one session replaying the shipped recording in a loop")
     source: Literal["recording", "oak"] = Field("recording", description="the default session's source")
     recording: Path | None = Field(None, description="recording of the default session (default: the shipped one)")
@@ -178,3 +199,16 @@ def station_tokens(settings: Settings) -> dict[str, str]:
             raise ValueError(f"SCANFUSE_TOKENS: {pair!r} is not 'station=token' with a token of 8 or more characters")
         out[token.strip()] = name.strip()
     return out
+
+
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` (a name or an address, IPv6 with or without brackets) names this machine's loopback."""
+    import ipaddress
+
+    name = host.strip().strip("[]").lower().rstrip(".")
+    if name == "localhost" or name.endswith(".localhost"):  # RFC 6761: always loopback
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:  # any other name may resolve anywhere (DNS rebinding)
+        return False

@@ -12,6 +12,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ from PIL import Image
 
 from ingest import frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from tests.utils.server import ALPHA, BETA, call, frame_query, free_port, png16
+from tests.utils.server import ALPHA, BETA, call, frame_query, free_port, png16, server_process
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -303,3 +304,249 @@ def test_the_live_page_and_its_vendored_javascript_are_served_without_a_cdn(serv
         assert status == 200 and len(body) > 1000, path
     status, script = call("GET", f"{server}/static/app.js")
     assert b"https://" not in script and b"from 'three'" in script
+
+
+# wrong tokens with characters beyond ASCII: latin-1 (one byte each on the wire) and UTF-8 (sent as its bytes)
+NON_ASCII_TOKENS = ("gamma-tökén-9999", "gamma-✓-token-9999".encode().decode("latin-1"))
+
+
+def protected_routes() -> list[tuple[str, str]]:
+    """(method, path with every path parameter 'x') of every HTTP route that needs a token, read from the app."""
+    from fastapi.routing import APIRoute
+
+    from service.api.routes import ROUTERS
+
+    public = {"/health", "/", "/view/{session_id}"}
+    routes = [r for router in ROUTERS for r in router.routes if isinstance(r, APIRoute) and r.path not in public]
+    return [(m, r.path.replace("{kind}", "confidence").format_map({"session_id": "x", "job_id": "x"})) for r in routes
+            for m in sorted(r.methods) if m != "HEAD"]  # fmt: skip
+
+
+def test_non_ascii_tokens_are_refused_with_401_on_every_protected_route(server: str) -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    routes = protected_routes()
+    assert len(routes) >= 18
+    for token in NON_ASCII_TOKENS:
+        for method, path in routes:
+            status, answer = call(method, f"{server}{path}", token=token, body=b"{}", content_type="application/json")
+            assert status == 401, (method, path, token, status, answer)
+    live = f"{server.replace('http', 'ws')}/sessions/x/live"
+    for headers, query in (({"Authorization": f"Bearer {NON_ASCII_TOKENS[0]}"}, ""), ({}, "?token=gamma-%E2%9C%93-9")):
+        with connect(live + query, open_timeout=10, additional_headers=headers) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008, (headers, query, closed.value)
+
+
+def peak_rss_bytes(pid: int) -> int:
+    """The process's peak resident memory (VmHWM), bytes."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    line = next(x for x in status.splitlines() if x.startswith("VmHWM:"))
+    return int(line.split()[1]) * 1024
+
+
+def test_an_unauthenticated_large_body_is_refused_before_it_is_read_and_json_has_its_own_limit(tmp_path: Any) -> None:
+    env = {"SCANFUSE_TOKENS": f"alpha={ALPHA}", "SCANFUSE_DATA_DIR": str(tmp_path / "data")}
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (process, base):
+        body = json.dumps({"vertices": [[0.123456, 0.123456, 0.123456]] * 400_000, "weights": [1.0] * 400_000}).encode()
+        assert 14e6 < len(body) < 16e6  # under the 16 MiB frame limit
+        call("GET", f"{base}/sessions", token=ALPHA)  # the server's own memory, warmed up
+        before = peak_rss_bytes(process.pid)
+        for token in (None, "gamma-token-9999", "gamma-tökén-9999"):
+            start = time.perf_counter()
+            status, answer = call(
+                "POST", f"{base}/sessions/x/compare", token=token, body=body, content_type="application/json"
+            )
+            elapsed = time.perf_counter() - start
+            assert status == 401, (token, status, answer)
+            assert elapsed < 0.5, (token, elapsed)  # parsing it first took ~1.8 s
+        png = b"\x89PNG" + b"\0" * 15_000_000  # a frame of the same size: also refused from its headers
+        status, _ = call("POST", f"{base}/sessions/x/frames", token=None, body=png, content_type="image/png")
+        assert status == 401
+        assert peak_rss_bytes(process.pid) - before < 40e6  # parsing it first took ~195 MB
+        status, answer = call(
+            "POST", f"{base}/sessions/x/compare", token=ALPHA, body=body, content_type="application/json"
+        )
+        assert status == 413 and "SCANFUSE_SERVER__MAX_JSON_BYTES" in answer["detail"], answer
+        assert call("GET", f"{base}/health")[0] == 200
+
+
+def test_hostile_floats_get_a_4xx_naming_the_parameter(server: str, pushed: tuple[str, list[Any]]) -> None:
+    session, frames = pushed
+    maps = f"{server}/sessions/{session}/maps/confidence?origin=0,0,1&resolution=8&extent=2"
+    status, answer = call("GET", f"{maps}&normal=1e-170,0,0", token=ALPHA)
+    assert status == 422 and "normal" in answer["detail"], answer
+    status, tiny = call("GET", f"{maps}&normal=1e-99,0,0", token=ALPHA)  # a short direction: the x axis
+    assert status == 200, tiny
+    assert tiny["values"] == call("GET", f"{maps}&axis=x", token=ALPHA)[1]["values"]
+    status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    url = f"{server}/sessions/{created['id']}/frames?{frame_query(frames[0])}"
+    for name, value in (("fx", "1e-300"), ("fy", "1e-300"), ("fx", "1e300"), ("cx", "1e300")):
+        status, answer = call(
+            "POST", f"{url}&{name}={value}", token=ALPHA, body=png16(frames[0].depth), content_type="image/png"
+        )  # the query's last value wins
+        assert status == 422 and name in answer["detail"], (name, value, status, answer)
+    for body in (
+        {"vertices": [[1e200, 1e200, 1e200], [0, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2]]},
+        {"vertices": [[1e200, 0, 1]], "weights": [1.0]},
+    ):
+        status, answer = call("POST", f"{server}/sessions/{session}/compare", token=ALPHA, body=body)
+        assert status == 422 and "vertices" in answer["detail"], (status, answer)
+    status, answer = call(
+        "POST", f"{server}/sessions/{session}/compare", token=ALPHA, body={"vertices": [[0, 0, 1]], "weights": [1e300]}
+    )
+    assert status == 422 and "weights" in answer["detail"], (status, answer)
+
+
+def raw_status(base: str, method: str, path: str, headers: dict[str, str]) -> int:
+    """The status of a request sent with exactly ``headers`` (Host included), over http.client."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(base)
+    connection = http.client.HTTPConnection(parts.hostname or "", parts.port, timeout=30)
+    try:
+        connection.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
+        for name, value in {"Content-Length": "0", **headers}.items():
+            connection.putheader(name, value)
+        connection.endheaders()
+        response = connection.getresponse()
+        response.read()
+        return response.status
+    finally:
+        connection.close()
+
+
+def test_without_tokens_only_this_machine_and_its_pages_are_served(tmp_path: Any) -> None:
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from service.api import create_app
+    from service.settings import ServerSettings, Settings
+
+    for host in ("0.0.0.0", "192.168.1.10", "scanner.example"):  # the app refuses, whatever started it
+        with pytest.raises(ValueError, match="SCANFUSE_TOKENS"):
+            create_app(Settings(data_dir=None, tokens="", server=ServerSettings(host=host)))
+    create_app(Settings(data_dir=None, tokens="", server=ServerSettings(host="::1")))
+    env = {"SCANFUSE_TOKENS": "", "SCANFUSE_DATA_DIR": str(tmp_path / "data")}
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (_, base):
+        port = base.rsplit(":", 1)[1]
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}", "localhost"):
+            assert raw_status(base, "GET", "/sessions", {"Host": host}) == 200, host
+        for host in (f"rebound.example:{port}", "rebound.example", f"127.0.0.1.nip.io:{port}", ""):
+            assert raw_status(base, "GET", "/sessions", {"Host": host}) == 403, host  # DNS rebinding
+        loopback = {"Host": f"127.0.0.1:{port}"}
+        assert raw_status(base, "POST", "/sessions/x/stop", {**loopback, "Origin": f"http://localhost:{port}"}) == 404
+        for origin in ("http://evil.example", "null", f"http://127.0.0.1.evil.example:{port}"):
+            assert raw_status(base, "POST", "/sessions/x/stop", {**loopback, "Origin": origin}) == 403, origin
+        assert raw_status(base, "GET", "/sessions", {**loopback, "Origin": "http://evil.example"}) == 200  # reads: CORS
+        status, created = call("POST", f"{base}/sessions", body={"source": {"kind": "push"}})
+        assert status == 201, created
+        live = f"{base.replace('http', 'ws')}/sessions/{created['id']}/live"
+        with connect(live, open_timeout=10, origin=f"http://127.0.0.1:{port}") as ws:  # type: ignore[arg-type]
+            assert json.loads(ws.recv(timeout=10))["type"] == "hello"
+        with pytest.raises(InvalidStatus) as refused:
+            connect(live, open_timeout=10, origin="http://evil.example")  # type: ignore[arg-type]
+        assert refused.value.response.status_code == 403
+
+
+def test_quotas_per_station_and_job_costs_are_refused_with_a_4xx_naming_the_limit(tmp_path: Any) -> None:
+    env = {
+        "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
+        "SCANFUSE_DATA_DIR": str(tmp_path / "data"),
+        "SCANFUSE_SERVER__SESSIONS_PER_STATION": "3",
+    }
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (_, base):
+        status, answer = call("POST", f"{base}/sessions", token=ALPHA, body={"voxel_size_m": 0.0005})
+        assert status == 422 and "SCANFUSE_SERVER__MIN_VOXEL_SIZE_M" in answer["detail"], answer
+        synthetic = {"source": {"kind": "synthetic", "scene": "sphere", "frames": 4}}
+        ids = [call("POST", f"{base}/sessions", token=ALPHA, body=synthetic)[1]["id"]]
+        ids += [call("POST", f"{base}/sessions", token=ALPHA, body={})[1]["id"] for _ in range(2)]
+        status, answer = call("POST", f"{base}/sessions", token=ALPHA, body={})
+        assert status == 429 and "SCANFUSE_SERVER__SESSIONS_PER_STATION" in answer["detail"], answer
+        assert call("POST", f"{base}/sessions", token=BETA, body={})[0] == 201  # another station does not notice
+        assert call("DELETE", f"{base}/sessions/{ids.pop()}", token=ALPHA)[0] == 204
+        assert call("POST", f"{base}/sessions", token=ALPHA, body={})[0] == 201
+        sphere = f"{base}/sessions/{ids[0]}"
+        deadline = time.monotonic() + 60
+        while (info := call("GET", sphere, token=ALPHA)[1])["state"] != "stopped":
+            assert time.monotonic() < deadline, info
+            time.sleep(0.2)
+        cells = info["cells"]
+        status, answer = call("POST", f"{sphere}/resample", token=ALPHA, body={"target": 4 * cells + 1})
+        assert status == 422 and "SCANFUSE_SERVER__RESAMPLE_GROWTH" in answer["detail"], answer
+        assert call("POST", f"{sphere}/resample", token=ALPHA, body={"target": 2 * cells})[0] == 202
+        status, answer = call("POST", f"{sphere}/reconstruct", token=ALPHA, body={"resolution": 512})
+        assert status == 422 and "SCANFUSE_SERVER__MAX_RECONSTRUCT_RESOLUTION" in answer["detail"], answer
+        # 3,000 faces a metre wide: 64^2 samples each, 12 M in all (770 MB measured); a 33 KB body
+        rng = np.random.default_rng(0)
+        vertices = rng.uniform(-1, 1, size=(3000, 3)).round(3).tolist()
+        faces = [[i, (i + 1) % 3000, (i + 2) % 3000] for i in range(3000)]
+        status, answer = call("POST", f"{sphere}/compare", token=ALPHA, body={"vertices": vertices, "faces": faces})
+        assert status == 422 and "SCANFUSE_SERVER__MAX_COMPARE_SAMPLES" in answer["detail"], answer
+        small = {"vertices": [[0, 0, 1], [0.01, 0, 1], [0, 0.01, 1]], "faces": [[0, 1, 2]]}
+        assert call("POST", f"{sphere}/compare", token=ALPHA, body=small)[0] == 202
+
+
+def test_unstamped_frames_get_the_servers_receive_time_increasing_and_never_repeated(tmp_path: Any) -> None:
+    env = {"SCANFUSE_TOKENS": f"alpha={ALPHA}", "SCANFUSE_DATA_DIR": str(tmp_path / "data")}
+    frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:4]
+    with server_process(tmp_path / "serve.log", env, "--no-default-session") as (_, base):
+        status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+        before = time.time()
+        for i, frame in enumerate(frames):  # as fast as they go: several may arrive within one clock tick
+            query = "&".join(p for p in frame_query(frame).split("&") if not p.startswith("timestamp="))
+            query += "&timestamp=5.0" if i == 2 else ""  # a station's own stamp is kept
+            url = f"{base}/sessions/{created['id']}/frames?{query}"
+            status, answer = call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")
+            assert status == 202, answer
+        after = time.time()
+        lines = (tmp_path / "data" / "sessions" / created["id"] / "frames.jsonl").read_text().splitlines()
+    stamps = [json.loads(line)["timestamp"] for line in lines]
+    assert len(stamps) == 4 and stamps[2] == 5.0, stamps
+    received = [stamps[0], stamps[1], stamps[3]]
+    assert all(before - 1 <= t <= after + 1 for t in received), (before, received, after)
+    assert received == sorted(received) and len(set(received)) == 3, received
+
+
+def test_slow_cloud_downloads_do_not_starve_health_or_pushes(server: str, pushed: tuple[str, list[Any]]) -> None:
+    import threading
+
+    session, frames = pushed
+    cloud = f"{server}/sessions/{session}/cloud?format=json&max_points=5000000"
+    start = time.perf_counter()
+    assert call("GET", cloud, token=ALPHA)[0] == 200
+    one = time.perf_counter() - start
+    stop, errors = threading.Event(), []
+
+    def download() -> None:
+        while not stop.is_set():
+            try:
+                call("GET", cloud, token=ALPHA)
+            except OSError as exc:
+                errors.append(exc)
+
+    downloads = [threading.Thread(target=download) for _ in range(48)]  # more than the sync routes' 40 threads
+    for thread in downloads:
+        thread.start()
+    try:
+        time.sleep(max(1.0, 2 * one))  # every thread of the shared pool busy
+        health, push = [], []
+        for frame in frames[:2]:
+            start = time.perf_counter()
+            assert call("GET", f"{server}/health")[0] == 200
+            health.append(time.perf_counter() - start)
+            url = f"{server}/sessions/{session}/frames?{frame_query(frame)}"
+            start = time.perf_counter()
+            status, answer = call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")
+            assert status in (202, 429), answer  # admitted or shed, but answered
+            push.append(time.perf_counter() - start)
+    finally:
+        stop.set()
+        for thread in downloads:
+            thread.join(timeout=120)
+    assert errors == []
+    assert max(health) < 5.0, (health, one)  # 12-19 s before, on 2 shared cores; ~0.5-3 s now
+    assert max(push) < 20.0, (push, one)  # before: over 60 s (timed out); 0.5-9 s now, on loaded shared cores
