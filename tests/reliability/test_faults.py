@@ -228,7 +228,8 @@ def test_kill_9_while_a_restart_rewrites_the_journal_loses_nothing(
     tmp_path: Path, recorded: list[DepthFrame], report: Report
 ) -> None:
     """Regression: a restart rewrote each journal in place (delete, then write again), so a kill -9 during that
-    rewrite lost acknowledged frames. The kill here lands the moment the rewrite has begun."""
+    rewrite lost acknowledged frames. The kill here lands the moment a rewrite has begun, or once the restart is
+    done: an intact journal is now continued in place, so a restart no longer rewrites it at all."""
     trials = sized(5, 1)
     frames = numbered([shrunk(f, 2) for f in recorded], 90)
     port = free_port()
@@ -257,9 +258,8 @@ def test_kill_9_while_a_restart_rewrites_the_journal_loses_nothing(
                         replaced = (folder / DEPTH_STREAM).stat().st_ino != inode
                     except FileNotFoundError:
                         replaced = True
-                    if rewriting or replaced:
+                    if rewriting or replaced or _answers(port):
                         break
-                    time.sleep(0.001)
             finally:
                 server.send_signal(signal.SIGKILL)
                 server.wait(timeout=20)
@@ -276,9 +276,18 @@ def test_kill_9_while_a_restart_rewrites_the_journal_loses_nothing(
         "faults",
         "kill -9 while a restart rewrites a session's journal",
         amount=f"{trials} kill(s), a journal of {len(frames)} frames",
-        result=f"{mid_rewrite}/{trials} kills landed mid-rewrite; all {len(frames)} frames restored and fused "
-        "as an uninterrupted run",
+        result=f"{mid_rewrite}/{trials} kills landed mid-rewrite (an intact journal is continued in place, not "
+        f"rewritten); all {len(frames)} frames restored and fused as an uninterrupted run",
     )
+
+
+def _answers(port: int) -> bool:
+    """Whether a server on ``port`` answers /health yet (restored and serving)."""
+    try:
+        return call("GET", f"http://127.0.0.1:{port}/health")[0] == 200
+    except OSError:
+        time.sleep(0.01)
+        return False
 
 
 # -------------------------------------------------------------------------------------------- disk full

@@ -1,5 +1,5 @@
 // scanfuse live page: the fused cloud coloured by confidence, the low-confidence regions and their next views,
-// a movable map slice, and live counters, fed by the session's WebSocket (service/live.py) and the REST API.
+// a movable map slice, and live counters, fed by the session's WebSocket (service/live/) and the REST API.
 //
 // Staying responsive at 30 updates/s: socket messages only update a plain state object; the DOM is written once
 // per animation frame at most; the socket runs with ?ack=1 and is acknowledged from the animation frame, so the
