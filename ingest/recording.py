@@ -192,6 +192,7 @@ class RecordingReader:
             self.has_confidence = CONFIDENCE_STREAM in names
             self.pose_stamps: FloatArray | None = None
             self.poses: FloatArray | None = None
+            self.poses_by_order = False
             if POSES in names and use_poses:
                 self.pose_stamps, self.poses = read_tum_trajectory(
                     files.text(POSES), f"{self.path}/{POSES}", error=RecordingError
@@ -200,6 +201,14 @@ class RecordingReader:
                     raise RecordingError(
                         f"{self.path}/{POSES}: {len(self.poses)} poses for {self.frame_count} frames; "
                         "every frame needs a pose (or remove the pose file)"
+                    )
+                # Repeated stamps (frames pushed without a timestamp to an older server were all stamped 0.0) cannot
+                # pair poses by time: then the k-th pose belongs to the k-th frame, which needs one pose per frame.
+                self.poses_by_order = bool(np.any(np.diff(self.pose_stamps) <= 0))
+                if self.poses_by_order and self.frame_count is not None and len(self.poses) != self.frame_count:
+                    raise RecordingError(
+                        f"{self.path}/{POSES}: repeated timestamps and {len(self.poses)} poses for "
+                        f"{self.frame_count} frames: cannot tell which pose belongs to which frame"
                     )
 
     def _noise_model(self) -> NoiseModel:
@@ -229,8 +238,9 @@ class RecordingReader:
         start_stamp = 0.0
         with _Files(self.path) as files:
             confidence = self._confidence_maps(files)
-            for message in _iter_img_frames(files.open(DEPTH_STREAM), f"{self.path}/{DEPTH_STREAM}"):
-                frame = self._to_frame(message, confidence)
+            messages = _iter_img_frames(files.open(DEPTH_STREAM), f"{self.path}/{DEPTH_STREAM}")
+            for index, message in enumerate(messages):
+                frame = self._to_frame(message, confidence, index)
                 if self.realtime:
                     if start_wall is None:
                         start_wall, start_stamp = time.monotonic(), frame.timestamp
@@ -248,7 +258,8 @@ class RecordingReader:
             maps[int(message.sequenceNum)] = _pixels(message, _RAW8, where)
         return maps
 
-    def _to_frame(self, message: Any, confidence: dict[int, NDArray[np.uint8]]) -> DepthFrame:
+    def _to_frame(self, message: Any, confidence: dict[int, NDArray[np.uint8]], index: int) -> DepthFrame:
+        """The ``index``-th message of the depth stream as a frame, with its pose and confidence map."""
         where = f"{self.path}/{DEPTH_STREAM} frame #{message.sequenceNum}"
         timestamp = message.ts.sec + message.ts.nsec * 1e-9
         return depth_frame_from_message(
@@ -256,16 +267,21 @@ class RecordingReader:
             noise=self.noise,
             sensor_id=self.manifest.sensor_id,
             unit_m=self.manifest.depth_unit_m,
-            pose=self._pose_at(timestamp, where),
+            pose=self._pose_at(timestamp, where, index),
             confidence=confidence.get(int(message.sequenceNum)),
             where=where,
         )
 
-    def _pose_at(self, timestamp: float, where: str) -> FloatArray | None:
+    def _pose_at(self, timestamp: float, where: str, index: int) -> FloatArray | None:
+        """The pose nearest in time (within ``pose_tolerance_s``), or the ``index``-th when stamps repeat."""
         if self.poses is None or self.pose_stamps is None:
             return None
         if len(self.pose_stamps) == 0:
             raise RecordingError(f"{where}: {POSES} has no poses")
+        if self.poses_by_order:
+            if index >= len(self.poses):
+                raise RecordingError(f"{where}: {POSES} repeats timestamps and has no pose for frame {index + 1}")
+            return np.array(self.poses[index])
         nearest = int(np.argmin(np.abs(self.pose_stamps - timestamp)))
         gap = abs(float(self.pose_stamps[nearest]) - timestamp)
         if gap > self.pose_tolerance_s:

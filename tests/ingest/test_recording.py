@@ -99,6 +99,29 @@ def test_packed_recordings_and_poses_round_trip(tmp_path: Path, rng: np.random.G
         write_recording(frames, tmp_path / "rec.tar", calibration=calib, manifest=manifest)
 
 
+def test_poses_pair_with_frames_by_order_when_every_timestamp_is_the_same(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    """Issue 15, item 13: frames pushed without a timestamp to an older server were all stamped 0.0, and the reader
+    gave every frame the first pose (nearest in time). With repeated stamps the k-th pose is the k-th frame's."""
+    poses = [np.eye(4) for _ in range(3)]
+    for i, pose in enumerate(poses):
+        pose[:3, 3] = [0.25 * i, 0.0, 1.0]  # written out: frame i sits 25 cm further along x
+    frames = [frame_from_raw(raw, seq=i, timestamp=0.0, pose=pose) for i, (raw, pose) in enumerate(zip(
+        raw_frames(3, rng), poses, strict=True))]  # fmt: skip
+    calib = calibration_for_intrinsics(K=K, width=640, height=400, board="x")
+    manifest = Manifest(sensor_id="x", noise=StructuredLightNoise().to_dict())
+    write_recording(frames, tmp_path / "rec", calibration=calib, manifest=manifest)
+    back = list(open_source("recording", path=tmp_path / "rec"))
+    assert [b.pose[0, 3] for b in back if b.pose is not None] == [0.0, 0.25, 0.5]
+    assert [np.array_equal(a.depth, b.depth) for a, b in zip(frames, back, strict=True)] == [True] * 3
+
+    lines = (tmp_path / "rec" / POSES).read_text().splitlines()
+    (tmp_path / "rec" / POSES).write_text("\n".join([*lines, lines[-1]]) + "\n")  # one pose too many
+    with pytest.raises(RecordingError, match="repeated timestamps and 4 poses for 3 frames"):
+        open_source("recording", path=tmp_path / "rec")
+
+
 def test_replay_at_recorded_rate_and_looping(tmp_path: Path, rng: np.random.Generator) -> None:
     frames = [frame_from_raw(raw, seq=i, timestamp=i / 10) for i, raw in enumerate(raw_frames(4, rng))]
     calib = calibration_for_intrinsics(K=K, width=640, height=400, board="x")
