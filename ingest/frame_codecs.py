@@ -127,16 +127,34 @@ def encode_img_frame_raw(frame: DepthFrame) -> tuple[bytes, NDArray[np.uint16]]:
 def decode_img_frame(
     body: bytes, *, noise: NoiseModel, sensor_id: str, unit_m: float, pose: np.ndarray | None
 ) -> DepthFrame:
-    """A DepthFrame from DepthAI's serialized ImgFrame protobuf; ValueError naming what is wrong."""
+    """A DepthFrame from DepthAI's serialized ImgFrame protobuf; ValueError naming what is wrong, including
+    intrinsics outside the ranges a PNG frame's must lie in (:func:`check_intrinsics`)."""
     from google.protobuf.message import DecodeError
 
     try:
         message = img_frame_message_class().FromString(body)
     except DecodeError as exc:
         raise ValueError(f"the frame is not a serialized dai.proto.img_frame.ImgFrame: {exc}") from None
-    return depth_frame_from_message(
+    frame = depth_frame_from_message(
         message, noise=noise, sensor_id=sensor_id, unit_m=unit_m, pose=pose, where="the ImgFrame"
     )
+    K = frame.K
+    check_intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], where="the ImgFrame's intrinsics: ")
+    return frame
+
+
+def check_intrinsics(*, fx: float, fy: float, cx: float, cy: float, depth_scale: float = 1e3, where: str = "") -> None:
+    """FrameError unless fx, fy lie in :data:`FOCAL_RANGE_PX`, cx, cy in :data:`PRINCIPAL_RANGE_PX` and depth_scale
+    in :data:`DEPTH_SCALE_RANGE` (beyond them back-projection overflows or rounds to zero)."""
+    for name, value, (low, high) in (
+        ("fx", fx, FOCAL_RANGE_PX),
+        ("fy", fy, FOCAL_RANGE_PX),
+        ("cx", cx, PRINCIPAL_RANGE_PX),
+        ("cy", cy, PRINCIPAL_RANGE_PX),
+        ("depth_scale", depth_scale, DEPTH_SCALE_RANGE),
+    ):
+        if not low <= value <= high:  # NaN fails too
+            raise FrameError(f"{where}{name} must lie in [{low:g}, {high:g}], got {float(value)!r}")
 
 
 def decode_png_frame(
@@ -157,15 +175,7 @@ def decode_png_frame(
 
     ``FrameError`` (a ValueError) naming what is wrong with the image or the intrinsic out of its range
     (:data:`FOCAL_RANGE_PX`, :data:`PRINCIPAL_RANGE_PX`, :data:`DEPTH_SCALE_RANGE`)."""
-    for name, value, (low, high) in (
-        ("fx", fx, FOCAL_RANGE_PX),
-        ("fy", fy, FOCAL_RANGE_PX),
-        ("cx", cx, PRINCIPAL_RANGE_PX),
-        ("cy", cy, PRINCIPAL_RANGE_PX),
-        ("depth_scale", depth_scale, DEPTH_SCALE_RANGE),
-    ):
-        if not low <= value <= high:  # NaN fails too
-            raise FrameError(f"{name} must lie in [{low:g}, {high:g}], got {value!r}")
+    check_intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, depth_scale=depth_scale)
     raw = decode_depth_png(body, name="the frame")
     return DepthFrame(
         depth=depth_units_to_metres(raw, metres_per_unit=1.0 / depth_scale),

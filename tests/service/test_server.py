@@ -388,6 +388,18 @@ def test_hostile_floats_get_a_4xx_naming_the_parameter(server: str, pushed: tupl
             "POST", f"{url}&{name}={value}", token=ALPHA, body=png16(frames[0].depth), content_type="image/png"
         )  # the query's last value wins
         assert status == 422 and name in answer["detail"], (name, value, status, answer)
+    import dataclasses
+
+    from ingest.frame_codecs import encode_img_frame
+
+    K = frames[0].K.copy()
+    K[0, 0] = K[1, 1] = 5.85e7  # a valid pinhole matrix, but beyond FOCAL_RANGE_PX as a PNG's fx would be
+    huge_focal = dataclasses.replace(frames[0], K=K)
+    status, answer = call(
+        "POST", f"{server}/sessions/{created['id']}/frames", token=ALPHA, body=encode_img_frame(huge_focal),
+        content_type="application/x-protobuf",
+    )  # fmt: skip
+    assert status == 422 and "ImgFrame's intrinsics: fx" in answer["detail"], (status, answer)
     for body in (
         {"vertices": [[1e200, 1e200, 1e200], [0, 0, 1], [0, 1, 1]], "faces": [[0, 1, 2]]},
         {"vertices": [[1e200, 0, 1]], "weights": [1.0]},
