@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import tarfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -177,8 +178,9 @@ def test_a_recording_exports_its_fused_cloud_with_confidence_and_its_regions_as_
 
 
 def pushed(frames: list[Any], url: str) -> Iterator[Any]:
-    """Push frames as PNG with intrinsics and pose, but no timestamp (the server stamps them 0); the last one
-    without a pose, so the server registers it. Yields each frame as the server stored it."""
+    """Push frames as PNG with intrinsics and pose, but no timestamp (the server stamps them with its receive
+    time); the last one without a pose, so the server registers it. Yields each frame as the server stored it (its
+    timestamp aside)."""
     for k, frame in enumerate(frames):
         with_pose = k < len(frames) - 1
         query = "&".join(
@@ -189,7 +191,7 @@ def pushed(frames: list[Any], url: str) -> Iterator[Any]:
         status, answer = call("POST", f"{url}?{query}", token=ALPHA, body=png16(frame.depth), content_type="image/png")
         assert status == 202, answer
         stored = as_the_server_sees_it(frame)
-        yield dataclasses.replace(stored, timestamp=0.0, pose=stored.pose if with_pose else None)
+        yield dataclasses.replace(stored, pose=stored.pose if with_pose else None)
 
 
 def test_a_session_folder_pushed_to_a_real_server_exports_with_each_frames_own_pose(tmp_path: Path) -> None:
@@ -200,27 +202,30 @@ def test_a_session_folder_pushed_to_a_real_server_exports_with_each_frames_own_p
             "POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}, "voxel_size_m": VOXEL_M}
         )
         assert status == 201
+        before_ns = time.time_ns()
         stored = list(pushed(frames, f"{base}/sessions/{created['id']}/frames"))
+        after_ns = time.time_ns()
         exported = export(tmp_path / "data" / "sessions" / created["id"], tmp_path / "session.mcap")
 
     assert exported.summary["kind"] == "session" and exported.progress == [(1, 3), (2, 3), (3, 3)]
     counts = {"/camera/depth": 3, "/camera/calibration": 3, "/tf": 2, "/fused/cloud": 1, "/fused/regions": 1}
     assert {topic: len(m) for topic, m in exported.messages.items()} == counts == exported.summary["topics"]
-    for frame, (log_time, image) in zip(stored, exported.messages["/camera/depth"], strict=True):
-        assert log_time == 0
+    stamps = [log_time for log_time, _ in exported.messages["/camera/depth"]]
+    assert before_ns <= stamps[0] < stamps[1] < stamps[2] <= after_ns  # the server's receive times, in order
+    for frame, (_, image) in zip(stored, exported.messages["/camera/depth"], strict=True):
         raw = np.where(np.isfinite(frame.depth), np.round(frame.depth * 1000), SATURATED).astype(np.uint16)
         assert_depth(image, raw)
-    # all three are stamped 0: each transform is still its own frame's pose, not the first one's
+    # each transform is its own frame's pose, at its frame's time
     assert not np.allclose(stored[0].pose, stored[1].pose, atol=1e-6)
-    for frame, (log_time, transform) in zip(stored[:2], exported.messages["/tf"], strict=True):
-        assert log_time == 0
+    for frame, stamp, (log_time, transform) in zip(stored[:2], stamps, exported.messages["/tf"], strict=False):
+        assert log_time == stamp
         assert_transform(transform, frame.pose)
 
     session = ScanSession(voxel_size=VOXEL_M, points_options=POINTS_OPTIONS)
     for frame in stored:
         session.add_frame(frame)
     assert session.summary.frames_rejected == exported.summary["frames_rejected"]  # ICP's verdict on the last
-    assert_cloud_and_regions(exported, session.snapshot(), 0)
+    assert_cloud_and_regions(exported, session.snapshot(), stamps[-1])
 
 
 def test_a_source_that_is_neither_is_refused_by_name_and_writes_nothing(tmp_path: Path) -> None:
