@@ -78,6 +78,30 @@ class ServerSettings(BaseModel):
     jobs_pending: int = Field(8, ge=1, description="jobs a station may have waiting or running at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")
     sessions_per_station: int = Field(16, ge=1, description="sessions a station may hold at once (then 429)")
+    max_cells_per_session: int = Field(
+        4_000_000,
+        ge=1,
+        description="cells a session's cloud may hold (~200 bytes each: 4 M ~ 0.8 GB); then its frames are refused "
+        "with 403 and a source session stops",
+    )
+    station_queued_frame_bytes: int = Field(
+        256 * 2**20,
+        ge=2**20,
+        description="bytes of decoded frames a station may have waiting for fusion over all its sessions (then 429; "
+        "a 4096x4096 frame holds 64 MiB)",
+    )
+    station_disk_bytes: int = Field(
+        20 * 2**30,
+        ge=2**20,
+        description="bytes a station's sessions may hold in the data dir (journals, compressed); then frames are "
+        "refused with 403 until it deletes sessions",
+    )
+    max_source_passes: int = Field(
+        100, ge=1, description="passes a looping recording session reads, counted over restarts; then it stops"
+    )
+    reconnect_timeout_s: float = Field(
+        300.0, gt=0, description="a camera session whose device stays away this long fails (status: reconnect)"
+    )
     min_voxel_size_m: float = Field(
         0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"
     )

@@ -41,12 +41,24 @@ from service.api.routes.sessions import source_roots
 from service.deadlines import BodyLimits
 from service.jobs import JobManager
 from service.live import LiveHubs, ServerMetrics
-from service.sessions import SessionManager
+from service.sessions import SessionLimits, SessionManager
 from service.settings import Settings, is_loopback_host, points_options, station_tokens
 from service.web.vendor import THREE_VERSION, is_vendored
 
 logger = logging.getLogger("scanfuse.app")
 JOB_STARTS = ("/resample", "/compare", "/reconstruct")
+
+
+def session_limits(settings: Settings) -> SessionLimits:
+    """The quotas sessions enforce, from ``settings.server``."""
+    server = settings.server
+    return SessionLimits(
+        max_cells_per_session=server.max_cells_per_session,
+        station_queued_frame_bytes=server.station_queued_frame_bytes,
+        station_disk_bytes=server.station_disk_bytes,
+        max_source_passes=server.max_source_passes,
+        reconnect_timeout_s=server.reconnect_timeout_s,
+    )
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -62,6 +74,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         region_options=settings.regions.model_dump(),
         points_options=points_options(settings),
         data_dir=settings.data_dir,
+        limits=session_limits(settings),
     )
     hubs = LiveHubs(coverage_threshold=settings.regions.confidence_threshold)
     jobs = JobManager(

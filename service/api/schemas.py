@@ -175,6 +175,14 @@ class JournalDamage(BaseModel):
     quarantine: str | None = Field(None, description="folder beside the journal holding the unreadable bytes")
 
 
+class Reconnect(BaseModel):
+    """A camera session waiting for its device."""
+
+    attempts: int = Field(..., description="reopen attempts so far")
+    since: float = Field(..., description="Unix time the device went away")
+    gives_up_at: float = Field(..., description="Unix time the session fails if the device is not back")
+
+
 class SessionStatus(BaseModel):
     id: str
     station: str
@@ -193,6 +201,12 @@ class SessionStatus(BaseModel):
     journal_damage: JournalDamage | None = Field(
         None, description="what a restart found damaged in the session's journal (null: nothing)"
     )
+    passes: int | None = Field(None, description="a looping recording: passes read so far, over restarts")
+    max_passes: int | None = Field(
+        None, description="a looping recording: passes it reads, then stops (SCANFUSE_SERVER__MAX_SOURCE_PASSES)"
+    )
+    reconnect: Reconnect | None = Field(None, description="while reconnecting: the attempts and when it gives up")
+    disk_bytes: int = Field(0, description="bytes of the session's files in the data dir")
 
 
 class FrameAccepted(BaseModel):

@@ -9,10 +9,12 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from ingest import Frame, IngestError, open_source
+from ingest import Frame, IngestError
 from service.pipeline import ScanSession
 from service.registry import StationRegistry
-from service.sessions.session import Session, SessionNotFound, source_options
+from service.sessions.limits import SessionLimits, StationLoad
+from service.sessions.session import Session, SessionNotFound
+from service.sessions.sources import SourcePasses
 from service.storage.journal import JournalError, SessionJournal
 from service.storage.journal_scan import JournalScan, journal_frames, scan_journal
 from service.storage.records import discard_folder, empty_trash, load_sessions
@@ -35,9 +37,12 @@ class SessionManager(StationRegistry[Session]):
         region_options: dict[str, Any],
         points_options: dict[str, Any],
         data_dir: Path | None = None,
+        limits: SessionLimits | None = None,
     ) -> None:
         super().__init__(SessionNotFound)
         self.queue_size = queue_size
+        self.limits = limits or SessionLimits()
+        self.load = StationLoad(self.limits.station_queued_frame_bytes)
         self.region_options = region_options
         self.points_options = points_options
         self.root = None if data_dir is None else data_dir / "sessions"
@@ -55,15 +60,21 @@ class SessionManager(StationRegistry[Session]):
         restored: JournalScan | None = None,
         replay_frames: int | None = None,
         stopped: bool = False,
+        passes: int = 0,
+        failed: str | None = None,
     ) -> Session:
         """Start a session; ``source`` is {"kind": "push"} or open_source's kind and options. ``restored``: a push
         session's journal on disk (its frames read from there, one at a time); ``replay_frames``: a stopped source
         session's frames read; ``stopped``: a restored session its station had stopped (a push session fuses its
-        frames, takes no more)."""
+        frames, takes no more); ``passes``: what a looping recording had read before (its bound counts them);
+        ``failed``: a restored session that had failed, and why (it is rebuilt, then failed again)."""
         kind = source.get("kind")
         frames: Iterable[Frame] | None = None
+        source_passes = None
         if kind != "push":
-            frames = open_source(str(kind), **source_options(source))  # errors here are the client's
+            most = self.limits.max_source_passes
+            left = most if replay_frames is not None else max(1, most - passes)
+            frames = source_passes = SourcePasses(source, passes=left)  # errors here are the client's
             if source.get("max_frames") is not None:
                 frames = itertools.islice(frames, int(source["max_frames"]))
             if replay_frames is not None:
@@ -77,7 +88,14 @@ class SessionManager(StationRegistry[Session]):
             region_options=self.region_options,
             parameters={"voxel_size": voxel_size, "fidelity": fidelity},
             replay_frames=replay_frames,
+            limits=self.limits,
+            load=self.load,
+            station_disk_bytes=lambda: sum(s.disk_bytes() for s in self.list(station=station)),
+            passes=passes,
+            failed_before=failed,
         )
+        if source_passes is not None and replay_frames is None:  # a replay only rebuilds: its passes are counted
+            source_passes.on_pass = session.pass_read
         if stopped:  # before the first save, so that no crash ever finds "running" on disk
             session.stop()
         # read from disk as they are fused; the files are opened now, before a repair replaces them
@@ -120,9 +138,11 @@ class SessionManager(StationRegistry[Session]):
             try:
                 source = data["source"]
                 frames = scan_journal(folder) if source.get("kind") == "push" else None  # never raises on damage
-                replay = data.get("frames_read") if data.get("state") in ("stopped", "stopping") else None
+                ended = data.get("state") in ("stopped", "stopping", "failed")
+                replay = data.get("frames_read") if ended else None
                 if source.get("kind") not in REPLAYABLE or not (isinstance(replay, int) and replay >= 0):
                     replay = None
+                failed = str(data.get("error") or "failed") if data.get("state") == "failed" else None
                 session = self.create(
                     station=data["station"],
                     source=source,
@@ -131,7 +151,9 @@ class SessionManager(StationRegistry[Session]):
                     session_id=data["id"],
                     restored=frames,
                     replay_frames=replay,
-                    stopped=data.get("state") in ("stopped", "stopping") and replay is None,
+                    stopped=ended and replay is None,
+                    passes=int(data.get("passes", 0)),
+                    failed=failed,
                 )
             except (IngestError, ValueError, KeyError, TypeError, AttributeError, OSError) as exc:
                 # a damaged session.json or an unusable source: the other sessions still come back
@@ -152,8 +174,7 @@ class SessionManager(StationRegistry[Session]):
         session.state = "deleted"
         self._remove(session_id)
         session.wait(5.0)
-        if session.journal is not None:
-            session.journal.close()
+        session.close_journal()
         folder = session.forget_folder()  # before its worker (if still busy) records its end
         if folder is not None and self.trash is not None:
             discard_folder(folder, self.trash)
@@ -164,7 +185,6 @@ class SessionManager(StationRegistry[Session]):
             state = session.state
             session.stop()
             session.wait(10.0)
-            if session.journal is not None:
-                session.journal.close()
+            session.close_journal()
             session.state = state  # a running session comes back running after a restart
             session.save()

@@ -19,6 +19,8 @@ from typing import Any
 from fusion import CloudSnapshot, Region, low_confidence_regions
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.pipeline import ScanSession
+from service.sessions.limits import QuotaExceeded, SessionLimits, StationLoad, folder_bytes, frame_bytes
+from service.sessions.sources import loops, source_options
 from service.storage.journal import JournalError, SessionJournal
 from service.storage.records import save_session
 
@@ -72,6 +74,14 @@ class Session:
     ended: bool = False  # the worker is done: frames_received is final
     # what a restore found damaged in the journal: damaged_frames (skipped), torn_write, quarantine (or None)
     journal_damage: dict[str, Any] | None = None
+    limits: SessionLimits = field(default_factory=SessionLimits)
+    load: StationLoad | None = None  # the station's frames waiting for fusion, over all its sessions
+    station_disk_bytes: Callable[[], int] | None = None  # what the station's sessions hold on disk now
+    passes: int = 0  # passes a looping recording has read, over restarts
+    failed_before: str | None = None  # a restored session that had failed (why): it comes back failed
+    reconnect_attempts: int = 0
+    _away_since: float | None = field(default=None, init=False)  # time.time() the camera went away
+    _stored_bytes: int | None = field(default=None, init=False)
     _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
@@ -86,9 +96,10 @@ class Session:
         self._worker.start()
 
     def push(self, frame: DepthFrame) -> None:
-        """Journal a station's frame durably, then queue it for fusion; SessionBusy / SessionClosed /
-        ValueError (a frame from another sensor) / JournalFull (no room on the data disk) / JournalError
-        leave nothing written and nothing counted."""
+        """Journal a station's frame durably, then queue it for fusion; SessionBusy / StationBusy (retry) /
+        QuotaExceeded (a full session or disk share) / SessionClosed / ValueError (a frame from another
+        sensor) / JournalFull (no room on the data disk) / JournalError leave nothing written and nothing
+        counted."""
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
         with self._push_lock:
@@ -96,14 +107,51 @@ class Session:
                 raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
             if self._queue.full():
                 raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
-            if self.journal is not None:
-                try:
+            self._check_quotas()
+            nbytes = frame_bytes(frame)
+            if self.load is not None:
+                self.load.reserve(self.station, nbytes)
+            try:
+                if self.journal is not None:
                     self.journal.append(frame)
-                except JournalError as exc:
-                    self.error = str(exc)
-                    raise
-            self._queue.put_nowait((frame, time.monotonic()))
+            except JournalError as exc:
+                self.error = str(exc)
+                self._release(nbytes)
+                raise
+            except BaseException:
+                self._release(nbytes)
+                raise
+            self._queue.put_nowait((frame, time.monotonic(), nbytes))
             self.frames_received += 1
+
+    def _check_quotas(self) -> None:
+        """QuotaExceeded when the session's cloud or the station's disk share is full. Checked before each frame,
+        so the frames already queued (at most ``queue_size``) may still take a cloud past its limit."""
+        cells, most = self.scan.cloud.cells, self.limits.max_cells_per_session
+        if cells >= most:
+            raise QuotaExceeded(
+                f"session {self.id} holds {cells} cells, the most a session may (SCANFUSE_SERVER__MAX_CELLS_PER_"
+                "SESSION): stop it and start a new session"
+            )
+        if self.station_disk_bytes is not None:
+            used, share = self.station_disk_bytes(), self.limits.station_disk_bytes
+            if used >= share:
+                raise QuotaExceeded(
+                    f"this station's sessions hold {used} bytes on disk, its share is {share} "
+                    "(SCANFUSE_SERVER__STATION_DISK_BYTES): delete sessions it no longer needs"
+                )
+
+    def _release(self, nbytes: int) -> None:
+        if self.load is not None:
+            self.load.release(self.station, nbytes)
+
+    def disk_bytes(self) -> int:
+        """Bytes of this session's files on disk (its journal as it grows; a finished session's folder, read once)."""
+        if self.journal is not None:
+            return self.journal.size_bytes
+        if self._stored_bytes is None:
+            self._stored_bytes = 0 if self.folder is None else folder_bytes(self.folder)
+        return self._stored_bytes
 
     def stop(self) -> None:
         """Stop taking frames (queued ones are still fused); a push session's recording is finished at once
@@ -127,11 +175,29 @@ class Session:
             # "stopping" is the station's stop, saved as what it comes to: its frames are on disk already
             state = "stopped" if self.state == "stopping" else self.state
             data: dict[str, Any] = {"id": self.id, "station": self.station, "source": self.source, "state": state}
+            if loops(self.source):
+                data["passes"] = self.passes
             if self.replay_frames is not None:  # still being rebuilt (or stopped meanwhile): it had stopped
                 data.update(state="stopped", frames_read=self.replay_frames)
             elif self.ended and self.source.get("kind") != "push":
                 data["frames_read"] = self.frames_received
+            if self.failed_before is not None or state == "failed":  # failed stays failed, whatever a crash meets
+                data.update(state="failed", error=self.failed_before or self.error)
             save_session(self.folder, {**data, **self.parameters})
+
+    def close_journal(self) -> None:
+        """Finish the journal's recording; under the push lock, so that no push is half-way through it."""
+        with self._push_lock:
+            if self.journal is not None:
+                self.journal.close()
+
+    def pass_read(self, passes: int) -> None:
+        """A looping source has read its ``passes``-th pass (of this run): counted and saved."""
+        self.passes += 1
+        try:
+            self.save()
+        except OSError as exc:
+            logger.error("session %s: cannot record its pass %d: %s", self.id, self.passes, exc)
 
     def forget_folder(self) -> Path | None:
         """Detach the session from its folder (which the caller removes): no later save brings it back."""
@@ -154,36 +220,45 @@ class Session:
         while True:
             item = self._queue.get()
             if item is _STOP or self.state not in ("running", "stopping"):
+                self._release(0 if item is _STOP else item[2])
                 break
-            frame, received = item
-            self._fuse(frame, received)
+            frame, received, nbytes = item
+            try:
+                self._fuse(frame, received)
+            finally:
+                self._release(nbytes)
             if self.state == "stopping" and self._queue.empty():
                 break
+        self._drain()
         self.state = "stopped" if self.state != "failed" else "failed"
+        self._end_as_before()
         self.ended = True
 
-    def _run_source(self, frames: Iterable[Frame]) -> None:
-        """Fuse a source to its end. A live camera that goes away is reopened every few seconds
-        (state "reconnecting") until it is back or the session is stopped."""
+    def _drain(self) -> None:
+        """Give back the station's share held by frames still queued (a deleted session's)."""
         while True:
             try:
-                for frame in frames:
-                    if self.state not in ("running", "reconnecting"):
-                        break
-                    if self.state == "reconnecting":  # the device is back (a stop meanwhile wins)
-                        self.state = "running"
-                    self.frames_received += 1
-                    self._fuse(frame, time.monotonic())
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if item is not _STOP:
+                self._release(item[2])
+
+    def _end_as_before(self) -> None:
+        """A restored session that had failed ends failed again, with its cause."""
+        if self.failed_before is not None:
+            self.state, self.error = "failed", self.failed_before
+
+    def _run_source(self, frames: Iterable[Frame]) -> None:
+        """Fuse a source to its end, or until the cloud holds ``max_cells_per_session`` cells. A live camera that
+        goes away is reopened every few seconds (state "reconnecting") until it is back, the session is stopped
+        or ``reconnect_timeout_s`` has passed (then "failed")."""
+        while True:
+            try:
+                self._fuse_source(frames)
                 break
             except DeviceError as exc:
-                if self.state not in ("running", "reconnecting"):
-                    break
-                if self.state == "running":
-                    self.disconnects += 1
-                self.state, self.error = "reconnecting", str(exc)
-                logger.warning("session %s: %s; reconnecting in %.1f s", self.id, exc, RECONNECT_DELAY_S)
-                time.sleep(RECONNECT_DELAY_S)
-                if self.state != "reconnecting":  # stopped or deleted while waiting
+                if not self._wait_for_device(exc):
                     break
                 frames = open_source(str(self.source["kind"]), **source_options(self.source))
             except (IngestError, ValueError, RuntimeError) as exc:
@@ -191,11 +266,51 @@ class Session:
                 break
         if self.state != "failed":
             self.state = "stopped"
+        self._end_as_before()
         self.ended = True
         try:
             self.save()
         except OSError as exc:
             logger.error("session %s: cannot record that it ended: %s", self.id, exc)
+
+    def _fuse_source(self, frames: Iterable[Frame]) -> None:
+        for frame in frames:
+            if self.state not in ("running", "reconnecting"):
+                return
+            if self.state == "reconnecting":  # the device is back (a stop meanwhile wins)
+                self.state, self._away_since, self.reconnect_attempts = "running", None, 0
+            self.frames_received += 1
+            self._fuse(frame, time.monotonic())
+            cells, most = self.scan.cloud.cells, self.limits.max_cells_per_session
+            if cells >= most:
+                self.error = (
+                    f"stopped at {cells} cells, the most a session may hold (SCANFUSE_SERVER__MAX_CELLS_PER_SESSION)"
+                )
+                return
+
+    def _wait_for_device(self, exc: DeviceError) -> bool:
+        """The camera went away (or was never there): wait before the next try. False when the session should end:
+        stopped meanwhile, or away for longer than ``reconnect_timeout_s`` (then failed, saying so)."""
+        if self.state not in ("running", "reconnecting"):
+            return False
+        if self.state == "running":
+            self.disconnects += 1
+            self._away_since = time.time()
+        away = time.time() - (self._away_since or time.time())
+        timeout = self.limits.reconnect_timeout_s
+        if away >= timeout:
+            self.state = "failed"
+            self.error = (
+                f"the camera has not come back in {away:.0f} s (SCANFUSE_SERVER__RECONNECT_TIMEOUT_S = {timeout:g}); "
+                f"gave up after {self.reconnect_attempts} attempts: {exc}"
+            )
+            logger.error("session %s: %s", self.id, self.error)
+            return False
+        self.state, self.error = "reconnecting", str(exc)
+        logger.warning("session %s: %s; reconnecting in %.1f s", self.id, exc, RECONNECT_DELAY_S)
+        time.sleep(min(RECONNECT_DELAY_S, max(0.0, timeout - away)))
+        self.reconnect_attempts += 1
+        return self.state == "reconnecting"  # else stopped or deleted while waiting
 
     def _fuse(self, frame: Frame, received: float) -> None:
         accepted, reason = True, ""
@@ -259,12 +374,15 @@ class Session:
             "mean_confidence": float(confidence.mean()) if len(snapshot) else None,
             "queue_depth": self.queue_depth,
             "journal_damage": self.journal_damage,
+            "passes": self.passes if loops(self.source) else None,
+            "max_passes": self.limits.max_source_passes if loops(self.source) else None,
+            "reconnect": self._reconnect_status(state),
+            "disk_bytes": self.disk_bytes(),
         }
 
-
-def source_options(source: dict[str, Any]) -> dict[str, Any]:
-    """open_source's options for a session source (kind, and the session's own keys, removed)."""
-    options = {k: v for k, v in source.items() if k not in ("kind", "max_frames")}
-    if source.get("kind") != "recording":
-        options.pop("loop", None)  # only recordings loop
-    return options
+    def _reconnect_status(self, state: str) -> dict[str, Any] | None:
+        since = self._away_since
+        if state != "reconnecting" or since is None:
+            return None
+        timeout = self.limits.reconnect_timeout_s
+        return {"attempts": self.reconnect_attempts, "since": since, "gives_up_at": since + timeout}

@@ -112,6 +112,11 @@ class SessionJournal:
         self.quarantine: Path | None = None  # where the last repair put the files it replaced
 
     @property
+    def size_bytes(self) -> int:
+        """Bytes of the journal's growing files (interim: the jcomp branch counts every file)."""
+        return sum(self._sizes.values())
+
+    @property
     def pending_rewrite(self) -> bool:
         """The journal on disk still waits to be taken over (no room to repair it so far)."""
         return self._existing is not None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +14,7 @@ import pytest
 import service.sessions.session
 from ingest import DepthFrame, DeviceDisconnectedError, register_source
 from ingest.sources.synthetic import open_synthetic
-from service.sessions import SessionBusy, SessionClosed, SessionManager
+from service.sessions import SessionBusy, SessionClosed, SessionLimits, SessionManager, StationBusy
 
 OPENED: list[int] = []
 
@@ -85,3 +86,70 @@ def test_a_stopped_push_session_stays_stopped_through_crashes(tmp_path: Path) ->
 
 def persistent(data_dir: Path) -> SessionManager:
     return SessionManager(queue_size=4, region_options={}, points_options={}, data_dir=data_dir)
+
+
+def test_a_stations_frames_waiting_for_fusion_are_bounded_in_bytes_over_all_its_sessions() -> None:
+    """Regression (issue 15, item 3): eight queued 4096^2 frames held 512 MB per session, and a station could open
+    sixteen sessions. Now the bytes of decoded frames waiting for fusion are the station's, over its sessions."""
+    frame = next(iter(open_synthetic(scene="sphere", frames=1, width=160, height=100, focal_px=100.0)))
+    share = int(2.5 * frame.depth.nbytes)
+    limited = SessionManager(
+        queue_size=8,
+        region_options={},
+        points_options={},
+        limits=SessionLimits(station_queued_frame_bytes=share),
+    )
+    mine = [limited.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True) for _ in range(2)]
+    other = limited.create(station="t", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    accepted, refused = [0, 0], 0
+    for i in range(40):
+        try:
+            mine[i % 2].push(frame)
+            accepted[i % 2] += 1
+        except StationBusy as exc:
+            assert "SCANFUSE_SERVER__STATION_QUEUED_FRAME_BYTES" in str(exc)
+            refused += 1
+        assert limited.load.queued("s") <= share
+    other.push(frame)  # the other station's share is its own
+    other.push(frame)
+    assert refused > 0 and min(accepted) >= 1, (accepted, refused)
+    deadline = time.monotonic() + 30
+    while [s.status()["frames_integrated"] for s in mine] != accepted and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [s.status()["frames_integrated"] for s in mine] == accepted  # every accepted frame was fused
+    assert limited.load.queued("s") == 0  # and its bytes given back
+    limited.delete(other.id, station="t")
+    assert limited.load.queued("t") == 0  # a deleted session's queued frames give their share back too
+
+
+def test_pushes_racing_a_delete_are_journaled_whole_or_refused(tmp_path: Path) -> None:
+    """Regression (issue 15, item 12): delete closed the journal outside the push lock. Pushes from four threads
+    race a delete: each is accepted (journaled and counted) or refused with
+    SessionClosed; none fails half-way."""
+    frames = list(open_synthetic(scene="sphere", frames=1, width=160, height=100, focal_px=100.0))
+    data = tmp_path / "data"
+    sessions = persistent(data)
+    session = sessions.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    outcomes: list[str] = []
+
+    def pusher() -> None:
+        for _ in range(30):
+            try:
+                session.push(frames[0])
+                outcomes.append("accepted")
+            except (SessionBusy, StationBusy):
+                outcomes.append("busy")
+            except SessionClosed:
+                outcomes.append("closed")
+            except Exception as exc:  # what must not happen
+                outcomes.append(f"{type(exc).__name__}: {exc}")
+
+    threads = [threading.Thread(target=pusher) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    time.sleep(0.05)
+    sessions.delete(session.id, station="s")
+    for thread in threads:
+        thread.join(30)
+    assert set(outcomes) <= {"accepted", "busy", "closed"}, sorted(set(outcomes))
+    assert "closed" in outcomes and outcomes.count("accepted") == session.frames_received

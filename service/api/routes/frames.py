@@ -16,7 +16,7 @@ from service.api.deps import Admitted, ApiState, SessionDep, State
 from service.api.errors import BODY_ERRORS, error_responses
 from service.api.params import MATRIX4, parse_pose, pattern_query
 from service.api.schemas import BINARY, FrameAccepted
-from service.sessions import JournalError, JournalFull, SessionBusy, SessionClosed
+from service.sessions import JournalError, JournalFull, QuotaExceeded, SessionBusy, SessionClosed, StationBusy
 
 PROTOBUF = "application/x-protobuf"
 Pose = NDArray[np.float64] | None
@@ -41,7 +41,7 @@ class PngIntrinsics:
     status_code=202,
     response_model=FrameAccepted,
     openapi_extra={"requestBody": FRAME_BODY},
-    responses=error_responses(401, 404, 409, 415, 429, 500, 507, *BODY_ERRORS),
+    responses=error_responses(401, 403, 404, 409, 415, 429, 500, 507, *BODY_ERRORS),
 )
 async def push_frame(
     request: Request,
@@ -80,7 +80,9 @@ async def push_frame(
       (RAW16, as in DepthAI's MCAP recordings), carrying its own intrinsics, timestamp and sequence number.
 
     Both take an optional ``pose`` and the sensor's noise parameters. Answered 202 once the frame is written
-    to the session's recording on disk (fsync), before fusion."""
+    to the session's recording on disk (fsync), before fusion. 429 (with Retry-After) while the session's queue
+    or the station's frames waiting for fusion are full; 403 once the session's cloud or the station's disk
+    share is full (the answer names the setting)."""
     content_type = request.headers.get("content-type", "").split(";")[0].strip()
     if content_type not in ("image/png", PROTOBUF):
         raise HTTPException(415, f"frames must be sent as image/png or {PROTOBUF}, not {content_type!r}")
@@ -102,8 +104,10 @@ async def push_frame(
         await state.in_frame_pool(lambda: session.push(frame))  # journal + fsync: off the event loop
     except (IngestError, ValueError) as exc:
         raise HTTPException(422, str(exc)) from None
-    except SessionBusy as exc:
+    except (SessionBusy, StationBusy) as exc:
         raise HTTPException(429, str(exc), headers={"Retry-After": "1"}) from None
+    except QuotaExceeded as exc:  # only the station can free it: retrying the same frame cannot help
+        raise HTTPException(403, str(exc)) from None
     except SessionClosed as exc:
         raise HTTPException(409, str(exc)) from None
     except JournalFull as exc:  # the data disk is full: nothing stored, send it again later

@@ -1,0 +1,103 @@
+"""What one station may hold on the server: the per-station and per-session quotas and their accounting.
+
+A refusal names its setting. A quota that frees up by itself (frames waiting for fusion) is a ``SessionBusy``
+(429, retry); one that only the station can free (a full session, the station's disk share) is a
+``QuotaExceeded`` (403: stop sending, start a new session or delete old ones). Other stations never notice.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from ingest import DepthFrame
+
+
+class QuotaExceeded(RuntimeError):
+    """A station's quota is used up and only the station can free it; the message names the setting."""
+
+
+class StationBusy(RuntimeError):
+    """The station's frames waiting for fusion fill its share: retry once fusion has caught up."""
+
+
+@dataclass(frozen=True)
+class SessionLimits:
+    """The quotas of ``service.settings.ServerSettings`` that sessions enforce (see there for their meaning)."""
+
+    max_cells_per_session: int = 4_000_000
+    station_queued_frame_bytes: int = 256 * 2**20
+    station_disk_bytes: int = 20 * 2**30
+    max_source_passes: int = 100
+    reconnect_timeout_s: float = 300.0
+
+    def __post_init__(self) -> None:
+        for name in ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.reconnect_timeout_s > 0:
+            raise ValueError(f"reconnect_timeout_s must be positive, got {self.reconnect_timeout_s}")
+
+
+def frame_bytes(frame: DepthFrame) -> int:
+    """Memory a decoded frame holds while it waits for fusion (its depth image and confidence map)."""
+    return int(frame.depth.nbytes) + (0 if frame.confidence is None else int(frame.confidence.nbytes))
+
+
+class StationLoad:
+    """Bytes of decoded frames each station has waiting for fusion, over all its sessions."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._lock = threading.Lock()
+        self._queued: dict[str, int] = {}
+
+    def reserve(self, station: str, nbytes: int) -> None:
+        """Count ``nbytes`` more for ``station``: QuotaExceeded for a frame larger than the whole share,
+        StationBusy for one that does not fit beside the frames already waiting (nothing counted then)."""
+        if nbytes > self.limit:
+            raise QuotaExceeded(
+                f"a decoded frame of {nbytes} bytes is larger than a station's share of frames waiting for fusion, "
+                f"{self.limit} bytes (SCANFUSE_SERVER__STATION_QUEUED_FRAME_BYTES): send smaller frames"
+            )
+        with self._lock:
+            queued = self._queued.get(station, 0)
+            if queued + nbytes > self.limit:
+                raise StationBusy(
+                    f"this station has {queued} bytes of frames waiting for fusion; with this frame's {nbytes} that "
+                    f"is over {self.limit} (SCANFUSE_SERVER__STATION_QUEUED_FRAME_BYTES): retry later"
+                )
+            self._queued[station] = queued + nbytes
+
+    def release(self, station: str, nbytes: int) -> None:
+        with self._lock:
+            left = self._queued.get(station, 0) - nbytes
+            if left > 0:
+                self._queued[station] = left
+            else:
+                self._queued.pop(station, None)
+
+    def queued(self, station: str) -> int:
+        with self._lock:
+            return self._queued.get(station, 0)
+
+
+def folder_bytes(folder: Path) -> int:
+    """Bytes of the files under ``folder`` (0 when it does not exist); read once, not per frame."""
+    return sum(path.stat().st_size for path in _files(folder))
+
+
+def _files(folder: Path) -> Iterator[Path]:
+    try:
+        entries: Iterable[Path] = list(folder.iterdir())
+    except OSError:
+        return
+    for entry in entries:
+        if entry.is_symlink():
+            continue
+        if entry.is_dir():
+            yield from _files(entry)
+        elif entry.is_file():
+            yield entry
