@@ -12,7 +12,7 @@ from prometheus_client.registry import Collector
 from service.live.hub import LiveHubs
 from service.sessions import Session, SessionManager
 
-SESSION_STATES = ("running", "stopping", "stopped", "failed")
+SESSION_STATES = ("running", "reconnecting", "stopping", "stopped", "failed")
 
 
 class ServerMetrics:
