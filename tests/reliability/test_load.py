@@ -1,9 +1,28 @@
 """Load: 4 stations pushing 640x480 frames at 30 fps each plus 20 WebSocket viewers against one real server.
 
-Full run 5 minutes, reduced run (in `make test`) 1 minute. Measured: frames offered, acknowledged (202) and
-refused (429/503, each with Retry-After), acknowledged frames lost (must be 0: every 202 ends up fused),
-the server's peak RSS and its growth over the second half of the run (bounded: the queues are), the push ->
-202 latency and the push -> fused latency (from the viewers' frame messages), p50 and p99.
+Full run 5 minutes, reduced run (in `make test`) 1 minute. Each station pushes the shipped recording's 45
+frames over and over, but never twice at the same place: the run is cut into PLACEMENTS spans and a frame offered
+in span k is posed at its recorded pose moved PLACEMENT_STEP_M * k along x (several scene sizes), so the fused
+cloud grows over the run, one new copy of the scene per span (every cycle of a station in new space would hold
+~50-70 k new cells a fused frame, ~30 M a station in the full run: more than the machine has). Measured:
+
+- frames offered, acknowledged (202) and refused (429/503, each with Retry-After);
+- lost frames, by sequence number: every push carries its own ``seq``; a station keeps the seqs answered 202,
+  the server's journal (frames.jsonl, the data dir is the test's) lists the seqs it journaled in order, and the
+  session status says how many were fused. No route lists fused seqs (the live socket merges frame messages
+  for a slow reader, so it names only some), but fusion takes frames in journal order (one worker, one FIFO
+  queue filled under the journal's lock), so the fused seqs are the journal's first ``frames_integrated +
+  frames_rejected``; every seq a viewer saw fused must be among them. Lost = acknowledged seqs not fused: none;
+- the cloud's growth: cells at the end of the first span and at the end (the status), at least 1.5x;
+- memory as a series: the server's RSS and the cells (from the viewers' messages) at 10/25/50/75/100 % of the
+  run, the RSS slope over the second half (MiB/min), and the bytes per cell above the idle server's RSS at the
+  middle and at the end. Plateau criterion: a growing cloud must make memory grow, so a bound alone cannot tell
+  a leak; what the end holds above the idle server must be explained by the end's cells at the middle's bytes
+  per cell, within 25 % + 128 MiB (the fixed costs, queues, decoders and threads, are all in the middle's
+  figure, so it over-counts a cell and the test is lenient to them; memory that grows faster than the cloud,
+  such as frames or snapshots kept, fails it). A leak growing exactly as fast as the cloud would pass; the
+  reported bytes per cell (the fused cloud's own arrays take ~120 a cell, plus capacity headroom) show one;
+- the push -> 202 latency and the push -> fused latency (from the viewers' frame messages), p50 and p99.
 """
 
 from __future__ import annotations
@@ -14,6 +33,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,37 +42,60 @@ from websockets.sync.client import connect
 
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from tests.utils.reliability import FULL, Report, sized
-from tests.utils.server import ALPHA, BETA, call, frame_query, png16, server_process
+from tests.utils.reliability import Report, sized
+from tests.utils.server import ALPHA, BETA, call, png16, server_process
 
 STATIONS = 4
 VIEWERS = 20
 FPS = 30.0
 SECONDS = sized(300, 60)
+PLACEMENTS = 4  # spans of the run, each with the scene at a new place
+PLACEMENT_STEP_M = 20.0  # the recorded scene is ~5 m across
+FRACTIONS = (0.1, 0.25, 0.5, 0.75, 1.0)
 GAMMA, DELTA = "gamma-token-0003", "delta-token-0004"
 TOKENS = (ALPHA, BETA, GAMMA, DELTA)
+MIB = 2**20
 pytestmark = pytest.mark.timeout(SECONDS + 400)
 
 
-def rss_bytes(pid: int) -> int:
+def rss_bytes(pid: int, field_name: str = "VmRSS") -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field_name}:"):
             return int(line.split()[1]) * 1024
     return 0
 
 
+@dataclass(frozen=True)
+class RecordedFrame:
+    """One frame of the recording as a station sends it: the PNG, its intrinsics query and its recorded pose."""
+
+    png: bytes
+    intrinsics: str
+    pose: np.ndarray  # (4, 4) camera to world
+
+
+def placed_pose(frame: RecordedFrame, seq: int) -> str:
+    """The pose query value of ``frame`` offered as ``seq``: its recorded pose moved to its span's place."""
+    placement = min(PLACEMENTS - 1, int(seq * PLACEMENTS // (SECONDS * FPS)))
+    offset = np.eye(4)
+    offset[0, 3] = PLACEMENT_STEP_M * placement
+    return ",".join(f"{v:.9g}" for v in (offset @ frame.pose).ravel())
+
+
 class Station(threading.Thread):
-    """Pushes the recording's frames (cycled, poses kept) at FPS to its own session, up to IN_FLIGHT requests at a
+    """Pushes the recording's frames (cycled, each at its span's place, seq = the offer's number) at FPS to its
+    own session, up to IN_FLIGHT requests at a
     time as a camera's uploader would: a camera does not wait, so a refused frame is dropped, and a frame whose
     turn comes while every upload slot is busy is counted as not sent."""
 
     IN_FLIGHT = 16  # more than the server queue (8 a session), so that the server, not the client, decides
 
-    def __init__(self, base: str, token: str, session: str, frames: list[tuple[bytes, str]], stop: threading.Event):
+    def __init__(self, base: str, token: str, session: str, frames: list[RecordedFrame], stop: threading.Event):
         super().__init__(daemon=True)
         self.base, self.token, self.session, self.frames, self.stop = base, token, session, frames, stop
         self.offered = self.not_sent = self.acknowledged = self.refused = self.refused_without_retry_after = 0
-        self.other: dict[int, int] = {}
+        self.other: dict[int | str, int] = {}
+        self.acknowledged_seqs: set[int] = set()
         self.ack_latency: list[float] = []
         self.refusal_latency: list[float] = []
         self._lock = threading.Lock()
@@ -79,10 +122,10 @@ class Station(threading.Thread):
 
     def _upload(self, seq: int) -> None:
         try:
-            body, query = self.frames[seq % len(self.frames)]
-            url = f"{self.base}/sessions/{self.session}/frames?{query}&seq={seq}"
+            frame = self.frames[seq % len(self.frames)]
+            query = f"{frame.intrinsics}&pose={placed_pose(frame, seq)}&seq={seq}"
             request = urllib.request.Request(
-                url, data=body, method="POST",
+                f"{self.base}/sessions/{self.session}/frames?{query}", data=frame.png, method="POST",
                 headers={"Authorization": f"Bearer {self.token}", "Content-Type": "image/png"},
             )  # fmt: skip
             sent = time.monotonic()
@@ -93,9 +136,14 @@ class Station(threading.Thread):
             except urllib.error.HTTPError as error:
                 error.read()
                 status, headers = error.code, error.headers
+            except OSError as error:  # no answer (a timeout, a reset): neither acknowledged nor refused
+                with self._lock:
+                    self.other[type(error).__name__] = self.other.get(type(error).__name__, 0) + 1
+                return
             with self._lock:
                 if status == 202:
                     self.acknowledged += 1
+                    self.acknowledged_seqs.add(seq)
                     self.ack_latency.append(time.monotonic() - sent)
                 elif status in (429, 503):
                     self.refused += 1
@@ -116,6 +164,8 @@ class Viewer(threading.Thread):
         self.token, self.stop = token, stop
         self.messages = 0
         self.latency: list[float] = []
+        self.fused_seqs: set[int] = set()
+        self.cells: list[tuple[float, int]] = []  # (monotonic time, the session's cells)
         self.error: str | None = None
 
     def run(self) -> None:
@@ -127,21 +177,78 @@ class Viewer(threading.Thread):
                     except TimeoutError:
                         continue
                     self.messages += 1
-                    if message["type"] == "frame" and message["accepted"]:
-                        self.latency.append(float(message["latency_s"]))
+                    if message["type"] == "frame":
+                        self.fused_seqs.add(int(message["seq"]))
+                        if message["accepted"]:
+                            self.latency.append(float(message["latency_s"]))
+                    if message["type"] in ("frame", "stats") and message.get("cells") is not None:
+                        self.cells.append((time.monotonic(), int(message["cells"])))
         except Exception as exc:  # a viewer dropped by the server is a failure the test reports
             self.error = f"{type(exc).__name__}: {exc}"
 
 
-def encoded_frames() -> list[tuple[bytes, str]]:
+def encoded_frames() -> list[RecordedFrame]:
     frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))
-    return [(png16(f.depth), frame_query(f).split("&timestamp=")[0]) for f in frames]
+    return [
+        RecordedFrame(
+            png16(f.depth), f"fx={f.K[0, 0]}&fy={f.K[1, 1]}&cx={f.K[0, 2]}&cy={f.K[1, 2]}&depth_scale=1000", f.pose
+        )
+        for f in frames
+    ]
+
+
+def journaled_seqs(data_dir: Path, session: str) -> list[int]:
+    """The seqs of the session's journal (frames.jsonl), in the order they were journaled (and queued)."""
+    lines = (data_dir / "sessions" / session / "frames.jsonl").read_text().splitlines()
+    return [int(json.loads(line)["seq"]) for line in lines if line.strip()]
+
+
+def latest_at(series: list[tuple[float, int]], when: float) -> int:
+    """The last value of a (time, value) series at or before ``when`` (0 before the first)."""
+    earlier = [value for t, value in series if t <= when]
+    return earlier[-1] if earlier else 0
+
+
+@dataclass(frozen=True)
+class MemorySeries:
+    """The server's RSS and the fused cells (all sessions) over the run, read at FRACTIONS of it."""
+
+    idle: int  # RSS before the stations start, bytes
+    times: list[float]  # seconds since the start
+    rss: list[int]  # bytes
+    cells: list[int]
+
+    def slope_mib_per_min(self) -> float:
+        """Least-squares RSS slope over the second half of the run."""
+        t = np.array(self.times)
+        half = t >= t[-1] / 2
+        return float(np.polyfit(t[half] / 60, np.array(self.rss)[half] / MIB, 1)[0])
+
+    def at(self, fraction: float) -> tuple[int, int]:
+        """(RSS, cells) at the last sample at or before ``fraction`` of the run."""
+        index = max(i for i, t in enumerate(self.times) if t <= fraction * self.times[-1] + 1e-9)
+        return self.rss[index], self.cells[index]
+
+    def bytes_per_cell(self, fraction: float) -> float:
+        rss, cells = self.at(fraction)
+        return (rss - self.idle) / max(cells, 1)
+
+    def summary(self) -> str:
+        points = ", ".join(
+            f"{100 * f:.0f} % {self.at(f)[0] / MIB:.0f} MiB / {self.at(f)[1] / 1e6:.2f} M cells" for f in FRACTIONS
+        )
+        return (
+            f"RSS idle {self.idle / MIB:.0f} MiB, then {points}; second half {self.slope_mib_per_min():+.0f} MiB/min; "
+            f"above idle {self.bytes_per_cell(0.5):.0f} B/cell at 50 %, "
+            f"{self.bytes_per_cell(1.0):.0f} B/cell at the end"
+        )
 
 
 def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_path: Path, report: Report) -> None:
+    data_dir = tmp_path / "data"
     env = {
         "SCANFUSE_TOKENS": ",".join(f"s{i}={token}" for i, token in enumerate(TOKENS)),
-        "SCANFUSE_DATA_DIR": str(tmp_path / "data"),
+        "SCANFUSE_DATA_DIR": str(data_dir),
     }
     frames = encoded_frames()
     with server_process(tmp_path / "serve.log", env, "--no-default-session") as (process, base):
@@ -153,13 +260,15 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
         stop = threading.Event()
         viewers = [Viewer(base, TOKENS[i % STATIONS], sessions[i % STATIONS], stop) for i in range(VIEWERS)]
         stations = [Station(base, TOKENS[i], sessions[i], frames, stop) for i in range(STATIONS)]
+        idle = rss_bytes(process.pid)
         memory: list[tuple[float, int]] = []
         for thread in [*viewers, *stations]:
             thread.start()
         started = time.monotonic()
         while time.monotonic() - started < SECONDS:
-            memory.append((time.monotonic() - started, rss_bytes(process.pid)))
+            memory.append((time.monotonic(), rss_bytes(process.pid)))
             time.sleep(0.5)
+        memory.append((time.monotonic(), rss_bytes(process.pid)))
         stop.set()
         for station in stations:
             station.join(timeout=90)
@@ -173,31 +282,44 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
             time.sleep(0.5)
         for viewer in viewers:
             viewer.join(timeout=10)
-        peak = max(rss for _, rss in memory)
-        peak_hwm = peak
-        for line in Path(f"/proc/{process.pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                peak_hwm = int(line.split()[1]) * 1024
+        peak_hwm = rss_bytes(process.pid, "VmHWM")
+        journals = [journaled_seqs(data_dir, s) for s in sessions]
+
+    # lost frames, by seq: acknowledged, but not among the fused (the journal's first `done`)
+    fused = [set(journal[:count]) for journal, count in zip(journals, done, strict=True)]
+    lost = sorted((i, seq) for i, st in enumerate(stations) for seq in st.acknowledged_seqs - fused[i])
+    unacknowledged_journaled = sum(len(set(j) - st.acknowledged_seqs) for j, st in zip(journals, stations, strict=True))
+    seen_not_fused = [
+        seq for i, v in enumerate(viewers) for seq in v.fused_seqs - fused[i % STATIONS]
+    ]  # a viewer saw a seq fused that the journal order does not put among the fused
+    # the cloud over the run: each session's cells from its viewers' messages (cells only grow)
+    cell_series = [sorted(itertools.chain(*(v.cells for v in viewers[i::STATIONS]))) for i in range(STATIONS)]
+    series = MemorySeries(
+        idle=idle,
+        times=[t - started for t, _ in memory],
+        rss=[rss for _, rss in memory],
+        cells=[sum(latest_at(cells, t) for cells in cell_series) for t, _ in memory],
+    )
+    first_span_cells = sum(latest_at(cells, started + SECONDS / PLACEMENTS) for cells in cell_series)
+    end_cells = sum(int(i["cells"]) for i in infos)
+    end_rss, _ = series.at(1.0)
+    explained = 1.25 * series.bytes_per_cell(0.5) * series.at(1.0)[1] + 128 * MIB
 
     offered = sum(s.offered for s in stations)
     acknowledged = sum(s.acknowledged for s in stations)
     refused = sum(s.refused for s in stations)
-    lost = sum(
-        st.acknowledged - i["frames_integrated"] - i["frames_rejected"] for st, i in zip(stations, infos, strict=True)
-    )
     fusion_rejected = sum(i["frames_rejected"] for i in infos)
     ack_latency = np.concatenate([s.ack_latency for s in stations]) * 1000
     fused_latency = np.concatenate([v.latency for v in viewers]) * 1000
     refusal_latency = np.concatenate([[0.0], *[s.refusal_latency for s in stations]]) * 1000
-    half = [rss for t, rss in memory if t >= SECONDS / 2]
-    growth = (max(half) - half[0]) / 2**20
-    other: dict[int, int] = {}
+    other: dict[int | str, int] = {}
     for station in stations:
         for code, n in station.other.items():
             other[code] = other.get(code, 0) + n
     report.add(
         "load",
-        f"{STATIONS} stations x 640x480 PNG at {FPS:.0f} fps + {VIEWERS} WebSocket viewers, loopback",
+        f"{STATIONS} stations x 640x480 PNG at {FPS:.0f} fps + {VIEWERS} WebSocket viewers, loopback; the recording "
+        f"moved {PLACEMENT_STEP_M:.0f} m every {SECONDS / PLACEMENTS:.0f} s (a growing cloud)",
         amount=f"{SECONDS} s, {offered} frames offered",
         result=(
             f"{sum(s.not_sent for s in stations)} not sent (all {Station.IN_FLIGHT} upload slots busy), "
@@ -205,16 +327,22 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
             f"({100 * refused / max(offered, 1):.0f} %, answered in p50 {np.percentile(refusal_latency, 50):.0f} ms), "
             f"{fusion_rejected} rejected by fusion; push -> 202 p50 "
             f"{np.percentile(ack_latency, 50):.0f} ms p99 {np.percentile(ack_latency, 99):.0f} ms; push -> fused p50 "
-            f"{np.percentile(fused_latency, 50):.0f} ms p99 {np.percentile(fused_latency, 99):.0f} ms; peak RSS "
-            f"{peak_hwm / 2**20:.0f} MiB (+{growth:.0f} MiB over the second half); viewers dropped: "
-            f"{sum(v.error is not None for v in viewers)} of {VIEWERS}"
+            f"{np.percentile(fused_latency, 50):.0f} ms p99 {np.percentile(fused_latency, 99):.0f} ms; cloud "
+            f"{first_span_cells / 1e6:.2f} M cells after the first span, {end_cells / 1e6:.2f} M at the end "
+            f"({end_cells / max(first_span_cells, 1):.1f}x); memory: {series.summary()}, end within the middle's "
+            f"bytes per cell + 25 % + 128 MiB ({(end_rss - idle) / MIB:.0f} <= {explained / MIB:.0f} MiB), peak "
+            f"{peak_hwm / MIB:.0f} MiB; viewers dropped: {sum(v.error is not None for v in viewers)} of {VIEWERS}"
         ),
-        lost=f"{lost} acknowledged frames",
+        lost=f"{len(lost)} acknowledged frames (by seq: acknowledged, not fused)"
+        + (f", first {lost[:5]} (station, seq)" if lost else ""),
     )
-    assert lost == 0, [(st.acknowledged, i) for st, i in zip(stations, infos, strict=True)]
+    assert not lost, (lost[:20], [(st.acknowledged, i) for st, i in zip(stations, infos, strict=True)])
+    assert unacknowledged_journaled <= sum(other.values()), "journaled seqs no push was told about"
+    assert not seen_not_fused, f"viewers saw seqs fused beyond the journal's first {done}: {seen_not_fused[:10]}"
     assert not other, f"answers other than 202/429/503: {other}"
     assert acknowledged > 0 and all(s.acknowledged > 0 for s in stations)  # every station gets through
     assert sum(s.refused_without_retry_after for s in stations) == 0  # refusals say when to come back
     assert [v.error for v in viewers] == [None] * VIEWERS and all(v.messages > 0 for v in viewers)
-    assert peak_hwm < 4 * 2**30  # bounded: the queues hold at most queue_size frames a session
-    assert growth < (400 if FULL else 600), f"RSS grew {growth:.0f} MiB over the second half"
+    assert end_cells >= 1.5 * first_span_cells > 0, (first_span_cells, end_cells)  # the cloud grows
+    assert end_rss - idle <= explained, series.summary()  # memory grows no faster than the cloud
+    assert peak_hwm < 8 * 2**30
