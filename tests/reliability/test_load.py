@@ -51,6 +51,7 @@ FPS = 30.0
 SECONDS = sized(300, 60)
 PLACEMENTS = 4  # spans of the run, each with the scene at a new place
 PLACEMENT_STEP_M = 20.0  # the recorded scene is ~5 m across
+VOXEL_SIZE_M = 0.02  # a copy of the scene is ~190 k cells (760 k at the default 1 cm): the full run's cloud fits
 FRACTIONS = (0.1, 0.25, 0.5, 0.75, 1.0)
 GAMMA, DELTA = "gamma-token-0003", "delta-token-0004"
 TOKENS = (ALPHA, BETA, GAMMA, DELTA)
@@ -233,6 +234,11 @@ class MemorySeries:
         rss, cells = self.at(fraction)
         return (rss - self.idle) / max(cells, 1)
 
+    def marginal_bytes_per_cell(self, start: float, end: float) -> float:
+        """RSS growth over cell growth between two fractions of the run."""
+        (rss0, cells0), (rss1, cells1) = self.at(start), self.at(end)
+        return (rss1 - rss0) / max(cells1 - cells0, 1)
+
     def summary(self) -> str:
         points = ", ".join(
             f"{100 * f:.0f} % {self.at(f)[0] / MIB:.0f} MiB / {self.at(f)[1] / 1e6:.2f} M cells" for f in FRACTIONS
@@ -240,7 +246,9 @@ class MemorySeries:
         return (
             f"RSS idle {self.idle / MIB:.0f} MiB, then {points}; second half {self.slope_mib_per_min():+.0f} MiB/min; "
             f"above idle {self.bytes_per_cell(0.5):.0f} B/cell at 50 %, "
-            f"{self.bytes_per_cell(1.0):.0f} B/cell at the end"
+            f"{self.bytes_per_cell(1.0):.0f} B/cell at the end (growth over growth: "
+            f"{self.marginal_bytes_per_cell(0.1, 0.5):.0f} B/cell 10-50 %, "
+            f"{self.marginal_bytes_per_cell(0.5, 1.0):.0f} B/cell 50-100 %)"
         )
 
 
@@ -254,7 +262,9 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
     with server_process(tmp_path / "serve.log", env, "--no-default-session") as (process, base):
         sessions = []
         for token in TOKENS:
-            status, created = call("POST", f"{base}/sessions", token=token, body={"source": {"kind": "push"}})
+            status, created = call(
+                "POST", f"{base}/sessions", token=token, body={"source": {"kind": "push"}, "voxel_size_m": VOXEL_SIZE_M}
+            )
             assert status == 201, created
             sessions.append(created["id"])
         stop = threading.Event()
