@@ -1,10 +1,13 @@
 """Load: 4 stations pushing 640x480 frames at 30 fps each plus 20 WebSocket viewers against one real server.
 
 Full run 5 minutes, reduced run (in `make test`) 1 minute. Each station pushes the shipped recording's 45
-frames over and over, but never twice at the same place: the run is cut into PLACEMENTS spans and a frame offered
-in span k is posed at its recorded pose moved PLACEMENT_STEP_M * k along x (several scene sizes), so the fused
-cloud grows over the run, one new copy of the scene per span (every cycle of a station in new space would hold
-~50-70 k new cells a fused frame, ~30 M a station in the full run: more than the machine has). Measured:
+frames over and over at new places: the run is cut into 2 x PLACEMENTS spans; a frame offered in span j is posed
+at its recorded pose moved PLACEMENT_STEP_M * (j mod PLACEMENTS) along x (several scene sizes). In the first half
+every span puts the scene where nothing is yet, so the cloud grows by a copy of the scene a span; the second half
+visits those places again, so the cloud grows only by the frames each place had not fused yet. Sending every
+cycle to new space for the whole run would hold ~50-70 k new cells a fused frame (~30 M a station in the full
+run: more than the machine has), and would leave no phase in which a leak and a growing cloud can be told apart.
+Measured:
 
 - frames offered, acknowledged (202) and refused (429/503, each with Retry-After);
 - lost frames, by sequence number: every push carries its own ``seq``; a station keeps the seqs answered 202,
@@ -15,13 +18,12 @@ cloud grows over the run, one new copy of the scene per span (every cycle of a s
   frames_rejected``; every seq a viewer saw fused must be among them. Lost = acknowledged seqs not fused: none;
 - the cloud's growth: cells at the end of the first span and at the end (the status), at least 1.5x;
 - memory as a series: the server's RSS and the cells (from the viewers' messages) at 10/25/50/75/100 % of the
-  run, the RSS slope over the second half (MiB/min), and the bytes per cell above the idle server's RSS at the
-  middle and at the end. Plateau criterion: a growing cloud must make memory grow, so a bound alone cannot tell
-  a leak; what the end holds above the idle server must be explained by the end's cells at the middle's bytes
-  per cell, within 25 % + 128 MiB (the fixed costs, queues, decoders and threads, are all in the middle's
-  figure, so it over-counts a cell and the test is lenient to them; memory that grows faster than the cloud,
-  such as frames or snapshots kept, fails it). A leak growing exactly as fast as the cloud would pass; the
-  reported bytes per cell (the fused cloud's own arrays take ~120 a cell, plus capacity headroom) show one;
+  run, the RSS slope over the second half (MiB/min), and bytes per cell: above the idle server's RSS at 50 % and
+  at the end, and growth over growth in each half. Plateau criterion: the first half's growth (10-50 %, past
+  the warm-up) measures what a cell costs, fixed costs that still grow included; the second half's RSS growth
+  must be explained by its cell growth at that cost, within 50 % + 192 MiB. Memory that grows with frames or
+  time instead of cells (frames, snapshots or messages kept) fails it: a 2 MB-a-frame leak is several hundred
+  MiB over the second half of the reduced run;
 - the push -> 202 latency and the push -> fused latency (from the viewers' frame messages), p50 and p99.
 """
 
@@ -49,7 +51,7 @@ STATIONS = 4
 VIEWERS = 20
 FPS = 30.0
 SECONDS = sized(300, 60)
-PLACEMENTS = 4  # spans of the run, each with the scene at a new place
+PLACEMENTS = 4  # places of the scene, a new one every span of the first half, visited again in the second
 PLACEMENT_STEP_M = 20.0  # the recorded scene is ~5 m across
 VOXEL_SIZE_M = 0.02  # a copy of the scene is ~190 k cells (760 k at the default 1 cm): the full run's cloud fits
 FRACTIONS = (0.1, 0.25, 0.5, 0.75, 1.0)
@@ -77,7 +79,7 @@ class RecordedFrame:
 
 def placed_pose(frame: RecordedFrame, seq: int) -> str:
     """The pose query value of ``frame`` offered as ``seq``: its recorded pose moved to its span's place."""
-    placement = min(PLACEMENTS - 1, int(seq * PLACEMENTS // (SECONDS * FPS)))
+    placement = int(seq * 2 * PLACEMENTS // (SECONDS * FPS)) % PLACEMENTS
     offset = np.eye(4)
     offset[0, 3] = PLACEMENT_STEP_M * placement
     return ",".join(f"{v:.9g}" for v in (offset @ frame.pose).ravel())
@@ -310,10 +312,11 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
         rss=[rss for _, rss in memory],
         cells=[sum(latest_at(cells, t) for cells in cell_series) for t, _ in memory],
     )
-    first_span_cells = sum(latest_at(cells, started + SECONDS / PLACEMENTS) for cells in cell_series)
+    first_span_cells = sum(latest_at(cells, started + SECONDS / (2 * PLACEMENTS)) for cells in cell_series)
     end_cells = sum(int(i["cells"]) for i in infos)
-    end_rss, _ = series.at(1.0)
-    explained = 1.25 * series.bytes_per_cell(0.5) * series.at(1.0)[1] + 128 * MIB
+    (middle_rss, middle_cells), (end_rss, last_cells) = series.at(0.5), series.at(1.0)
+    second_half_growth = end_rss - middle_rss
+    explained = 1.5 * series.marginal_bytes_per_cell(0.1, 0.5) * (last_cells - middle_cells) + 192 * MIB
 
     offered = sum(s.offered for s in stations)
     acknowledged = sum(s.acknowledged for s in stations)
@@ -329,7 +332,8 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
     report.add(
         "load",
         f"{STATIONS} stations x 640x480 PNG at {FPS:.0f} fps + {VIEWERS} WebSocket viewers, loopback; the recording "
-        f"moved {PLACEMENT_STEP_M:.0f} m every {SECONDS / PLACEMENTS:.0f} s (a growing cloud)",
+        f"moved {PLACEMENT_STEP_M:.0f} m every {SECONDS / (2 * PLACEMENTS):.1f} s to {PLACEMENTS} places, visited "
+        f"again in the second half ({VOXEL_SIZE_M * 100:.0f} cm cells)",
         amount=f"{SECONDS} s, {offered} frames offered",
         result=(
             f"{sum(s.not_sent for s in stations)} not sent (all {Station.IN_FLIGHT} upload slots busy), "
@@ -339,8 +343,9 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
             f"{np.percentile(ack_latency, 50):.0f} ms p99 {np.percentile(ack_latency, 99):.0f} ms; push -> fused p50 "
             f"{np.percentile(fused_latency, 50):.0f} ms p99 {np.percentile(fused_latency, 99):.0f} ms; cloud "
             f"{first_span_cells / 1e6:.2f} M cells after the first span, {end_cells / 1e6:.2f} M at the end "
-            f"({end_cells / max(first_span_cells, 1):.1f}x); memory: {series.summary()}, end within the middle's "
-            f"bytes per cell + 25 % + 128 MiB ({(end_rss - idle) / MIB:.0f} <= {explained / MIB:.0f} MiB), peak "
+            f"({end_cells / max(first_span_cells, 1):.1f}x); memory: {series.summary()}; second half's growth within "
+            f"its cells at the first half's cost + 50 % + 192 MiB ({second_half_growth / MIB:.0f} <= "
+            f"{explained / MIB:.0f} MiB), peak "
             f"{peak_hwm / MIB:.0f} MiB; viewers dropped: {sum(v.error is not None for v in viewers)} of {VIEWERS}"
         ),
         lost=f"{len(lost)} acknowledged frames (by seq: acknowledged, not fused)"
@@ -354,5 +359,5 @@ def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_p
     assert sum(s.refused_without_retry_after for s in stations) == 0  # refusals say when to come back
     assert [v.error for v in viewers] == [None] * VIEWERS and all(v.messages > 0 for v in viewers)
     assert end_cells >= 1.5 * first_span_cells > 0, (first_span_cells, end_cells)  # the cloud grows
-    assert end_rss - idle <= explained, series.summary()  # memory grows no faster than the cloud
+    assert second_half_growth <= explained, series.summary()  # memory follows the cloud, not the frames
     assert peak_hwm < 8 * 2**30
