@@ -10,6 +10,7 @@ folder of SCANFUSE_SERVER__SOURCE_ROOTS: anything else is refused with 403, sayi
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import importlib
 import json
@@ -473,6 +474,71 @@ def test_oversized_bodies_are_refused(server: str, frames: list[Any], report: Re
         amount=f"5 requests against a {MAX_BODY // 1000} KB limit",
         result=f"413, 413, 413, 422 in {bomb_s * 1e3:.0f} ms (5000x5000 refused before decoding), 431",
     )
+
+
+def timed_call(*args: Any, **kwargs: Any) -> tuple[int, Any, float]:
+    """:func:`call`, and how long it took (seconds)."""
+    started = time.perf_counter()
+    status, answer = call(*args, **kwargs)
+    return status, answer, time.perf_counter() - started
+
+
+def test_an_unauthenticated_large_body_costs_milliseconds(server: str, report: Report) -> None:
+    """The token is checked from the headers, before any body is read (issue 15, item 2): a body as large as a
+    route takes, sent without a token, with a wrong one or a non-ASCII one, is refused with 401 in milliseconds,
+    whereas the owner's same body is parsed (what an unauthenticated one would cost if it were parsed first)."""
+    status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    assert status == 201, created
+    compare = f"{server}/sessions/{created['id']}/compare"
+    n = 26_000  # ~0.96 MB of JSON: under the 1 MiB JSON limit, so the owner's copy is parsed
+    body = json.dumps({"vertices": [[0.123456, 0.123456, 0.123456]] * n, "weights": [1.0] * (n - 1)}).encode()
+    assert 0.8e6 < len(body) < 2**20
+    call("GET", f"{server}/health")  # warm
+    refused: list[float] = []
+    for token in (None, GAMMA_WRONG, *NON_ASCII_WRONG):
+        status, answer, seconds = timed_call("POST", compare, token=token, body=body, content_type="application/json")
+        assert status == 401, (token, status, answer)
+        refused.append(seconds)
+    frame = b"\x89PNG" + b"\0" * (MAX_BODY - 100_000)  # a frame body just under the frame limit
+    status, _, frame_s = timed_call(
+        "POST", f"{server}/sessions/{created['id']}/frames", body=frame, content_type="image/png"
+    )
+    assert status == 401
+    huge = b"[" + b"0.123456," * 1_700_000 + b"0]"  # 15 MB, the issue's repro: beyond every limit
+    head = (
+        f"POST {urllib.parse.urlsplit(compare).path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(huge)}\r\n\r\n"
+    ).encode()  # sent raw: the server answers from the headers and closes, which urllib reports as a reset
+    pieces = [huge[i : i + 2**20] for i in range(0, len(huge), 2**20)]
+    huge_answer, huge_s = raw_exchange(server, [head, *pieces], gap_s=0.002, limit_s=10)
+    huge_status = int(huge_answer.split(b" ", 2)[1]) if huge_answer.startswith(b"HTTP/1.1 ") else 0
+    assert huge_status in (401, 413), huge_answer[:200]
+    # four at once, and /health meanwhile
+    with concurrent.futures.ThreadPoolExecutor(5) as pool:
+        burst = [pool.submit(timed_call, "POST", compare, body=body, content_type="application/json") for _ in range(4)]
+        health = pool.submit(timed_call, "GET", f"{server}/health")
+        burst_answers = [f.result() for f in burst]
+        health_status, _, health_s = health.result()
+    assert [a[0] for a in burst_answers] == [401] * 4 and health_status == 200
+    status, answer, parsed_s = timed_call("POST", compare, token=ALPHA, body=body, content_type="application/json")
+    assert status == 422 and "weights" in answer["detail"], answer  # parsed, then refused by the route
+    call("DELETE", f"{server}/sessions/{created['id']}", token=ALPHA)
+    burst_s = max(a[2] for a in burst_answers)
+    slowest = max([*refused, frame_s, huge_s, burst_s])
+    report.add(
+        "hostile input",
+        "unauthenticated large bodies: what a request costs before its token is checked",
+        amount=f"4 x {len(body) / 1e6:.1f} MB JSON (no token, wrong, 2 non-ASCII wrong), a {len(frame) / 1e6:.1f} MB "
+        f"frame, a {len(huge) / 1e6:.0f} MB JSON, 4 x {len(body) / 1e6:.1f} MB at once",
+        result=f"401 in {1e3 * min(refused):.0f}-{1e3 * max(refused):.0f} ms (JSON), {1e3 * frame_s:.0f} ms (frame), "
+        f"{huge_status} in {1e3 * huge_s:.0f} ms (15 MB); 4 at once: slowest {1e3 * burst_s:.0f} ms, "
+        f"/health {1e3 * health_s:.0f} ms meanwhile; the owner's same JSON parsed and refused (422) in "
+        f"{1e3 * parsed_s:.0f} ms",
+    )
+    assert slowest < 0.25, (refused, frame_s, huge_s, burst_answers)  # parsing a 15 MB body first took ~1.8 s
+    # parsed before the token check, each refusal would cost what the owner's parse costs
+    assert sorted(refused)[len(refused) // 2] < parsed_s / 3, (refused, parsed_s)
+    assert health_s < 0.5
 
 
 def test_slow_uploads_are_cut_off(server: str, frames: list[Any], report: Report) -> None:
