@@ -255,6 +255,9 @@ class MemorySeries:
 
 
 def test_four_stations_at_30_fps_and_20_viewers_lose_no_acknowledged_frame(tmp_path: Path, report: Report) -> None:
+    """No acknowledged seq goes unfused, the cloud grows (end >= 1.5 x the first span's cells), and memory
+    plateaus: the second half's RSS growth is explained by its cell growth at the bytes per cell the first half's
+    growth measured (10-50 % of the run), within 50 % + 192 MiB (see the module's docstring for why)."""
     data_dir = tmp_path / "data"
     env = {
         "SCANFUSE_TOKENS": ",".join(f"s{i}={token}" for i, token in enumerate(TOKENS)),
