@@ -4,13 +4,14 @@ A session folder ``<data_dir>/sessions/<id>/`` holds ``session.json`` (``service
 push sessions, a scanfuse recording (``ingest.recording``) that grows frame by frame:
 
 - ``depth.mcap``: one DepthAI ``dai.proto.img_frame.ImgFrame`` message per frame (the schema DepthAI's own
-  RecordMessage writes, taken from the installed depthai), unchunked, flushed and fsync'ed per frame;
+  RecordMessage writes, taken from the installed depthai), each in its own LZ4-compressed MCAP chunk
+  (``service.storage.journal_mcap``; DepthAI's ReplayMessage reads it), flushed and fsync'ed per frame;
 - ``calibration.json`` and ``scanfuse-recording.json`` (sensor, noise model), written with the first frame;
 - ``poses.txt`` (TUM format) for the frames that came with a pose, and ``frames.jsonl`` with each frame's
   pose (or null), which a restore uses to rebuild the frames exactly (``service.storage.frame_records``).
 
 Each frames.jsonl record carries a CRC-32 of itself and of its frame's depth, intrinsics and sequence number,
-and the byte range of its frame's MCAP message, so each frame is read back on its own
+and the byte range of its frame's MCAP chunk (with its message index), so each frame is read back on its own
 (``service.storage.journal_scan``): a damaged frame is skipped (and reported), never restored wrong, and the
 intact frames after it still come back. A restart continues the journal in place (start cost grows with the
 damage, not the data): a torn last write is cut off, a damaged journal rewritten; what either replaces or cuts
@@ -31,24 +32,24 @@ import resource
 import shutil
 from io import FileIO
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from mcap.records import ChunkIndex
 
 from ingest import DepthFrame
-from ingest.frame_codecs import check_stamps, encode_img_frame_raw, img_frame_schema
-from ingest.recording import (
-    CALIBRATION,
-    DEPTH_STREAM,
-    IMG_FRAME_SCHEMA,
-    MANIFEST,
-    POSES,
-    Manifest,
-)
+from ingest.frame_codecs import check_stamps, encode_img_frame_raw
+from ingest.recording import CALIBRATION, DEPTH_STREAM, MANIFEST, POSES, Manifest
 from ingest.trajectories import format_tum_trajectory
 from service.storage.files import fsync_folder, make_folder, write_all, write_atomic
 from service.storage.frame_records import FRAMES_FILE, frame_record_line, read_sealed_records
-from service.storage.journal_scan import MESSAGE_HEAD, JournalScan, journal_frames, scan_journal
+from service.storage.journal_mcap import (
+    MCAP_MAGIC,
+    chunk_index_at,
+    frame_chunk,
+    journal_preamble,
+    journal_summary,
+)
+from service.storage.journal_scan import JournalScan, journal_frames, scan_journal
 
 logger = logging.getLogger("scanfuse.journal")
 
@@ -64,27 +65,6 @@ class JournalFull(JournalError):
 _FULL = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 _REWRITE = ".rewrite"  # where a damaged journal is rewritten before it replaces the old files
 QUARANTINE = "quarantine"  # beside the journal: the files a repair replaced and the torn tails it cut, never deleted
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-class _Sink:
-    """The MCAP writer's output stream: bytes wait here until the journal commits them to the file."""
-
-    def __init__(self, committed: int = 0) -> None:
-        self.committed = committed
-        self.pending = bytearray()
-
-    def write(self, data: bytes) -> int:
-        self.pending += data
-        return len(data)
-
-    def tell(self) -> int:
-        return self.committed + len(self.pending)
-
-    def take(self) -> bytes:
-        data = bytes(self.pending)
-        self.pending.clear()
-        return data
 
 
 class SessionJournal:
@@ -101,15 +81,20 @@ class SessionJournal:
         self.count = 0
         self._files: dict[str, FileIO] = {}
         self._sizes: dict[str, int] = {}
-        self._sink = _Sink()
-        self._writer: Any = None
-        self._channel = 0
-        self._committed: list[tuple[int, int]] = []  # (log time, seq) of every message in the MCAP
+        self._writing = False  # open for appends (after the first frame's files, until close)
+        self._chunks: list[ChunkIndex] = []  # the summary's index of every frame's chunk in the MCAP
         self._manifest: Manifest | None = None
         self._broken = ""
         keep = existing is not None and (existing.records or existing.damaged or existing.torn)
         self._existing = existing if keep else None
+        self._fixed_bytes = _disk_bytes(folder) if keep else 0  # calibration and manifest (all files, until resumed)
         self.quarantine: Path | None = None  # where the last repair put the files it replaced
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes of this journal's files on disk now (depth.mcap, frames.jsonl, poses.txt, calibration, manifest;
+        not what a repair moved to ``quarantine/``), kept as the files grow: no directory walk."""
+        return self._fixed_bytes + sum(self._sizes.values())
 
     @property
     def pending_rewrite(self) -> bool:
@@ -138,7 +123,7 @@ class SessionJournal:
         try:
             if not scan.records:  # nothing intact to continue: the files go to quarantine/ whole, a new journal starts
                 self.quarantine = _keep(self.folder, _names(self.folder), move=True)
-                self._existing = None
+                self._existing, self._fixed_bytes = None, 0
                 return
             if scan.needs_rewrite:
                 self._rewrite(scan)
@@ -148,6 +133,7 @@ class SessionJournal:
         except OSError as exc:
             self._close_files()
             self._reset()
+            self._fixed_bytes = _disk_bytes(self.folder)
             raise self._write_error(exc, 0, f"the {len(scan.records)} journaled frames' repair") from None
         self._existing = None
 
@@ -200,9 +186,11 @@ class SessionJournal:
         for name in (DEPTH_STREAM, FRAMES_FILE, POSES):
             self._files[name] = open(self.folder / name, "r+b", buffering=0)
             self._sizes[name] = self._files[name].seek(0, os.SEEK_END)
-        self._committed = [(round(r["timestamp"] * 1e9), int(r["seq"])) for r in records]
+        self._fixed_bytes = sum((self.folder / name).stat().st_size for name in (CALIBRATION, MANIFEST))
+        fd = self._files[DEPTH_STREAM].fileno()
+        self._chunks = [chunk_index_at(fd, offset=r["mcap_offset"], length=r["mcap_length"]) for r in records]
         self.count = len(records)
-        self._new_writer()
+        self._writing = True
 
     def _append(self, frame: DepthFrame) -> None:
         if self._manifest is None:
@@ -212,28 +200,27 @@ class SessionJournal:
                 f"this session's sensor is {self._manifest.noise}; a frame with {frame.noise.to_dict()} "
                 "belongs in another session"
             )
-        if self._writer is None:
+        if not self._writing:
             raise JournalError(f"{self.folder}: the journal is closed")
         data, raw = encode_img_frame_raw(frame)
         stamp = round(frame.timestamp * 1e9)
-        self._writer.add_message(self._channel, log_time=stamp, data=data, publish_time=stamp, sequence=frame.seq)
-        length = MESSAGE_HEAD.size + len(data)  # the message record ends the bytes written (its schema may precede it)
-        record = frame_record_line(frame, raw, mcap_offset=self._sink.tell() - length, mcap_length=length)
+        head = journal_preamble() if self._sizes[DEPTH_STREAM] == 0 else b""  # magic, header, schema, channel
+        offset = self._sizes[DEPTH_STREAM] + len(head)
+        chunk, index = frame_chunk(data, log_time=stamp, sequence=frame.seq, offset=offset)
+        record = frame_record_line(frame, raw, mcap_offset=offset, mcap_length=len(chunk))
         poses = b""
         if self._sizes[POSES] == 0:
             poses += b"# timestamp tx ty tz qx qy qz qw  (camera to world, written by scanfuse serve)\n"
         if frame.pose is not None:
             poses += (format_tum_trajectory([frame.timestamp], [frame.pose]).splitlines()[1] + "\n").encode()
         try:
-            self._commit({DEPTH_STREAM: self._sink.take(), FRAMES_FILE: record, POSES: poses}, frame)
+            self._commit({DEPTH_STREAM: head + chunk, FRAMES_FILE: record, POSES: poses}, frame)
         except JournalError:
             if self.count == 0:  # not even the first frame is stored: start over with the next one
                 self._close_files()
                 self._reset()
-            else:
-                self._new_writer()
             raise
-        self._committed.append((stamp, int(frame.seq)))
+        self._chunks.append(index)
         self.count += 1
 
     def _commit(self, parts: dict[str, bytes], frame: DepthFrame) -> None:
@@ -253,7 +240,6 @@ class SessionJournal:
         except OSError as exc:
             self._roll_back(before)
             raise self._write_error(exc, sum(len(d) for d in parts.values()), f"frame #{frame.seq}") from None
-        self._sink.committed = self._sizes[DEPTH_STREAM]
 
     def _roll_back(self, sizes: dict[str, int]) -> None:
         try:
@@ -294,10 +280,11 @@ class SessionJournal:
         manifest = Manifest(
             sensor_id=frame.sensor_id, noise=frame.noise.to_dict(), provenance="pushed to scanfuse serve"
         )
+        texts = {CALIBRATION: json.dumps(calibration.eepromToJson(), indent=4) + "\n", MANIFEST: manifest.to_json()}
         try:
             make_folder(self.folder)
-            write_atomic(self.folder / CALIBRATION, json.dumps(calibration.eepromToJson(), indent=4) + "\n")
-            write_atomic(self.folder / MANIFEST, manifest.to_json())
+            for name, text in texts.items():
+                write_atomic(self.folder / name, text)
             for name in (DEPTH_STREAM, FRAMES_FILE, POSES):  # kept open for the session
                 self._files[name] = open(self.folder / name, "wb", buffering=0)
                 self._sizes[name] = 0
@@ -305,24 +292,8 @@ class SessionJournal:
         except OSError as exc:
             self._close_files()
             raise self._write_error(exc, 0, f"the first frame's files (frame #{frame.seq})") from None
-        self._manifest = manifest
-        self._new_writer()
-
-    def _new_writer(self) -> None:
-        """An MCAP writer whose counts and offsets match the file: after an undone write, its own state would not."""
-        from mcap.writer import CompressionType, Writer
-
-        self._sink = _Sink()
-        writer = Writer(self._sink, use_chunking=False, compression=CompressionType.NONE)  # type: ignore[arg-type]
-        writer.start(profile="protobuf", library="scanfuse")
-        schema_id = writer.register_schema(name=IMG_FRAME_SCHEMA, encoding="protobuf", data=img_frame_schema().data)
-        self._channel = writer.register_channel(topic="img_frame", message_encoding="protobuf", schema_id=schema_id)
-        if self._committed:  # header, schema and channel are in the file already: only count the messages
-            for stamp, seq in self._committed:
-                writer.add_message(self._channel, log_time=stamp, data=b"", publish_time=stamp, sequence=seq)
-            self._sink.pending.clear()
-            self._sink.committed = self._sizes[DEPTH_STREAM]
-        self._writer = writer
+        self._manifest, self._writing = manifest, True
+        self._fixed_bytes = sum(len(text.encode()) for text in texts.values())
 
     def _close_files(self) -> None:
         for handle in self._files.values():
@@ -333,29 +304,35 @@ class SessionJournal:
         self._files = {}
 
     def _reset(self) -> None:
-        self._sizes, self._committed, self._writer, self._manifest, self.count = {}, [], None, None, 0
+        self._sizes, self._chunks, self._writing, self._manifest, self.count = {}, [], False, None, 0
+        self._fixed_bytes = 0
 
     def close(self) -> None:
         """Finish the MCAP (summary and footer) and close the files. Without room for the summary the MCAP
         is left without one (readers stream it anyway), with a warning."""
-        if self._writer is not None and not self._broken:
-            self._writer.finish()
-            summary = self._sink.take()
+        if self._writing and self._chunks and not self._broken:
+            summary = journal_summary(self._chunks, data_end=self._sizes[DEPTH_STREAM])
             before = dict(self._sizes)
             try:
                 write_all(self._files[DEPTH_STREAM], summary)
+                self._sizes[DEPTH_STREAM] += len(summary)
                 os.fsync(self._files[DEPTH_STREAM].fileno())
             except OSError as exc:
                 self._roll_back(before)
                 logger.warning("%s: the MCAP summary was not written (%s); its frames are kept", self.folder, exc)
         self._close_files()
-        self._writer = None
+        self._writing = False
 
 
 def read_journal(folder: Path) -> list[DepthFrame]:
     """The intact frames of a session's recording, in order, past damaged ones (skipped, with a warning).
     Never raises for damaged files (an unreadable session comes back empty, with a warning)."""
     return list(journal_frames(scan_journal(folder)))
+
+
+def _disk_bytes(folder: Path) -> int:
+    """Bytes of the journal's files present in ``folder`` (once, when a journal is found on disk)."""
+    return sum((folder / name).stat().st_size for name in _names(folder))
 
 
 def _names(folder: Path) -> list[str]:

@@ -1,16 +1,16 @@
 """Reading a session journal back: which acknowledged frames are intact, which are damaged, one frame at a time.
 
-Each frames.jsonl record (``service.storage.frame_records``) names the byte range of its frame's MCAP message
-record in depth.mcap, so a frame is read on its own: a damaged record or message is skipped (and counted) and the
-intact frames after it are still read. Journals written before records carried that range are read in file order
-up to the first damage, as before.
+Each frames.jsonl record (``service.storage.frame_records``) names the byte range of its frame's MCAP chunk (and
+message index) in depth.mcap, so a frame is read on its own: a damaged record or chunk (its CRC, its message index,
+the frame's depth CRC) is skipped (and counted) and the intact frames after it are still read. Ranges holding a
+bare Message record (journals written before chunks) are read too; such a journal is rewritten, chunked, before it
+takes more frames. Journals written before records carried ranges are read in file order up to the first damage.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import struct
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,10 +24,10 @@ from ingest import DepthFrame, IngestError
 from ingest.frame_codecs import img_frame_message_class
 from ingest.recording import DEPTH_STREAM, RecordingReader, depth_frame_from_message
 from service.storage.frame_records import FRAMES_FILE, matches_record, read_frame_records, read_sealed_records
+from service.storage.journal_mcap import MESSAGE_HEAD, message_record
 
 logger = logging.getLogger("scanfuse.journal")
 _MESSAGE_OPCODE = 0x05
-MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 
 
 @dataclass
@@ -46,11 +46,13 @@ class JournalScan:
     frames_end: int = 0
     mcap_end: int = 0
     torn: bool = False  # a last write that never finished (not acknowledged) follows the last intact frame
+    unchunked: bool = False  # frames stored as bare MCAP messages (written before the journal compressed)
 
     @property
     def needs_rewrite(self) -> bool:
-        """Damage before intact frames, or a journal without message ranges: only a rewrite makes it whole."""
-        return bool(self.damaged) or (not self.indexed and bool(self.records))
+        """Damage before intact frames, or a journal without message ranges or chunks: only a rewrite makes it
+        whole (and compressed)."""
+        return bool(self.damaged) or ((self.unchunked or not self.indexed) and bool(self.records))
 
 
 def scan_journal(folder: Path) -> JournalScan:
@@ -81,6 +83,7 @@ def scan_journal(folder: Path) -> JournalScan:
                 continue
             scan.records.append(record)
             scan.frames_end, scan.mcap_end = line_end, end
+        scan.unchunked = reader.unchunked
     scan.damaged += damaged_lines
     if scan.damaged:
         logger.warning(
@@ -123,6 +126,7 @@ class _FrameReader:
             recording.manifest.depth_unit_m,
         )
         self._stream: IO[bytes] = (folder / DEPTH_STREAM).open("rb")
+        self.unchunked = False  # an intact frame was a bare Message record, not a chunk
 
     def __enter__(self) -> _FrameReader:
         return self
@@ -158,9 +162,11 @@ class _FrameReader:
         if not (isinstance(offset, int) and isinstance(length, int) and length > MESSAGE_HEAD.size):
             return None
         self._stream.seek(offset)
-        data = self._stream.read(length)
-        if len(data) != length:
+        stored = self._stream.read(length)
+        data = message_record(stored) if len(stored) == length else None
+        if data is None:
             return None
+        length = len(data)
         opcode, body_length, _channel, sequence, _log, _publish = MESSAGE_HEAD.unpack_from(data)
         if opcode != _MESSAGE_OPCODE or body_length != length - 9 or sequence != record["seq"]:
             return None
@@ -176,6 +182,7 @@ class _FrameReader:
         crc = zlib.crc32(K.tobytes(), zlib.crc32(message.data))
         if zlib.crc32(str(int(message.sequenceNum)).encode(), crc) != record.get("depth_crc32"):
             return None
+        self.unchunked = self.unchunked or stored[0] == _MESSAGE_OPCODE
         return message
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import signal
@@ -208,15 +209,14 @@ def test_damage_in_the_middle_of_a_journal_skips_only_the_damaged_frames(tmp_pat
     journal at frame 0, and the restart's rewrite deleted frames 2-5 from disk. Now the intact frames after the
     damage come back (the same cloud as fusing them directly), the status reports the damage, and the files as they
     were are kept byte for byte in quarantine/ beside the repaired journal."""
-    from ingest.frame_codecs import encode_img_frame_raw
     from service.storage.journal import read_journal
 
     frames = [as_the_server_sees_it(f) for f in list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:7]]
     session_id = _pushed_session(tmp_path / "data", frames[:6])
     folder = tmp_path / "data" / "sessions" / session_id
     mcap = bytearray((folder / "depth.mcap").read_bytes())
-    pixels = encode_img_frame_raw(frames[1])[1].tobytes()  # frame 1's depth codes, as its message holds them
-    mcap[mcap.index(pixels) + len(pixels) // 2] ^= 0x10
+    record = json.loads((folder / "frames.jsonl").read_bytes().split(b"\n")[1])
+    mcap[record["mcap_offset"] + record["mcap_length"] // 2] ^= 0x10  # inside frame 1's LZ4-compressed pixels
     (folder / "depth.mcap").write_bytes(bytes(mcap))
     lines = (folder / "frames.jsonl").read_bytes().split(b"\n")
     lines[3] = lines[3].replace(b'"seq": 3', b'"seq": 8')
