@@ -15,9 +15,12 @@ calibrated baseline, DepthAI's defaults: millimetres, subpixel with 5 fractional
 
 from __future__ import annotations
 
+import io
 import json
+import logging
 import math
 import shutil
+import struct
 import tarfile
 import tempfile
 import time
@@ -38,6 +41,7 @@ from ingest.noise import NoiseModel, noise_model_from_dict
 from ingest.trajectories import format_tum_trajectory, read_tum_trajectory
 
 FloatArray = NDArray[np.float64]
+logger = logging.getLogger("scanfuse.recording")
 
 FORMAT = "scanfuse-recording/1"
 MANIFEST = "scanfuse-recording.json"
@@ -157,7 +161,10 @@ class RecordingReader:
     realtime: sleep so frames come at the recorded rate (by their timestamps); otherwise as fast as possible.
     loop: start again at the end (sequence numbers repeat). pose_tolerance_s: how far a pose's timestamp may
     be from its frame's. noise: override the noise model of the manifest. use_poses=False ignores poses.txt.
-    Corrupt or truncated files raise RecordingError at the first bad record, after the frames before it.
+    Corrupt files raise RecordingError at the first bad record, after the frames before it. An MCAP without a
+    footer ends at its last whole record: an open journal, or one whose writer died mid-record (the torn bytes
+    after it are left out, with a warning saying how many); in a file with a footer, a record that runs past the
+    end is damage and raises.
     """
 
     def __init__(
@@ -356,10 +363,16 @@ def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
         except StopIteration:
             break
         except EndOfFile:
-            if not watched.at_record_boundary:
+            torn = _torn_tail(stream)  # the reader stops at the footer: a file with one was misread, damage
+            if torn is None or (not torn and not watched.at_record_boundary):
                 raise RecordingError(
-                    f"{where}: corrupt or truncated MCAP after {count} frames: a torn last record"
+                    f"{where}: corrupt or truncated MCAP after {count} frames: a record runs past the end of the file"
                 ) from None
+            if torn:
+                logger.warning(
+                    "%s: the MCAP has no footer and ends inside a record (a write cut short): %d bytes after its "
+                    "last whole record left out, %d frames read", where, torn, count,
+                )  # fmt: skip
             break  # no footer: a journal still open (or its writer killed) ends after its last whole record
         except Exception as exc:  # mcap, lz4 and protobuf each raise their own types on damaged bytes
             raise RecordingError(
@@ -378,6 +391,38 @@ def _iter_img_frames(stream: IO[bytes], where: str) -> Iterator[Any]:
         yield decoded
     if count == 0:
         raise RecordingError(f"{where}: the MCAP holds no frames")
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_FOOTER_RECORD = 9 + 20
+
+
+def _torn_tail(stream: IO[bytes]) -> int | None:
+    """How many bytes follow the last whole record of an MCAP that has no footer (a last record cut short; 0 when
+    every record ends inside the file); None for a file that ends in a footer or a stream that cannot be walked."""
+    try:
+        size = stream.seek(0, io.SEEK_END)
+        if size >= len(_MAGIC) + _FOOTER_RECORD + len(_MAGIC):
+            stream.seek(size - len(_MAGIC) - _FOOTER_RECORD)
+            tail = stream.read(_FOOTER_RECORD + len(_MAGIC))
+            if tail.endswith(_MAGIC) and _RECORD_HEAD.unpack_from(tail) == (0x02, 20):
+                return None
+        offset = len(_MAGIC)
+        while offset < size:  # record by record, by their lengths only (the reader has parsed them up to here)
+            stream.seek(offset)
+            head = stream.read(_RECORD_HEAD.size)
+            end = (
+                offset + _RECORD_HEAD.size + _RECORD_HEAD.unpack(head)[1]
+                if len(head) == _RECORD_HEAD.size
+                else size + 1
+            )
+            if end > size:
+                return size - offset
+            offset = end
+    except (OSError, ValueError):
+        return None
+    return 0
 
 
 class _EndWatch:
