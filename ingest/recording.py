@@ -2,7 +2,8 @@
 
 A recording is a folder (or a .tar of one, as DepthAI packs its recordings) holding
 
-    depth.mcap               RAW16 depth frames written by DepthAI's RecordMessage node
+    depth.mcap               RAW16 depth frames written by DepthAI's RecordMessage node in LZ4 chunks (a session
+                             journal writes one chunk per frame; older ones bare messages, read alike)
                              (protobuf dai.proto.img_frame.ImgFrame, intrinsics in each frame's transformation)
     confidence.mcap          optional RAW8 StereoDepth confidence maps, paired by sequence number
     calibration.json         DepthAI's calibration (CalibrationHandler.eepromToJsonFile)

@@ -26,8 +26,9 @@ FRAMES_FILE = "frames.jsonl"
 
 def frame_record_line(frame: DepthFrame, raw: NDArray[np.uint16], *, mcap_offset: int, mcap_length: int) -> bytes:
     """The frames.jsonl line of ``frame``, whose depth codes in the MCAP are ``raw`` (height, width) and whose
-    MCAP message record is the ``mcap_length`` bytes at ``mcap_offset`` of depth.mcap (so that each frame is
-    read on its own, past damage to others)."""
+    MCAP chunk and message index (or, in journals written before chunks, bare Message record) are the
+    ``mcap_length`` bytes at ``mcap_offset`` of depth.mcap (so that each frame is read on its own, past damage to
+    others)."""
     pose = None if frame.pose is None else frame.pose.ravel().tolist()
     record = {
         "seq": int(frame.seq),

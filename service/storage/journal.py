@@ -155,7 +155,8 @@ class SessionJournal:
             os.replace(staging / name, final / name)
         fsync_folder(final)
         shutil.rmtree(staging, ignore_errors=True)
-        logger.warning("%s: the damaged journal was rewritten; the old files are kept in %s", final, self.quarantine)
+        why = "damaged" if scan.damaged else "uncompressed (written before the journal compressed)"
+        logger.warning("%s: the %s journal was rewritten; the old files are kept in %s", final, why, self.quarantine)
 
     def _trim(self, scan: JournalScan) -> None:
         """Cut depth.mcap and frames.jsonl after the last intact frame (what is cut is kept, unless it is only
