@@ -12,6 +12,7 @@ from pathlib import Path
 import depthai as dai
 import numpy as np
 import pytest
+from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.writer import CompressionType, Writer
 
@@ -76,12 +77,22 @@ def _replayed(mcap: Path, count: int) -> list[dai.ImgFrame]:
     return out
 
 
-def _mcap_readers_agree(mcap: Path, frames: list[DepthFrame]) -> None:
-    """mcap's streaming reader (CRCs checked) and its indexed reader (summary, chunk indexes) give ``frames``."""
-    codes = [encode_img_frame_raw(f)[1].tobytes() for f in frames]
+def _streamed(mcap: Path) -> list[int]:
+    """The sequence numbers mcap's streaming reader (chunk CRCs checked) reads, up to a missing footer."""
+    seqs = []
     with mcap.open("rb") as handle:
-        streamed = [m.sequence for _, _, m in NonSeekingReader(handle, validate_crcs=True).iter_messages()]
-    assert streamed == [f.seq for f in frames]
+        try:
+            for _, _, message in NonSeekingReader(handle, validate_crcs=True).iter_messages(log_time_order=False):
+                seqs.append(message.sequence)
+        except EndOfFile:  # an open journal: no footer yet
+            pass
+    return seqs
+
+
+def _mcap_readers_agree(mcap: Path, frames: list[DepthFrame]) -> None:
+    """mcap's streaming reader and its indexed reader (summary, chunk indexes) give ``frames``."""
+    codes = [encode_img_frame_raw(f)[1].tobytes() for f in frames]
+    assert _streamed(mcap) == [f.seq for f in frames]
     with mcap.open("rb") as handle:
         reader = SeekingReader(handle, validate_crcs=True)
         summary = reader.get_summary()
@@ -128,6 +139,7 @@ def test_a_journaled_frame_is_compressed_and_reads_back_bit_exact(
         [replayed] = RecordingReader(tmp_path / state, use_poses=False)  # what `scanfuse replay` reads
         assert np.array_equal(replayed.depth, frame.depth) and replayed.seq == frame.seq
         _replay_matches(tmp_path / state / DEPTH_STREAM, [frame])
+        assert _streamed(tmp_path / state / DEPTH_STREAM) == [frame.seq]
     _mcap_readers_agree(tmp_path / "j" / DEPTH_STREAM, [frame])
 
 
