@@ -202,8 +202,10 @@ def test_journals_written_before_compression_are_read_and_compressed_when_contin
     scan = scan_journal(folder)
     assert scan.unchunked and scan.damaged == 0 and len(scan.records) == 3
     continued = SessionJournal(folder, existing=scan)
+    assert continued.size_bytes == _on_disk(folder)  # before the rewrite: the files found
     continued.append(frames[3])
     continued.close()
+    assert continued.size_bytes == _on_disk(folder)  # after it (quarantine/ not counted)
     assert continued.quarantine is not None and (continued.quarantine / DEPTH_STREAM).stat().st_size == old_size
     data = (folder / DEPTH_STREAM).read_bytes()
     offsets = [json.loads(line)["mcap_offset"] for line in (folder / FRAMES_FILE).read_text().splitlines()]
