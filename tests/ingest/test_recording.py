@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import datetime
 import itertools
+import logging
 import shutil
+import struct
 import tarfile
 import time
 from pathlib import Path
@@ -149,15 +151,29 @@ def copy_recording(source: Path, target: Path) -> Path:
     return target
 
 
-def test_truncated_mcap_gives_the_frames_before_the_damage_then_an_error(good_recording: Path, tmp_path: Path) -> None:
+def _record_ends(data: bytes) -> list[int]:
+    """Where each top-level record of an MCAP ends (walked by the records' lengths)."""
+    ends, offset = [], 8
+    while offset + 9 <= len(data):
+        offset += 9 + struct.unpack_from("<Q", data, offset + 1)[0]
+        ends.append(offset)
+    return ends
+
+
+def test_a_truncated_mcap_ends_at_its_last_whole_record_with_a_warning(
+    good_recording: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 15, item 14: a file cut inside a record (a writer killed mid-write; no footer) raised after its last
+    frame; now it ends there, every whole frame read, and a warning says how many bytes were left out."""
     damaged = copy_recording(good_recording, tmp_path / "cut")
     data = (damaged / DEPTH_STREAM).read_bytes()
-    (damaged / DEPTH_STREAM).write_bytes(data[: len(data) // 2])
-    seen = []
-    with pytest.raises(RecordingError, match=r"corrupt or truncated MCAP after \d+ frames"):
-        for frame in open_source("recording", path=damaged):
-            seen.append(frame.seq)
+    cut = len(data) // 2
+    (damaged / DEPTH_STREAM).write_bytes(data[:cut])
+    last_whole = max(end for end in _record_ends(data) if end <= cut)
+    with caplog.at_level(logging.WARNING, logger="scanfuse.recording"):
+        seen = [frame.seq for frame in open_source("recording", path=damaged)]
     assert 1 <= len(seen) < 8 and seen == list(range(len(seen)))
+    assert f"{cut - last_whole} bytes after its last whole record left out, {len(seen)} frames read" in caplog.text
 
 
 @pytest.mark.parametrize("where", ["header", "middle"])
