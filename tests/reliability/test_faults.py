@@ -71,6 +71,18 @@ def numbered(frames: list[DepthFrame], count: int) -> list[DepthFrame]:
     return [dataclasses.replace(frames[i % len(frames)], seq=i, timestamp=round(i / 30.0, 6)) for i in range(count)]
 
 
+def journal_growth(frames: list[DepthFrame], folder: Path) -> list[tuple[int, int]]:
+    """(depth.mcap bytes, all journal files' bytes) after each of ``frames``, journaled as the server journals
+    them (measured: the journal compresses, so what a frame takes depends on its content)."""
+    journal = SessionJournal(folder)
+    sizes = []
+    for frame in frames:
+        journal.append(as_the_server_sees_it(frame))
+        sizes.append(((folder / DEPTH_STREAM).stat().st_size, journal.size_bytes))
+    journal.close()
+    return sizes
+
+
 def push(base: str, session: str, frame: DepthFrame) -> tuple[int, Any]:
     """POST one frame as a PNG, waiting out 429s."""
     url = f"{base}/sessions/{session}/frames?{frame_query(frame)}"
@@ -333,7 +345,9 @@ def test_a_full_data_disk_refuses_frames_with_507_and_resumes_when_space_returns
 
 
 def _disk_full_scenario(tmp_path: Path, disk: Path, recorded: list[DepthFrame], report: Report) -> None:
-    frames = numbered(recorded, 8)  # 640x480: about 615 kB a frame in the journal
+    frames = numbered(recorded, 8)
+    growth = journal_growth(frames[:4], tmp_path / "measured")  # about 180 kB a frame, compressed
+    room = growth[2][1] + (growth[3][1] - growth[2][1]) // 2  # three frames and a half (files round to 4 kB pages)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     data = disk / "data"
@@ -345,7 +359,7 @@ def _disk_full_scenario(tmp_path: Path, disk: Path, recorded: list[DepthFrame], 
             session = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})[1]["id"]
             folder = data / "sessions" / session
             ballast = disk / "ballast"
-            ballast.write_bytes(b"\0" * (_free_bytes(disk) - int(3.5 * 615_000)))
+            ballast.write_bytes(b"\0" * (_free_bytes(disk) - room))
             acked, refusals = 0, []
             for frame in frames:
                 status, answer = push(base, session, frame)
@@ -403,14 +417,16 @@ def test_a_file_size_limit_refuses_frames_with_507_and_resumes_when_lifted(
     tmp_path: Path, recorded: list[DepthFrame], report: Report
 ) -> None:
     """The portable disk-full check (no mount needed): the server runs under RLIMIT_FSIZE, so the kernel refuses
-    the journal write that would pass 2.2 MB (EFBIG). Regression: the kernel's SIGXFSZ for that write killed the
-    server (DepthAI installs a handler for it that aborts), so the journal now refuses such a write itself. The limit
+    the journal write that would pass three and a half frames (EFBIG). Regression: the kernel's SIGXFSZ for that
+    write killed the server (DepthAI installs a handler for it that aborts), so the journal now refuses such a
+    write itself. The limit
     is set on, and later lifted from, the running server with prlimit (same user, no privilege): the lifting
     is the space returning. Per file, not per disk, and EFBIG rather than ENOSPC: the tmpfs test is the real one."""
     frames = numbered(recorded, 6)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    limit = 2_200_000  # three 640x480 frames fit in the journal's MCAP, the fourth does not
+    growth = journal_growth(frames[:4], tmp_path / "measured")
+    limit = growth[2][0] + (growth[3][0] - growth[2][0]) // 2  # three frames fit in the journal's MCAP, the fourth not
     unlimited = resource.getrlimit(resource.RLIMIT_FSIZE)
     with (tmp_path / "serve.log").open("w") as log:
         server = start_server(tmp_path / "data", port, log)
@@ -433,7 +449,7 @@ def test_a_file_size_limit_refuses_frames_with_507_and_resumes_when_lifted(
             server.wait(timeout=30)
     report.add(
         "faults",
-        "file-size limit hit while appending (RLIMIT_FSIZE 2.2 MB, EFBIG)",
+        f"file-size limit hit while appending (RLIMIT_FSIZE {limit / 1e6:.2f} MB, EFBIG)",
         amount=f"{len(frames)} frames of 640x480, 2 pushes refused",
         result="507 with the reason; server alive; after the limit was lifted all frames taken, journal and fused "
         "state equal to an uninterrupted run",

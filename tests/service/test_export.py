@@ -253,8 +253,9 @@ def test_a_recording_that_breaks_mid_way_leaves_the_previous_file_untouched(
     source = sample_path(DEFAULT_RECORDING)
     damaged = tmp_path / "damaged"
     shutil.copytree(source, damaged)
-    data = (source / "depth.mcap").read_bytes()
-    (damaged / "depth.mcap").write_bytes(data[: len(data) // 3])  # a recording cut short, as by a full disk
+    data = bytearray((source / "depth.mcap").read_bytes())
+    data[len(data) // 3] ^= 0xFF  # a flipped byte a third of the way in: that chunk fails its CRC
+    (damaged / "depth.mcap").write_bytes(bytes(data))
     out = tmp_path / "scan.mcap"
     out.write_bytes(b"the previous export")
     calls: list[int] = []
