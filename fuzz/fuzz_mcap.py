@@ -52,7 +52,7 @@ def one_input(data: bytes) -> None:
 
 
 def seeds() -> list[bytes]:
-    """A journal's MCAP (one LZ4 chunk per frame, as the server writes it) and a DepthAI RecordMessage one (LZ4 chunks)."""
+    """A journal's MCAP (an LZ4 chunk per frame, as the server writes it) and a DepthAI RecordMessage one."""
     from ingest.depthai_io import calibration_for_intrinsics
     from ingest.recording import DEPTH_STREAM, Manifest, write_recording
 
