@@ -11,12 +11,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion._validation import as_positive_int
+from fusion.frame_fits import grid_fits_planes
 from ingest._kernels import backproject_rays, incidence_angles
 from ingest.errors import FrameError
 from ingest.frames import DepthFrame, Frame, PointSetFrame
 from ingest.noise import ray_aligned_covariances
 
 FloatArray = NDArray[np.float64]
+# Eq. 11's sigma_i of the frame's own fits, in footprints (pixel spacings at the pixel's depth); see frame_to_points
+FIT_KERNEL_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,10 @@ class PointSet:
     covariances: (N, 3, 3) float64 noise covariances Omega_i in the same frame (Sec. 4 of the paper).
     pixels: (N,) flat indices into the (strided) depth image, or None for point-set frames.
     viewpoint: (3,) position of the camera in the same frame as the points.
+    confidence: (N,) float64 in [0, 1] per point, or None (no fit asked for, or a point-set frame): the
+    frame's own local fit, 1 - 3 lambda_i (``fusion.grid_fits`` over the pixel's image window), times the
+    sensor's confidence map mapped to [0, 1] (``map_confidence``) when the frame has one. For the fidelity
+    weights of Sec. 6.2 (``FusedCloud.integrate(..., confidence=)``).
     """
 
     points: FloatArray
@@ -53,6 +60,7 @@ class PointSet:
     seq: int
     timestamp: float
     sensor_id: str
+    confidence: FloatArray | None = None
 
     def __iter__(self) -> Iterator[FloatArray]:
         yield self.points
@@ -69,12 +77,19 @@ def frame_to_points(
     min_depth_m: float = 0.0,
     max_depth_m: float = math.inf,
     min_confidence: int | None = None,
+    fit_radius_px: int | None = None,
+    fit_kernel_px: float = FIT_KERNEL_PX,
 ) -> PointSet:
     """Back-project a frame's valid pixels and give each point its sensor's ray-aligned noise covariance.
 
     Valid pixels have finite depth in (min_depth_m, max_depth_m] and, when ``min_confidence`` is set and the
     frame has a confidence map, confidence >= min_confidence. ``stride`` > 1 keeps every stride-th row and
     column. Dropped pixels are counted in ``PointSet.dropped``.
+
+    ``fit_radius_px`` (r, e.g. 2 for a 5x5 window of the strided image) gives every point a
+    ``PointSet.confidence``: 1 - 3 lambda_i of its window's valid points (Eq. 3, Sec. 3.2; Eq. 11's sigma_i
+    = ``fit_kernel_px`` footprints z_i * stride / fx, the grid's spacing at the pixel's depth), times the
+    frame's confidence map through ``map_confidence`` when it has one. None (the default): no confidence.
     """
     if isinstance(frame, PointSetFrame):
         return _point_set_to_points(frame)
@@ -136,6 +151,14 @@ def frame_to_points(
         points,
         covariances,
     )
+    confidence = None
+    if fit_radius_px is not None:
+        fit = _grid_fit_confidence(
+            z, x_grid, y_grid, pixels, (height, width), fx_per_px=float(frame.K[0, 0]) / stride,
+            radius_px=fit_radius_px, kernel_px=fit_kernel_px,
+        )  # fmt: skip
+        sensor = None if frame.confidence is None else frame.confidence[::stride, ::stride].ravel()[pixels]
+        confidence = fit if sensor is None else fit * map_confidence(sensor)
     return PointSet(
         points=points,
         covariances=covariances,
@@ -146,7 +169,39 @@ def frame_to_points(
         seq=frame.seq,
         timestamp=frame.timestamp,
         sensor_id=frame.sensor_id,
+        confidence=confidence,
     )
+
+
+def map_confidence(values: NDArray[np.uint8]) -> FloatArray:
+    """A DepthAI v3 confidence map (uint8, larger = surer; StereoDepth's default threshold keeps values
+    over 55) as a factor in [0, 1]: value / 255, linear, so that 255 leaves the frame's own fit as it is."""
+    return np.asarray(values, dtype=np.float64) * (1.0 / 255.0)
+
+
+def _grid_fit_confidence(
+    z: FloatArray,
+    x_over_z: FloatArray,
+    y_over_z: FloatArray,
+    pixels: NDArray[np.int64],
+    shape: tuple[int, int],
+    *,
+    fx_per_px: float,
+    radius_px: int,
+    kernel_px: float,
+) -> FloatArray:
+    """1 - 3 lambda_i of each kept pixel's window of kept pixels, in the camera frame (N,)."""
+    if not (math.isfinite(kernel_px) and kernel_px > 0):
+        raise ValueError(f"fit_kernel_px must be finite and > 0, got {kernel_px}")
+    planes = np.full((4, shape[0] * shape[1]), np.nan, dtype=np.float32)  # x, y, z, sigma_i
+    planes[0, pixels] = x_over_z[pixels] * z
+    planes[1, pixels] = y_over_z[pixels] * z
+    planes[2, pixels] = z
+    planes[3] = 1.0
+    planes[3, pixels] = z * (kernel_px / fx_per_px)
+    x, y, depth, sigma = (plane.reshape(shape) for plane in planes)
+    fits = grid_fits_planes(x, y, depth, sigma_m=sigma, radius_px=radius_px)
+    return np.asarray(1.0 - 3.0 * fits.variation.ravel()[pixels])
 
 
 def pixel_rays(
