@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
 from fusion.frame_fits import NO_FIT, grid_fits
 from fusion.reference import reference_variation
-from ingest import open_source
+from ingest import DepthFrame, open_source
 from ingest.backprojection import pixel_rays
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 
@@ -41,7 +39,8 @@ def literal_variation(
 def kitchen_camera_points() -> tuple[np.ndarray, np.ndarray]:
     """The shipped recording's first frame in its camera frame (H, W, 3), NaN without depth, and its
     per-pixel footprint z / f (m)."""
-    frame = next(iter(itertools.islice(open_source("recording", path=sample_path(DEFAULT_RECORDING)), 1)))
+    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+    assert isinstance(frame, DepthFrame)
     height, width = frame.depth.shape
     x, y = pixel_rays(height=height, width=width, K=frame.K, distortion=frame.distortion)
     z = frame.depth.astype(np.float64)
