@@ -92,16 +92,41 @@ def grid_fits_planes(
         raise ValueError(f"x, y, z must be (H, W) planes of one shape, got {[p.shape for p in planes]}")
     radius = as_positive_int(radius_px, name="radius_px")
     least = as_positive_int(min_neighbours, name="min_neighbours")
-    sigma = np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), planes[0].shape)
-    valid = np.isfinite(planes[0]) & np.isfinite(planes[1]) & np.isfinite(planes[2])
-    if not (np.isfinite(sigma[valid]) & (sigma[valid] > 0)).all():
+    sigma = np.asarray(sigma_m, dtype=np.float32)
+    if sigma.ndim == 0:
+        sigma = np.full(planes[0].shape, sigma, dtype=np.float32)
+    elif sigma.shape != planes[0].shape:
+        raise ValueError(f"sigma_m must be a scalar or {planes[0].shape}, got {sigma.shape}")
+    inv_sigma2 = np.empty(planes[0].shape, dtype=np.float32)
+    if _inverse_variances(planes[0], planes[1], planes[2], np.ascontiguousarray(sigma), inv_sigma2) > 0:
         raise ValueError("sigma_m must be finite and > 0 at every pixel with a point")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_sigma2 = np.ascontiguousarray(np.where(valid, 1.0 / (sigma * sigma), np.nan), dtype=np.float32)
     variation = np.empty(planes[0].shape)
     neighbours = np.empty(planes[0].shape, dtype=np.int32)
     _grid_variation(planes[0], planes[1], planes[2], inv_sigma2, radius, least, variation, neighbours)
     return GridFits(variation=variation, neighbours=neighbours)
+
+
+@njit(cache=True, nogil=True)
+def _inverse_variances(
+    xs: NDArray[np.float32],
+    ys: NDArray[np.float32],
+    zs: NDArray[np.float32],
+    sigma: NDArray[np.float32],
+    inv_sigma2: NDArray[np.float32],
+) -> int:
+    """inv_sigma2 = 1 / sigma^2 at pixels with a point, NaN elsewhere; how many points have no valid sigma."""
+    bad = 0
+    for row in range(xs.shape[0]):
+        for col in range(xs.shape[1]):
+            s = sigma[row, col]
+            if not (np.isfinite(xs[row, col]) and np.isfinite(ys[row, col]) and np.isfinite(zs[row, col])):
+                inv_sigma2[row, col] = np.nan
+            elif np.isfinite(s) and s > 0:
+                inv_sigma2[row, col] = _F32_1 / (s * s)
+            else:
+                inv_sigma2[row, col] = np.nan
+                bad += 1
+    return bad
 
 
 @njit(cache=True, nogil=True, parallel=True)

@@ -6,8 +6,10 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from fusion._validation import as_positive_int
@@ -154,7 +156,7 @@ def frame_to_points(
     confidence = None
     if fit_radius_px is not None:
         fit = _grid_fit_confidence(
-            z, x_grid, y_grid, pixels, (height, width), fx_per_px=float(frame.K[0, 0]) / stride,
+            flat, valid, x_grid, y_grid, pixels, (height, width), fx_per_px=float(frame.K[0, 0]) / stride,
             radius_px=fit_radius_px, kernel_px=fit_kernel_px,
         )  # fmt: skip
         sensor = None if frame.confidence is None else frame.confidence[::stride, ::stride].ravel()[pixels]
@@ -180,7 +182,8 @@ def map_confidence(values: NDArray[np.uint8]) -> FloatArray:
 
 
 def _grid_fit_confidence(
-    z: FloatArray,
+    depth: NDArray[np.floating[Any]],
+    kept: NDArray[np.bool_],
     x_over_z: FloatArray,
     y_over_z: FloatArray,
     pixels: NDArray[np.int64],
@@ -190,18 +193,42 @@ def _grid_fit_confidence(
     radius_px: int,
     kernel_px: float,
 ) -> FloatArray:
-    """1 - 3 lambda_i of each kept pixel's window of kept pixels, in the camera frame (N,)."""
+    """1 - 3 lambda_i of each kept pixel's window of kept pixels, in the camera frame (N,).
+
+    depth, kept, x_over_z, y_over_z: flat (H*W,) over the strided image; pixels: the kept ones' indices."""
     if not (math.isfinite(kernel_px) and kernel_px > 0):
         raise ValueError(f"fit_kernel_px must be finite and > 0, got {kernel_px}")
-    planes = np.full((4, shape[0] * shape[1]), np.nan, dtype=np.float32)  # x, y, z, sigma_i
-    planes[0, pixels] = x_over_z[pixels] * z
-    planes[1, pixels] = y_over_z[pixels] * z
-    planes[2, pixels] = z
-    planes[3] = 1.0
-    planes[3, pixels] = z * (kernel_px / fx_per_px)
-    x, y, depth, sigma = (plane.reshape(shape) for plane in planes)
-    fits = grid_fits_planes(x, y, depth, sigma_m=sigma, radius_px=radius_px)
+    planes = np.empty((4, len(depth)), dtype=np.float32)  # x, y, z, sigma_i
+    _camera_planes(depth, kept, x_over_z, y_over_z, kernel_px / fx_per_px, planes)
+    x, y, z, sigma = (plane.reshape(shape) for plane in planes)
+    fits = grid_fits_planes(x, y, z, sigma_m=sigma, radius_px=radius_px)
     return np.asarray(1.0 - 3.0 * fits.variation.ravel()[pixels])
+
+
+@njit(cache=True, nogil=True)
+def _camera_planes(
+    depth: NDArray[np.floating[Any]],
+    kept: NDArray[np.bool_],
+    x_over_z: FloatArray,
+    y_over_z: FloatArray,
+    sigma_per_depth: float,
+    planes: NDArray[np.float32],
+) -> None:
+    """Fill planes (4, N) float32 with the camera-frame x, y, z of each kept pixel and its kernel sigma
+    ``sigma_per_depth * z``; NaN coordinates (and sigma 1) where a pixel is not kept. Inputs flat (N,).
+    One compiled pass: the numpy scatter it replaces cost more than the fits."""
+    for i in range(depth.shape[0]):
+        if kept[i]:
+            z = np.float64(depth[i])
+            planes[0, i] = x_over_z[i] * z
+            planes[1, i] = y_over_z[i] * z
+            planes[2, i] = z
+            planes[3, i] = sigma_per_depth * z
+        else:
+            planes[0, i] = np.nan
+            planes[1, i] = np.nan
+            planes[2, i] = np.nan
+            planes[3, i] = 1.0
 
 
 def pixel_rays(
