@@ -27,6 +27,8 @@ from fusion._validation import as_positive_int
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ignore[attr-defined]
 
 FloatArray = NDArray[np.float64]
+F32 = NDArray[np.float32]
+I32 = NDArray[np.int32]
 NO_FIT = 1.0 / 3.0  # lambda of a pixel with too few neighbours: all directions alike, confidence 0
 _NEWTON_STEPS = 6
 # float32 constants, so that the compiled window sums stay in float32 (a float literal would promote them)
@@ -74,9 +76,9 @@ def grid_fits(
 
 
 def grid_fits_planes(
-    x: NDArray[np.float32],
-    y: NDArray[np.float32],
-    z: NDArray[np.float32],
+    x: F32,
+    y: F32,
+    z: F32,
     *,
     sigma_m: float | ArrayLike,
     radius_px: int = 2,
@@ -107,13 +109,7 @@ def grid_fits_planes(
 
 
 @njit(cache=True, nogil=True)
-def _inverse_variances(
-    xs: NDArray[np.float32],
-    ys: NDArray[np.float32],
-    zs: NDArray[np.float32],
-    sigma: NDArray[np.float32],
-    inv_sigma2: NDArray[np.float32],
-) -> int:
+def _inverse_variances(xs: F32, ys: F32, zs: F32, sigma: F32, inv_sigma2: F32) -> int:
     """inv_sigma2 = 1 / sigma^2 at pixels with a point, NaN elsewhere; how many points have no valid sigma."""
     bad = 0
     for row in range(xs.shape[0]):
@@ -131,14 +127,7 @@ def _inverse_variances(
 
 @njit(cache=True, nogil=True, parallel=True)
 def _grid_variation(
-    xs: NDArray[np.float32],
-    ys: NDArray[np.float32],
-    zs: NDArray[np.float32],
-    inv_sigma2: NDArray[np.float32],
-    radius: int,
-    min_neighbours: int,
-    variation: FloatArray,
-    neighbours: NDArray[np.int32],
+    xs: F32, ys: F32, zs: F32, inv_sigma2: F32, radius: int, min_neighbours: int, variation: FloatArray, neighbours: I32
 ) -> None:
     """Fill variation (H, W) and neighbours (H, W) one image row at a time, bands of rows in parallel.
 
@@ -177,7 +166,7 @@ def _grid_variation(
 
 
 @njit(cache=True, nogil=True)
-def _newton_variation(sums: NDArray[np.float32], variation: FloatArray, settled: NDArray[np.bool_]) -> None:
+def _newton_variation(sums: F32, variation: FloatArray, settled: NDArray[np.bool_]) -> None:
     """lambda_min / trace of one row's window sums (7, W), and whether Newton settled it.
 
     Newton's method on the characteristic cubic from 0, branch-free so that it vectorises: the cubic is
@@ -203,16 +192,7 @@ def _newton_variation(sums: NDArray[np.float32], variation: FloatArray, settled:
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _add_offset(
-    cx: NDArray[np.float32],
-    cy: NDArray[np.float32],
-    cz: NDArray[np.float32],
-    inv_sigma2: NDArray[np.float32],
-    nx: NDArray[np.float32],
-    ny: NDArray[np.float32],
-    nz: NDArray[np.float32],
-    sums: NDArray[np.float32],
-) -> None:
+def _add_offset(cx: F32, cy: F32, cz: F32, inv_sigma2: F32, nx: F32, ny: F32, nz: F32, sums: F32) -> None:
     """sums[:, i] += phi_i p_ij p_ij^T (and 1 to the count) for one window offset along a row of pixels i.
 
     Neighbours beyond 3 sigma_i, without a point (NaN) or at p_i itself add nothing. Branch-free, so that it
