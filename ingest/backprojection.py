@@ -20,7 +20,10 @@ from ingest.frames import DepthFrame, Frame, PointSetFrame
 from ingest.noise import ray_aligned_covariances
 
 FloatArray = NDArray[np.float64]
-# Eq. 11's sigma_i of the frame's own fits, in footprints (pixel spacings at the pixel's depth); see frame_to_points
+# Eq. 11's sigma_i of the frame's own fits, in footprints (pixel spacings at the pixel's depth). Measured on the
+# shipped recording's first frame, 5x5 window: mean confidence 0.76 as recorded, 0.59 with 2 mm and 0.47 with
+# 5 mm of extra depth noise; 1.5 footprints gives 0.86 / 0.62 / 0.51, 3 gives 0.67 / 0.59 / 0.52 (flatter), and
+# a 3x3 window rises again at 5 mm (its neighbours leave the kernel's 3 sigma reach): 2 separates best.
 FIT_KERNEL_PX = 2.0
 
 
