@@ -191,12 +191,13 @@ def _newton_variation(sums: F32, variation: FloatArray, settled: NDArray[np.bool
         settled[col] = abs(step) <= 1e-9 * trace
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def _add_offset(cx: F32, cy: F32, cz: F32, inv_sigma2: F32, nx: F32, ny: F32, nz: F32, sums: F32) -> None:
     """sums[:, i] += phi_i p_ij p_ij^T (and 1 to the count) for one window offset along a row of pixels i.
 
     Neighbours beyond 3 sigma_i, without a point (NaN) or at p_i itself add nothing. Branch-free, so that it
-    vectorises; fastmath is safe here: NaNs are screened by the comparisons before any sum.
+    vectorises. Only FMA contraction of fastmath (full fastmath, 3% faster, would let the compiler assume
+    no NaNs, which the comparisons rely on to screen pixels without a point).
     """
     for i in range(cx.shape[0]):
         dx = nx[i] - cx[i]
