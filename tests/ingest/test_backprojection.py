@@ -193,6 +193,8 @@ def test_fit_confidence_is_one_minus_three_lambda_of_the_kept_pixels_window(
     assert frame_to_points(frame, stride=stride).confidence is None  # no fit asked for
     with pytest.raises(ValueError, match="fit_kernel_px"):
         frame_to_points(frame, fit_radius_px=2, fit_kernel_px=0.0)
+    with pytest.raises(ValueError, match="fit_radius_px"):
+        frame_to_points(frame, fit_radius_px=0)
 
 
 def test_the_depthai_confidence_map_scales_the_fit_confidence(rng: np.random.Generator) -> None:
