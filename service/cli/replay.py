@@ -69,9 +69,11 @@ def run(args: argparse.Namespace) -> int:
         result = write_outputs(out, source=source, summary=summary, snapshot=snapshot, regions=regions, start=start)
     except OSError as exc:
         return fail(NAME, f"cannot write into {out}: {exc}")
+    deciles = result["confidence_deciles"] or []
+    spread = f" (10/50/90 %: {deciles[1]:.2f} / {deciles[5]:.2f} / {deciles[9]:.2f})" if deciles else ""
     sys.stdout.write(
         f"done: {summary.frames} frames ({summary.frames_rejected} rejected), {len(snapshot)} fused points, "
-        f"mean confidence {result['mean_confidence']}, {len(regions)} low-confidence regions, "
+        f"mean confidence {result['mean_confidence']}{spread}, {len(regions)} low-confidence regions, "
         f"{result['seconds']:.1f} s -> {out.resolve()}\n"
     )
     return 0
