@@ -227,6 +227,14 @@ _BLOCK_BITS = (1 << 19) - 1
 
 
 @njit(cache=True, inline="always")
+def _within(a: int, b: int, c: int, local: int, reach: int) -> bool:
+    """Whether cell ``local`` of the block at offset (a, b, c) blocks lies within ``reach`` rings of the block at
+    offset 0 (whose cells have in-block coordinates 0..3)."""
+    x, y, z = a * 4 + (local >> 4), b * 4 + ((local >> 2) & 3), c * 4 + (local & 3)
+    return -reach <= x <= 3 + reach and -reach <= y <= 3 + reach and -reach <= z <= 3 + reach
+
+
+@njit(cache=True, inline="always")
 def _block_coordinates(block: np.int64) -> tuple[np.int64, np.int64, np.int64]:
     """The (offset) block coordinates of a block key (``_split``'s packing)."""
     return block >> 38, (block >> 19) & _BLOCK_BITS, block & _BLOCK_BITS
@@ -243,8 +251,8 @@ def dirty_cells(
     reach: int,
 ) -> NDArray[np.int32]:
     """Every cell whose statistics a cell of ``touched_blocks`` (unique block keys) enters, each once: the cells
-    of the blocks within ceil(reach / 4) blocks of a touched block, a superset of those within ``reach`` rings of
-    a touched cell (a block's cells are read together, which costs less than visiting rings cell by cell).
+    within ``reach`` rings of a touched block (a superset of those within ``reach`` rings of a touched cell; the
+    blocks around are read whole, which costs less than visiting rings cell by cell).
 
     ``queued`` holds the epoch in which a cell was queued by ``accumulate``; here a listed cell is marked
     -(epoch + 2), which no epoch equals, so the same array serves both.
@@ -263,7 +271,9 @@ def dirty_cells(
                         continue
                     for local in range(64):
                         slot = block_cells[index, local]
-                        if slot >= 0 and queued[slot] != mark:
+                        if slot < 0 or not _within(a, b, c, local, reach):
+                            continue
+                        if queued[slot] != mark:
                             queued[slot] = mark
                             if n == out.shape[0]:
                                 grown = np.empty(2 * n, np.int32)
@@ -338,8 +348,6 @@ def _gather(
     weight, scatter about its mean (from the moment about its centre: S = M2 - W e e^T, e = mean - centre), noise
     sum and mean noise trace. Returns the rows written."""
     span = (reach + 3) >> 2
-    lo_x, lo_y, lo_z = bx * 4 - reach, by * 4 - reach, bz * 4 - reach
-    hi_x, hi_y, hi_z = bx * 4 + 3 + reach, by * 4 + 3 + reach, bz * 4 + 3 + reach
     m = 0
     for a in range(-span, span + 1):
         for b in range(-span, span + 1):
@@ -349,11 +357,9 @@ def _gather(
                     continue
                 for local in range(64):
                     slot = block_cells[index, local]
-                    if slot < 0:
+                    if slot < 0 or not _within(a, b, c, local, reach):
                         continue
                     x, y, z = (bx + a) * 4 + (local >> 4), (by + b) * 4 + ((local >> 2) & 3), (bz + c) * 4 + (local & 3)
-                    if x < lo_x or x > hi_x or y < lo_y or y > hi_y or z < lo_z or z > hi_z:
-                        continue
                     w = w_sum[slot]
                     mx, my, mz = s1[slot, 0] / w, s1[slot, 1] / w, s1[slot, 2] / w
                     ex = mx - (x - _OFFSET + 0.5) * voxel

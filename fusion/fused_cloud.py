@@ -42,7 +42,7 @@ from fusion.poses import check_rigid
 
 FloatArray = NDArray[np.float64]
 REFERENCE_VARIANCE = 1e-6  # (1 mm)^2: an observation with 1 mm sigma on each axis has fidelity 1
-DEFAULT_KERNEL_VOXELS = 1.0  # the default kernel sigma, in cells (see docs/BENCHMARKS.md, issue 16)
+DEFAULT_KERNEL_VOXELS = 1.5  # the default kernel sigma, in cells (measured: docs/BENCHMARKS.md, issue 16)
 MAX_REACH = 8
 _SYM_I = np.array(_cells.SYM_I)
 _SYM_J = np.array(_cells.SYM_J)
