@@ -89,8 +89,10 @@ class ScanSession:
         fidelity: bool = True,
         points_options: dict[str, Any] | None = None,
         registration_options: dict[str, Any] | None = None,
+        kernel_sigma_cells: float | None = None,
     ) -> None:
-        self.cloud = FusedCloud(voxel_size, fidelity=fidelity)
+        sigma = None if kernel_sigma_cells is None else kernel_sigma_cells * voxel_size  # None: FusedCloud's default
+        self.cloud = FusedCloud(voxel_size, kernel_sigma_m=sigma, fidelity=fidelity)
         self.points_options = {"fit_radius_px": FIT_RADIUS_PX if fidelity else None, **(points_options or {})}
         self.registration_options = dict(registration_options or {})
         self.summary = SessionSummary()

@@ -57,7 +57,12 @@ def run(args: argparse.Namespace) -> int:
             frames = itertools.islice(frames, args.frames)
             total = min(total, args.frames) if total else args.frames
         fidelity = settings.fusion.fidelity and not args.no_fidelity
-        session = ScanSession(voxel_size=voxel, fidelity=fidelity, points_options=points_options(settings))
+        session = ScanSession(
+            voxel_size=voxel,
+            fidelity=fidelity,
+            points_options=points_options(settings),
+            kernel_sigma_cells=settings.fusion.kernel_sigma_cells,
+        )
         sys.stdout.write(f"{NAME}: {kind} {source} -> {out}/ ({voxel * 100:g} cm cells)\n")
         with Progress(NAME, total=total) as progress:
             summary = replay(frames, session, progress=lambda outcome: progress.step(accepted=outcome.accepted))
