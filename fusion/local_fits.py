@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from fusion._linalg import smallest_eigenpairs
+from fusion._neighbours import kth_neighbour_distance, weighted_covariances
 from fusion._validation import as_covariances, as_points, as_positive_float, as_positive_int
 
 FloatArray = NDArray[np.float64]
@@ -129,7 +130,7 @@ def scale_space(
 ) -> list[LocalFits]:
     """The scale-space of Section 5: local fits of the same points for several global scales sigma.
 
-    The spacing eta_i and the KD-tree are computed once and shared by all scales. Evaluate the maps of
+    The spacing eta_i is computed once and shared by all scales. Evaluate the maps of
     each returned :class:`LocalFits` with :func:`fusion.likelihood_map` / :func:`fusion.confidence_map`.
 
     Parameters
@@ -149,9 +150,8 @@ def scale_space(
         raise ValueError("scales must contain at least one scale")
     cutoff = as_positive_float(cutoff, name="cutoff")
     noise = None if covariances is None else as_covariances(covariances, count=len(pts), dim=pts.shape[1])
-    tree = cKDTree(pts)
-    spacing = estimate_spacing(pts, k=k, tree=tree)
-    return [_fit(pts, tree, spacing, scale=s, k=k, noise=noise, cutoff=cutoff) for s in scale_values]
+    spacing = estimate_spacing(pts, k=k)
+    return [_fit(pts, spacing, scale=s, k=k, noise=noise, cutoff=cutoff) for s in scale_values]
 
 
 def estimate_spacing(points: FloatArray, *, k: int, tree: cKDTree | None = None) -> FloatArray:
@@ -162,9 +162,11 @@ def estimate_spacing(points: FloatArray, *, k: int, tree: cKDTree | None = None)
     that area: eta_i = (|B^{d-1}| r_i^{d-1} / k)^(1 / (d-1)). In 3D eta_i = r_i sqrt(pi / k); for curves in
     2D eta_i = 2 r_i / k, the mean gap between samples. Returns (N,) spacings; 0 where k others coincide.
     """
-    tree = cKDTree(points) if tree is None else tree
-    dist, _ = tree.query(points, k=k + 1, workers=-1)
-    radius = dist[:, k]
+    if tree is None:
+        radius = kth_neighbour_distance(points, k=k)
+    else:  # spacing of other points (``points``) among the tree's samples
+        dist, _ = tree.query(points, k=k + 1, workers=-1)
+        radius = dist[:, k]
     m = points.shape[1] - 1
     ball = math.pi ** (m / 2) / math.gamma(m / 2 + 1)
     spacing: FloatArray = (ball / k) ** (1.0 / m) * radius
@@ -180,7 +182,6 @@ def _expected_support(dim: int, scale: float, cutoff: float) -> int:
 
 def _fit(
     pts: FloatArray,
-    tree: cKDTree,
     spacing: FloatArray,
     *,
     scale: float,
@@ -188,18 +189,9 @@ def _fit(
     noise: FloatArray | None,
     cutoff: float,
 ) -> LocalFits:
-    n, d = pts.shape
+    d = pts.shape[1]
     sigma = scale * spacing
-    radius = cutoff * sigma
-    cov = np.zeros((n, d, d))
-    noise_trace = None if noise is None else np.trace(noise, axis1=1, axis2=2)
-    # Twice the neighbours expected on a surface: few rows need the second, larger query.
-    first_k = min(n, max(k + 1, 2 * _expected_support(d, scale, cutoff)))
-    # Chunks of similar radius let each KD-tree query prune at a tight distance bound.
-    by_radius = np.argsort(radius, kind="stable")
-    for start in range(0, n, _CHUNK_ROWS):
-        rows = by_radius[start : start + _CHUNK_ROWS]
-        _accumulate_chunk(pts, tree, rows, sigma, radius, noise, noise_trace, first_k, out=cov)
+    cov = weighted_covariances(pts, sigma, cutoff * sigma, noise)
     lam_min, normals, trace, degenerate = smallest_eigenpairs(cov)
     with np.errstate(invalid="ignore", divide="ignore"):
         variation = np.where(trace > 0, lam_min / trace, 1.0 / d)
@@ -232,75 +224,10 @@ def _accumulate_chunk(
     *,
     out: FloatArray,
 ) -> None:
-    """Write C_i (or C-bar^xi_i) of ``rows`` into ``out``; re-query with twice the neighbours wherever
-    the k-nearest list did not reach the cutoff radius, so truncation is by radius, never by count."""
-    n = len(pts)
-    columns = np.ascontiguousarray(pts.T)
-    kq = first_k
-    pending = rows
-    while len(pending):
-        bound = float(radius[pending].max()) * (1 + 1e-12)
-        dist, idx = tree.query(pts[pending], k=kq, distance_upper_bound=bound, workers=-1)
-        if kq == 1:
-            dist, idx = dist[:, None], idx[:, None]
-        if kq < n:
-            short = dist[:, -1] <= radius[pending]
-        else:
-            short = np.zeros(len(pending), dtype=bool)
-        done = ~short
-        if done.any():
-            out[pending[done]] = _weighted_covariance(
-                pts, columns, pending[done], dist[done], idx[done], sigma, radius, noise, noise_trace
-            )
-        pending = pending[short]
-        kq = min(n, 2 * kq)
+    """Write C_i (or C-bar^xi_i) of ``rows`` into ``out`` (truncated at ``radius``, never by count).
 
-
-def _weighted_covariance(
-    pts: FloatArray,
-    columns: FloatArray,
-    rows: NDArray[np.intp],
-    dist: FloatArray,
-    idx: NDArray[np.intp],
-    sigma: FloatArray,
-    radius: FloatArray,
-    noise: FloatArray | None,
-    noise_trace: FloatArray | None,
-) -> FloatArray:
-    """sum_j w_ij p_ij p_ij^T over the given neighbour lists (Eq. 3), plus the noise terms of Eq. 8.
-
-    The (rows, K) neighbour lists are flattened to the pairs inside the cutoff, so the work is the number
-    of pairs however unevenly they are spread over the rows; every row has at least itself.
+    Kept for :mod:`fusion.resampling`; ``tree``, ``noise_trace`` and ``first_k`` are no longer needed.
     """
-    n_rows, d = len(rows), pts.shape[1]
-    pts_t = columns
-    owner, col = np.nonzero(dist <= radius[rows, None])  # row-major: pairs grouped by row
-    starts = np.searchsorted(owner, np.arange(n_rows))
-    centre = rows[owner]
-    other = idx[owner, col]
-    d2 = dist[owner, col] ** 2
-    sig2 = sigma[centre] ** 2
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        if noise is None or noise_trace is None:
-            w = np.where(sig2 > 0, np.exp(-d2 / sig2), 0.0)
-        else:
-            eff = d2 + noise_trace[centre] + noise_trace[other]
-            w = np.where((sig2 > 0) & (other != centre), np.exp(-eff / sig2), 0.0)
-    # Coordinate by coordinate: gathering from (N,) columns is about twice as fast as from (N, d) rows.
-    diff = [pts_t[a][centre] - pts_t[a][other] for a in range(d)]
-    weighted = [w * diff_a for diff_a in diff]
-    upper = [(a, b) for a in range(d) for b in range(a, d)]
-    terms = np.empty((len(w), len(upper)))
-    for t, (a, b) in enumerate(upper):
-        np.multiply(weighted[a], diff[b], out=terms[:, t])
-    sums = np.add.reduceat(terms, starts, axis=0)
-    cov = np.empty((n_rows, d, d))
-    for t, (a, b) in enumerate(upper):
-        cov[:, a, b] = sums[:, t]
-        cov[:, b, a] = sums[:, t]
-    if noise is not None:
-        wsum = np.add.reduceat(w, starts)
-        cov += noise[rows] * wsum[:, None, None]
-        neighbour_noise = noise[other].reshape(len(w), d * d) * w[:, None]
-        cov += np.add.reduceat(neighbour_noise, starts, axis=0).reshape(n_rows, d, d)
-    return cov
+    query = np.zeros(len(pts), dtype=bool)
+    query[rows] = True
+    weighted_covariances(pts, sigma, radius, noise, query=query, out=out)
