@@ -1,14 +1,17 @@
 """Batched eigen-analysis of small symmetric positive semi-definite matrices.
 
 ``numpy.linalg.eigh`` on a stack of 3x3 matrices costs about 1 us per matrix; the closed forms below
-(Smith 1961 for 3x3, the quadratic formula for 2x2) are several times faster and accurate to a few ulps
+(Smith 1961 for 3x3, compiled, and the quadratic formula for 2x2) are several times faster and accurate to a few ulps
 of the largest eigenvalue, which is all the variation ``lambda_min / trace`` needs. Other dimensions,
 and the rare matrices whose smallest eigenvalue is not simple, go through ``eigh``.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit, prange
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -78,39 +81,46 @@ def _smallest_2x2(cov: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 
 def _smallest_3x3(cov: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    a, d, f = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
-    b, c, e = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
-    q = (a + d + f) / 3.0
-    off = b * b + c * c + e * e
-    p2 = (a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2.0 * off
-    p = np.sqrt(p2 / 6.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        inv_p = np.where(p > 0, 1.0 / p, 0.0)
-    ba, bd, bf = (a - q) * inv_p, (d - q) * inv_p, (f - q) * inv_p
-    bb, bc, be = b * inv_p, c * inv_p, e * inv_p
-    half_det = 0.5 * (ba * (bd * bf - be * be) - bb * (bb * bf - be * bc) + bc * (bb * be - bd * bc))
-    phi = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
-    lam_max = q + 2.0 * p * np.cos(phi)
-    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    lam_mid = 3.0 * q - lam_max - lam_min
-    # The eigenvector of lambda_min is orthogonal to the rows of (C - lambda_min I): the cross product
-    # of two of its rows, choosing the pair with the largest cross product for conditioning.
-    a0, d0, f0 = a - lam_min, d - lam_min, f - lam_min
-    # rows: r0 = (a0, b, c), r1 = (b, d0, e), r2 = (c, e, f0)
-    x01, y01, z01 = b * e - c * d0, c * b - a0 * e, a0 * d0 - b * b
-    x02, y02, z02 = b * f0 - c * e, c * c - a0 * f0, a0 * e - b * c
-    x12, y12, z12 = d0 * f0 - e * e, e * c - b * f0, b * e - d0 * c
-    n01 = x01 * x01 + y01 * y01 + z01 * z01
-    n02 = x02 * x02 + y02 * y02 + z02 * z02
-    n12 = x12 * x12 + y12 * y12 + z12 * z12
-    use02 = n02 > n01
-    x, y, z, n = np.where(use02, x02, x01), np.where(use02, y02, y01), np.where(use02, z02, z01), np.maximum(n01, n02)
-    use12 = n12 > n
-    x, y, z, n = np.where(use12, x12, x), np.where(use12, y12, y), np.where(use12, z12, z), np.maximum(n, n12)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        inv_norm = 1.0 / np.sqrt(n)
-        vec = np.stack([x * inv_norm, y * inv_norm, z * inv_norm], axis=1)
+    n = cov.shape[0]
+    lam_min, lam_mid, vec = np.empty(n), np.empty(n), np.empty((n, 3))
+    _smallest_3x3_rows(np.ascontiguousarray(cov), lam_min, lam_mid, vec)
     return lam_min, lam_mid, vec
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _smallest_3x3_rows(cov: FloatArray, lam_min: FloatArray, lam_mid: FloatArray, vec: FloatArray) -> None:
+    """Smith's trigonometric eigenvalues of each 3x3 matrix and the unit eigenvector of the smallest."""
+    for i in prange(cov.shape[0]):
+        a, d, f = cov[i, 0, 0], cov[i, 1, 1], cov[i, 2, 2]
+        b, c, e = cov[i, 0, 1], cov[i, 0, 2], cov[i, 1, 2]
+        q = (a + d + f) / 3.0
+        off = b * b + c * c + e * e
+        p2 = (a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2.0 * off
+        p = math.sqrt(p2 / 6.0)
+        inv_p = 1.0 / p if p > 0 else 0.0
+        ba, bd, bf = (a - q) * inv_p, (d - q) * inv_p, (f - q) * inv_p
+        bb, bc, be = b * inv_p, c * inv_p, e * inv_p
+        half_det = 0.5 * (ba * (bd * bf - be * be) - bb * (bb * bf - be * bc) + bc * (bb * be - bd * bc))
+        phi = math.acos(min(max(half_det, -1.0), 1.0)) / 3.0
+        lam_max = q + 2.0 * p * math.cos(phi)
+        low = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+        lam_min[i] = low
+        lam_mid[i] = 3.0 * q - lam_max - low
+        # The eigenvector of lambda_min is orthogonal to the rows of (C - lambda_min I): the cross product
+        # of two of its rows, choosing the pair with the largest cross product for conditioning.
+        a0, d0, f0 = a - low, d - low, f - low
+        x, y, z = b * e - c * d0, c * b - a0 * e, a0 * d0 - b * b
+        norm = x * x + y * y + z * z
+        x02, y02, z02 = b * f0 - c * e, c * c - a0 * f0, a0 * e - b * c
+        n02 = x02 * x02 + y02 * y02 + z02 * z02
+        if n02 > norm:
+            x, y, z, norm = x02, y02, z02, n02
+        x12, y12, z12 = d0 * f0 - e * e, e * c - b * f0, b * e - d0 * c
+        n12 = x12 * x12 + y12 * y12 + z12 * z12
+        if n12 > norm:
+            x, y, z, norm = x12, y12, z12, n12
+        inv_norm = 1.0 / math.sqrt(norm) if norm > 0 else math.nan
+        vec[i, 0], vec[i, 1], vec[i, 2] = x * inv_norm, y * inv_norm, z * inv_norm
 
 
 def _canonical_sign(vec: FloatArray) -> FloatArray:

@@ -29,6 +29,8 @@ IntArray = NDArray[np.int64]
 _CELL_OVER_RADIUS = 0.5
 # Levels with fewer of the points than this share are searched in the nearest larger level's grid.
 _MIN_LEVEL_SHARE = 0.03
+# First k-NN cell size over the k-th neighbour distance of N points spread evenly over a square of the box.
+_KNN_FIRST_CELL = 1.0
 # At most 2^20 cells per grid axis, so that (2^20 + 1)^3 linear keys fit an int64.
 _MAX_CELLS_PER_AXIS = 1 << 20
 # Cells handed to one parallel task: small enough to balance two to sixteen threads.
@@ -474,7 +476,7 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int) -> FloatArray:
     dist = np.zeros(n)
     if extent == 0:
         return dist
-    h = max(extent * math.sqrt((k + 1) / (math.pi * n)), extent / _MAX_CELLS_PER_AXIS)
+    h = max(_KNN_FIRST_CELL * extent * math.sqrt((k + 1) / (math.pi * n)), extent / _MAX_CELLS_PER_AXIS)
     pending = np.ones(n, np.bool_)
     slack = 1e-12 * float(np.abs(pts).max())
     while pending.any():
@@ -498,7 +500,8 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int) -> FloatArray:
             done,
         )
         pending &= ~done
-        h *= 2.0
+        # Few points left: a much coarser grid finishes them at once (each grid costs a sort of all N).
+        h *= 2.0 if pending.sum() > n // 100 else 8.0
     return dist
 
 
@@ -526,6 +529,8 @@ def _kth_distances(
     n_tasks = (n_cells + _CELLS_PER_TASK - 1) // _CELLS_PER_TASK
     for task in prange(n_tasks):
         best = np.empty(k + 1)
+        near_d2 = np.empty(0)
+        guess = np.inf
         cell = np.zeros(3, np.int64)
         first_cell = np.zeros(3, np.int64)
         last_cell = np.zeros(3, np.int64)
@@ -545,22 +550,20 @@ def _kth_distances(
             for p in range(3):
                 first_cell[p] = max(cell[p] - 1, 0)
                 last_cell[p] = min(cell[p] + 1, shape[p] - 1)
-            m, _ = _row_ranges(first_cell, last_cell, shape, cell_keys, cell_starts, row_starts, ranges)
+            m, total = _row_ranges(first_cell, last_cell, shape, cell_keys, cell_starts, row_starts, ranges)
+            if near_d2.shape[0] < total:
+                near_d2 = np.empty(total)
             for s in range(begin, end):
                 if not query[s]:
                     continue
-                best[:] = np.inf
-                for t in range(m):
-                    for j in range(ranges[2 * t], ranges[2 * t + 1]):
-                        d2 = 0.0
-                        for a in range(d):
-                            d2 += (spts[s, a] - spts[j, a]) ** 2
-                        if d2 < best[k]:
-                            q = k
-                            while q > 0 and best[q - 1] > d2:
-                                best[q] = best[q - 1]
-                                q -= 1
-                            best[q] = d2
+                # Collect the candidates within 1.25 times the last point's k-th distance, branch-free (the
+                # neighbour's is a good guess); where fewer than k + 1 fall inside, take them all.
+                bound = guess * guess * 1.5625
+                count = _squared_distances_within(spts, s, ranges, m, bound, near_d2)
+                if count <= k:
+                    count = _squared_distances_within(spts, s, ranges, m, np.inf, near_d2)
+                kth2 = _kth_smallest(near_d2, count, k, best)
+                guess = math.sqrt(kth2)
                 # Distance from the point to the outside of the ring (infinite where the grid ends).
                 margin = np.inf
                 for p in range(3):
@@ -571,8 +574,42 @@ def _kth_distances(
                         margin = min(margin, spts[s, a] - (origin[a] + first_cell[p] * h))
                     if last_cell[p] < shape[p] - 1:
                         margin = min(margin, origin[a] + (last_cell[p] + 1) * h - spts[s, a])
-                kth = math.sqrt(best[k])
+                kth = guess
                 if kth <= margin - slack:
                     i = order[s]
                     dist[i] = kth
                     done[i] = True
+
+
+@njit(cache=True, inline="always")
+def _squared_distances_within(
+    spts: FloatArray, s: int, ranges: IntArray, m: int, bound: float, near_d2: FloatArray
+) -> int:
+    """Squared distances from point s to the points of the ranges that are <= bound, into near_d2."""
+    d = spts.shape[1]
+    x, y, z = spts[s, 0], spts[s, 1], spts[s, 2]
+    count = 0
+    for t in range(m):
+        for j in range(ranges[2 * t], ranges[2 * t + 1]):
+            dx, dy, dz = x - spts[j, 0], y - spts[j, 1], z - spts[j, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            for a in range(3, d):
+                d2 += (spts[s, a] - spts[j, a]) ** 2
+            near_d2[count] = d2
+            count += d2 <= bound
+    return count
+
+
+@njit(cache=True, inline="always")
+def _kth_smallest(values: FloatArray, count: int, k: int, best: FloatArray) -> float:
+    """The (k+1)-th smallest of values[:count] (count > k), by insertion into best (k + 1,)."""
+    best[:] = np.inf
+    for t in range(count):
+        v = values[t]
+        if v < best[k]:
+            q = k
+            while q > 0 and best[q - 1] > v:
+                best[q] = best[q - 1]
+                q -= 1
+            best[q] = v
+    return float(best[k])
