@@ -30,7 +30,7 @@ _CELL_OVER_RADIUS = 0.5
 # Levels with fewer of the points than this share are searched in the nearest larger level's grid.
 _MIN_LEVEL_SHARE = 0.03
 # First k-NN cell size over the k-th neighbour distance of N points spread evenly over a square of the box.
-_KNN_FIRST_CELL = 1.0
+_KNN_FIRST_CELL = 1.4
 # At most 2^20 cells per grid axis, so that (2^20 + 1)^3 linear keys fit an int64.
 _MAX_CELLS_PER_AXIS = 1 << 20
 # Cells handed to one parallel task: small enough to balance two to sixteen threads.
@@ -46,20 +46,18 @@ class Grid:
     where that table is small enough (at most 16 N + 1024 rows), else empty and rows are binary-searched.
     """
 
-    def __init__(self, pts: FloatArray, *, origin: FloatArray, h: float) -> None:
-        n, d = pts.shape
-        axes = min(d, 3)
-        extent = np.zeros(3)
-        extent[:axes] = pts[:, :axes].max(axis=0) - origin[:axes] if n else 0.0
+    def __init__(self, pts: FloatArray, *, bounds: tuple[FloatArray, FloatArray], h: float) -> None:
+        n = pts.shape[0]
+        axes = min(pts.shape[1], 3)
+        extent = bounds[1] - bounds[0]
         self.h = h
-        self.origin = np.zeros(3)
-        self.origin[:axes] = origin[:axes]
+        self.origin = bounds[0]
         self.axis_order = np.argsort(-extent, kind="stable").astype(np.int64)  # fast, mid, slow
         self.shape = (np.floor(extent[self.axis_order] / h).astype(np.int64) + 1) * (self.axis_order < axes) + (
             self.axis_order >= axes
         )
         keys = _cell_keys(pts, self.origin, h, self.axis_order, self.shape)
-        self.order: IntArray = np.argsort(keys, kind="stable")
+        self.order: IntArray = np.argsort(keys)
         sorted_keys = keys[self.order]
         first = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]) if n else np.zeros(0, np.int64)
         self.cell_keys: IntArray = sorted_keys[first]
@@ -72,9 +70,29 @@ class Grid:
             self.row_starts = np.zeros(0, np.int64)
 
 
-def grid_origin(pts: FloatArray) -> FloatArray:
-    """Lower corner of the bounding box of the first min(d, 3) coordinates, (min(d, 3),)."""
-    return np.asarray(pts[:, : min(pts.shape[1], 3)].min(axis=0))
+def bounding_box(pts: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    """Lower and upper corners (3,) of the first min(d, 3) coordinates (0 beyond d) and max |coordinate|."""
+    lower, upper = np.zeros(3), np.zeros(3)
+    absmax = _bounds(pts, lower, upper)
+    return lower, upper, absmax
+
+
+@njit(cache=True, nogil=True)
+def _bounds(pts: FloatArray, lower: FloatArray, upper: FloatArray) -> float:
+    n, d = pts.shape
+    axes = min(d, 3)
+    absmax = 0.0
+    for a in range(axes):
+        lower[a] = pts[0, a]
+        upper[a] = pts[0, a]
+    for i in range(n):
+        for a in range(d):
+            v = pts[i, a]
+            absmax = max(absmax, abs(v))
+            if a < axes:
+                lower[a] = min(lower[a], v)
+                upper[a] = max(upper[a], v)
+    return absmax
 
 
 def weighted_covariances(
@@ -108,15 +126,15 @@ def weighted_covariances(
         active &= query
     if not active.any():
         return out
-    origin = grid_origin(pts)
-    extent = float((pts[:, : min(d, 3)].max(axis=0) - origin).max())
+    lower, upper, absmax = bounding_box(pts)
+    extent = float((upper - lower).max())
     level, sizes = _grid_levels(radius, active, extent)
     noise_trace = np.zeros(n) if noise is None else np.ascontiguousarray(np.trace(noise, axis1=1, axis2=2))
     noise_rows = np.zeros((1, d, d)) if noise is None else noise
     # Rounding slack of the box test: coordinates differ from their cell bounds by a few ulps.
-    slack = 1e-12 * float(np.abs(pts).max()) + 1e-9 * float(radius.max())
+    slack = 1e-12 * absmax + 1e-9 * float(radius.max())
     for value, h in sizes.items():
-        grid = Grid(pts, origin=origin, h=h)
+        grid = Grid(pts, bounds=(lower, upper), h=h)
         order = grid.order
         _accumulate(
             np.ascontiguousarray(pts[order]),
@@ -471,16 +489,17 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int) -> FloatArray:
     if d == 2:
         pts = np.pad(pts, ((0, 0), (0, 1)))
         d = 3
-    origin = grid_origin(pts)
-    extent = float((pts[:, :3].max(axis=0) - origin).max())
+    lower, upper, absmax = bounding_box(pts)
+    extent = float((upper - lower).max())
     dist = np.zeros(n)
     if extent == 0:
         return dist
     h = max(_KNN_FIRST_CELL * extent * math.sqrt((k + 1) / (math.pi * n)), extent / _MAX_CELLS_PER_AXIS)
     pending = np.ones(n, np.bool_)
-    slack = 1e-12 * float(np.abs(pts).max())
-    while pending.any():
-        grid = Grid(pts, origin=origin, h=h)
+    slack = 1e-12 * absmax
+    left = n
+    while left:
+        grid = Grid(pts, bounds=(lower, upper), h=h)
         order = grid.order
         done = np.zeros(n, np.bool_)
         _kth_distances(
@@ -500,8 +519,9 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int) -> FloatArray:
             done,
         )
         pending &= ~done
+        left = int(np.count_nonzero(pending))
         # Few points left: a much coarser grid finishes them at once (each grid costs a sort of all N).
-        h *= 2.0 if pending.sum() > n // 100 else 8.0
+        h *= 2.0 if left > n // 100 else 8.0
     return dist
 
 

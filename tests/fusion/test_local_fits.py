@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,3 +159,71 @@ def test_localfits_memory_is_under_300_bytes_per_point(rng: np.random.Generator)
     assert fusion.analyze(pts).nbytes / 2000 <= 300
     omega = np.broadcast_to(np.eye(3) * 1e-4, (2000, 3, 3))
     assert fusion.analyze(pts, covariances=omega).nbytes / 2000 <= 300
+
+
+def _truncated_eq3(pts: np.ndarray, sigma: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Eq. 3 summed literally over every j with |p_i - p_j| <= r_i (the truncation analyze promises)."""
+    diff = pts[:, None, :] - pts[None, :, :]
+    dist = np.sqrt((diff**2).sum(-1))
+    w = np.where(dist <= radius[:, None], np.exp(-(dist**2) / sigma[:, None] ** 2), 0.0)
+    return np.einsum("ij,ija,ijb->iab", w, diff, diff)
+
+
+def _relative_error(a: np.ndarray, b: np.ndarray) -> float:
+    return float((np.abs(a - b).max(axis=(1, 2)) / np.abs(b).max(axis=(1, 2))).max())
+
+
+@pytest.mark.shared_data
+def test_compiled_pass_equals_literal_eq3_on_a_real_7scenes_frame(shared_data: Path) -> None:
+    from ingest import frame_to_points, open_source
+
+    frame = next(iter(open_source("dataset", path=shared_data / "7scenes-redkitchen-subset")))
+    cloud = frame_to_points(frame).points
+    pts = cloud[np.random.default_rng(3).choice(len(cloud), 2500, replace=False)]
+    fits = fusion.analyze(pts, scale=1.0, k=8, cutoff=9.0)
+    cov, sigma = reference_covariances(pts, scale=1.0, k=8)
+    assert np.allclose(fits.spacing, reference_spacing(pts, k=8), rtol=1e-12)
+    assert _relative_error(fits.C, cov) < 1e-9
+    assert np.allclose(fits.variation, reference_variation(cov), atol=1e-9)
+    # at the default cutoff the sum stops at 3 sigma_i, exactly where the literal truncated sum stops
+    default = fusion.analyze(pts, scale=1.0, k=8)
+    assert _relative_error(default.C, _truncated_eq3(pts, sigma, 3.0 * sigma)) < 1e-9
+
+
+def test_compiled_pass_equals_literal_eq3_on_a_noisy_2d_curve(rng: np.random.Generator) -> None:
+    pts = circle(700, rng) + rng.normal(scale=0.01, size=(700, 2))
+    for scale, cutoff in ((1.0, 9.0), (2.5, 9.0), (1.5, 3.0)):
+        fits = fusion.analyze(pts, scale=scale, k=8, cutoff=cutoff)
+        cov, sigma = reference_covariances(pts, scale=scale, k=8)
+        expected = cov if cutoff == 9.0 else _truncated_eq3(pts, sigma, cutoff * sigma)
+        assert _relative_error(fits.C, expected) < 1e-9
+
+
+def test_compiled_pass_equals_literal_eq8_on_a_noisy_3d_set(rng: np.random.Generator) -> None:
+    pts = np.c_[rng.random((1500, 2)), 0.05 * np.sin(6 * rng.random(1500))] + rng.normal(scale=0.003, size=(1500, 3))
+    a = rng.normal(size=(1500, 3, 3)) * 0.004
+    omega = a @ a.transpose(0, 2, 1)
+    fits = fusion.analyze(pts, scale=1.5, k=8, covariances=omega, cutoff=9.0)
+    cov, _ = reference_covariances(pts, scale=1.5, k=8, covariances=omega)
+    assert _relative_error(fits.C, cov) < 1e-9
+
+
+def test_compiled_pass_is_exact_where_spacing_varies_by_orders_of_magnitude(rng: np.random.Generator) -> None:
+    """Spacing from 1e-4 to 1 in one cloud (dense patches inside a sparse plane): every grid level is used."""
+    patches = [c + s * rng.random((300, 3)) * [1, 1, 0.01] for c, s in ((0.0, 1e-2), (3.0, 1e-1), (6.0, 1.0))]
+    sparse = np.c_[10 * rng.random((400, 2)), np.zeros(400)]
+    pts = np.vstack([*patches, sparse])
+    fits = fusion.analyze(pts, scale=1.2, k=6)
+    assert fits.spacing.max() / fits.spacing.min() > 100
+    cov, sigma = reference_covariances(pts, scale=1.2, k=6)
+    assert np.allclose(fits.spacing, reference_spacing(pts, k=6), rtol=1e-12)
+    assert _relative_error(fits.C, _truncated_eq3(pts, sigma, 3.0 * sigma)) < 1e-9
+    wide = fusion.analyze(pts, scale=1.2, k=6, cutoff=12.0)
+    assert _relative_error(wide.C, cov) < 1e-9
+
+
+def test_compiled_pass_handles_higher_dimensions(rng: np.random.Generator) -> None:
+    pts = rng.normal(size=(400, 4)) * [1.0, 1.0, 1.0, 0.1]
+    fits = fusion.analyze(pts, scale=1.5, k=6, cutoff=9.0)
+    cov, _ = reference_covariances(pts, scale=1.5, k=6)
+    assert _relative_error(fits.C, cov) < 1e-9
