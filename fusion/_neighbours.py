@@ -188,17 +188,15 @@ def _cell_keys(pts: FloatArray, origin: FloatArray, h: float, axis_order: IntArr
         key = np.int64(0)
         for p in range(2, -1, -1):
             a = axis_order[p]
-            cell = np.int64(0)
-            if a < d:
-                cell = _cell_index(pts[i, a], origin[a], h, shape[p])
+            cell = _cell_index(pts[i, a], origin[a], h, shape[p]) if a < d else 0
             key = key * shape[p] + cell
         keys[i] = key
     return keys
 
 
 @njit(cache=True, inline="always")
-def _cell_index(value: float, origin: float, h: float, cells: np.int64) -> np.int64:
-    return min(max(np.int64(math.floor((value - origin) / h)), 0), cells - 1)
+def _cell_index(value: float, origin: float, h: float, cells: int) -> int:
+    return min(max(math.floor((value - origin) / h), 0), int(cells) - 1)
 
 
 @njit(cache=True, inline="always")
@@ -214,7 +212,7 @@ def _first_cell_at_least(cell_keys: IntArray, row_starts: IntArray, row: np.int6
             lo = mid + 1
         else:
             hi = mid
-    return lo
+    return int(lo)
 
 
 @njit(cache=True, inline="always")
