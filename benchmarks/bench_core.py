@@ -2,8 +2,9 @@
 
     .venv/bin/python benchmarks/bench_core.py [--repeats 5] [--shared ../shared/data]
 
-Times fusion.analyze against Open3D's PointCloud.estimate_covariances (kNN 30) on the same points,
-the literal O(N^2) reference at small N, and both maps on a 256x256 plane slice of a 1M-point cloud.
+Times fusion.analyze against Open3D's PointCloud.estimate_covariances (kNN 30) on the same points (run
+alternately, so that a change of load hits both), the literal O(N^2) reference at small N, and both maps
+on a 256x256 plane slice of a 1M-point cloud. --heading names the printed section.
 Prints a Markdown report (medians of the repeats) for docs/BENCHMARKS.md.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -46,6 +48,15 @@ def median_time(fn: Callable[[], object], repeats: int) -> float:
     return statistics.median(times)
 
 
+def paired_median_times(first: Callable[[], object], second: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Median times of two functions run alternately, so that a change of load hits both alike."""
+    a, b = [], []
+    for _ in range(repeats):
+        a.append(median_time(first, 1))
+        b.append(median_time(second, 1))
+    return statistics.median(a), statistics.median(b)
+
+
 def open3d_covariances(points: FloatArray) -> None:
     import open3d as o3d
 
@@ -57,7 +68,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data")
+    parser.add_argument("--heading", default="Uncertainty core (issue 2)", help="title of the printed section")
     args = parser.parse_args()
+    load_before = os.getloadavg()
     folder = args.shared / SCENE
     if not folder.is_dir():
         raise SystemExit(f"bench_core: needs the real 7-Scenes frames at {folder} (../shared/data)")
@@ -66,13 +79,15 @@ def main() -> None:
     frames = sorted(int(p.name[6:12]) for p in folder.glob("frame-*.depth.png"))
     pool = np.vstack([load_frame_points(folder, i) for i in frames[::10][:5]])
     rng = np.random.default_rng(0)
+    fusion.analyze(pool[:5000])  # loads the compiled kernels (numba's cache) before any timing
     rows = []
     per_point = {}
     for n in (10_000, 100_000, 256_000, 1_000_000):
         pts = pool[np.sort(rng.choice(len(pool), n, replace=False))] if n < len(pool) else pool[:n]
         reps = args.repeats if n <= 256_000 else max(3, args.repeats // 2)
-        ours = median_time(lambda pts=pts: fusion.analyze(pts), reps)
-        theirs = median_time(lambda pts=pts: open3d_covariances(pts), reps)
+        ours, theirs = paired_median_times(
+            lambda pts=pts: fusion.analyze(pts), lambda pts=pts: open3d_covariances(pts), reps
+        )
         per_point[n] = ours / n
         rows.append(f"| {n:,} | {ours:.3f} | {theirs:.3f} | {ours / theirs:.2f} | {1e6 * ours / n:.2f} |")
     small = pool[rng.choice(len(pool), 2000, replace=False)]
@@ -91,8 +106,10 @@ def main() -> None:
     noisy_bytes = fusion.analyze(cloud[:100_000], covariances=omega[:100_000]).nbytes / 100_000
 
     growth = per_point[1_000_000] / per_point[100_000]
-    print(f"## Uncertainty core (issue 2) — {datetime.date.today().isoformat()}\n")
+    load_after = os.getloadavg()
+    print(f"## {args.heading} — {datetime.date.today().isoformat()}\n")
     print(f"Machine: {machine()}; Open3D {o3d.__version__}. Medians of {args.repeats} runs (3 at 1M).")
+    print(f"Load average (1 min) at start {load_before[0]:.2f}, at end {load_after[0]:.2f}.")
     print(f"Data: real 7-Scenes RedKitchen frames {frames[::10][:5]} back-projected to world frame, random subsets.\n")
     print("| points | fusion.analyze (s) | Open3D estimate_covariances kNN30 (s) | ratio ours/Open3D | us per point |")
     print("| --- | --- | --- | --- | --- |")
