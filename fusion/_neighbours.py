@@ -103,6 +103,7 @@ def weighted_covariances(
     *,
     query: NDArray[np.bool_] | None = None,
     out: FloatArray | None = None,
+    grids: dict[float, Grid] | None = None,
 ) -> FloatArray:
     """C_i = sum_{|p_ij| <= r_i} phi_ij p_ij p_ij^T (Eq. 3, phi of Eq. 11), or C-bar^xi_i of Eq. 8 with noise.
 
@@ -110,13 +111,15 @@ def weighted_covariances(
     With noise the weights are phi^xi_ij = exp(-(|p_ij|^2 + tr Omega_i + tr Omega_j) / sigma_i^2) (Eq. 7),
     the j = i term is left out, and Omega_i sum_j phi^xi_ij + sum_j phi^xi_ij Omega_j is added (Eq. 8).
     Points with sigma_i = 0 get C_i = 0. Only the rows where ``query`` (N,) is True are computed (all by
-    default); they are written into ``out`` (N, d, d) when given. Returns the (N, d, d) matrices.
+    default); they are written into ``out`` (N, d, d) when given. ``grids`` (cell size -> Grid of these
+    points) are reused and extended; their cell sizes fix the level ladder. Returns the (N, d, d) matrices.
     """
     n, d = pts.shape
     out = np.zeros((n, d, d)) if out is None else out
     if d == 2:  # a zero third coordinate changes no distance and no sum: use the 3D kernels
         padded_noise = None if noise is None else np.pad(noise, ((0, 0), (0, 1), (0, 1)))
-        padded = weighted_covariances(np.pad(pts, ((0, 0), (0, 1))), sigma, radius, padded_noise, query=query)
+        padded_pts = np.pad(pts, ((0, 0), (0, 1)))
+        padded = weighted_covariances(padded_pts, sigma, radius, padded_noise, query=query, grids=grids)
         rows = slice(None) if query is None else query
         out[rows] = padded[rows, :2, :2]
         return out
@@ -128,13 +131,16 @@ def weighted_covariances(
         return out
     lower, upper, absmax = bounding_box(pts)
     extent = float((upper - lower).max())
-    level, sizes = _grid_levels(radius, active, extent)
+    grids = {} if grids is None else grids
+    level, sizes = _grid_levels(radius, active, extent, min(grids) if grids else None)
     noise_trace = np.zeros(n) if noise is None else np.ascontiguousarray(np.trace(noise, axis1=1, axis2=2))
     noise_rows = np.zeros((1, d, d)) if noise is None else noise
     # Rounding slack of the box test: coordinates differ from their cell bounds by a few ulps.
     slack = 1e-12 * absmax + 1e-9 * float(radius.max())
     for value, h in sizes.items():
-        grid = Grid(pts, bounds=(lower, upper), h=h)
+        if h not in grids:
+            grids[h] = Grid(pts, bounds=(lower, upper), h=h)
+        grid = grids[h]
         order = grid.order
         _accumulate(
             np.ascontiguousarray(pts[order]),
@@ -158,14 +164,18 @@ def weighted_covariances(
     return out
 
 
-def _grid_levels(radius: FloatArray, active: NDArray[np.bool_], extent: float) -> tuple[IntArray, dict[int, float]]:
+def _grid_levels(
+    radius: FloatArray, active: NDArray[np.bool_], extent: float, base: float | None
+) -> tuple[IntArray, dict[int, float]]:
     """Grid level L of each point (-1 and no grid where inactive) and the cell size h_L of each level in use.
 
     h_L = base * 2^L (but at least extent / 2^20) with L the smallest level whose cells are at least
-    ``_CELL_OVER_RADIUS`` times the point's radius; base puts the median radius mid-band. A level holding
+    ``_CELL_OVER_RADIUS`` times the point's radius; base (when not given) puts the median radius mid-band,
+    a given base (the cell size of grids already built) lets levels reuse them. A level holding
     under ``_MIN_LEVEL_SHARE`` of the points joins the nearest larger one: each grid costs a sort of all N.
     """
-    base = _CELL_OVER_RADIUS * float(np.median(radius[active])) / math.sqrt(2.0)
+    if base is None:
+        base = _CELL_OVER_RADIUS * float(np.median(radius[active])) / math.sqrt(2.0)
     level = np.full(radius.shape[0], -1, np.int64)
     raw = np.ceil(np.log2(_CELL_OVER_RADIUS * radius[active] / base)).astype(np.int64)
     if extent > 0:
@@ -476,12 +486,14 @@ def _sums_nd(
             out[a, b] = acc[a, b] + wsum * snoise[s, a, b] if with_noise else acc[a, b]
 
 
-def kth_neighbour_distance(pts: FloatArray, *, k: int) -> FloatArray:
+def kth_neighbour_distance(pts: FloatArray, *, k: int, grids: dict[float, Grid] | None = None) -> FloatArray:
     """Distance from every point to its k-th nearest other point (the (k+1)-th counting itself), (N,).
 
     Needs N >= k + 1. Each point is searched in the ring of cells around its own; the result is final where
     the k-th distance does not exceed the distance to the ring's outer boundary, and the remaining points
     are searched again in a grid of twice the cell size (the first guesses the size from N and the box).
+    The grids built are added to ``grids`` (cell size -> Grid) when given, for :func:`weighted_covariances`
+    of the same points.
     """
     n, d = pts.shape
     if d == 2:
@@ -498,6 +510,8 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int) -> FloatArray:
     left = n
     while left:
         grid = Grid(pts, bounds=(lower, upper), h=h)
+        if grids is not None:
+            grids[h] = grid
         order = grid.order
         done = np.zeros(n, np.bool_)
         _kth_distances(

@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from fusion._linalg import smallest_eigenpairs
-from fusion._neighbours import kth_neighbour_distance, weighted_covariances
+from fusion._neighbours import Grid, kth_neighbour_distance, weighted_covariances
 from fusion._validation import as_covariances, as_points, as_positive_float, as_positive_int
 
 FloatArray = NDArray[np.float64]
@@ -150,8 +150,9 @@ def scale_space(
         raise ValueError("scales must contain at least one scale")
     cutoff = as_positive_float(cutoff, name="cutoff")
     noise = None if covariances is None else as_covariances(covariances, count=len(pts), dim=pts.shape[1])
-    spacing = estimate_spacing(pts, k=k)
-    return [_fit(pts, spacing, scale=s, k=k, noise=noise, cutoff=cutoff) for s in scale_values]
+    grids: dict[float, Grid] = {}  # built once, shared by the spacing and every scale
+    spacing = _spacing_from_kth(kth_neighbour_distance(pts, k=k, grids=grids), dim=pts.shape[1], k=k)
+    return [_fit(pts, spacing, scale=s, k=k, noise=noise, cutoff=cutoff, grids=grids) for s in scale_values]
 
 
 def estimate_spacing(points: FloatArray, *, k: int, tree: cKDTree | None = None) -> FloatArray:
@@ -167,7 +168,12 @@ def estimate_spacing(points: FloatArray, *, k: int, tree: cKDTree | None = None)
     else:  # spacing of other points (``points``) among the tree's samples
         dist, _ = tree.query(points, k=k + 1, workers=-1)
         radius = dist[:, k]
-    m = points.shape[1] - 1
+    return _spacing_from_kth(radius, dim=points.shape[1], k=k)
+
+
+def _spacing_from_kth(radius: FloatArray, *, dim: int, k: int) -> FloatArray:
+    """eta_i = (|B^{d-1}| r_i^{d-1} / k)^(1 / (d-1)) from the k-th neighbour distances r_i (N,)."""
+    m = dim - 1
     ball = math.pi ** (m / 2) / math.gamma(m / 2 + 1)
     spacing: FloatArray = (ball / k) ** (1.0 / m) * radius
     return spacing
@@ -188,10 +194,11 @@ def _fit(
     k: int,
     noise: FloatArray | None,
     cutoff: float,
+    grids: dict[float, Grid],
 ) -> LocalFits:
     d = pts.shape[1]
     sigma = scale * spacing
-    cov = weighted_covariances(pts, sigma, cutoff * sigma, noise)
+    cov = weighted_covariances(pts, sigma, cutoff * sigma, noise, grids=grids)
     lam_min, normals, trace, degenerate = smallest_eigenpairs(cov)
     with np.errstate(invalid="ignore", divide="ignore"):
         variation = np.where(trace > 0, lam_min / trace, 1.0 / d)
