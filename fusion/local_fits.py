@@ -5,8 +5,10 @@ C_i (Eq. 3) or, with per-point noise covariances Omega_i, its expectation C-bar^
 its eigenvalues the surface variation lambda_i = lambda_min / trace (Section 3.2) and the normal.
 
 Neighbourhoods are truncated at ``cutoff * sigma_i`` (3 by default: the Gaussian weight there is
-e^-9 ~ 1.2e-4 and the truncated share of the second moment about 0.1%) and found with a KD-tree in chunks,
-so time is O(N log N) and memory O(chunk); ``fusion.reference`` holds the literal O(N^2) equations.
+e^-9 ~ 1.2e-4 and the truncated share of the second moment about 0.1%), by radius, never by count. One
+compiled pass (``fusion._neighbours``) walks uniform grids of the points and accumulates each C_i without
+materialising neighbour pairs, so time is O(N log N) and memory O(N); ``fusion.reference`` holds the
+literal O(N^2) equations.
 """
 
 from __future__ import annotations
@@ -26,8 +28,6 @@ from fusion._validation import as_covariances, as_points, as_positive_float, as_
 FloatArray = NDArray[np.float64]
 
 DEFAULT_CUTOFF = 3.0  # neighbourhoods end at cutoff * h, where exp(-(d/h)^2) = e^-9 ~ 1.2e-4
-# Rows per neighbourhood chunk: bounds the (chunk, K, d) work arrays to a few tens of MB.
-_CHUNK_ROWS = 16384
 
 
 class PointRows:
