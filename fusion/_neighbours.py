@@ -24,6 +24,8 @@ numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]  # type: ign
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+# What the kernels need of a Grid: origin, h, axis_order, shape, cell_keys, cell_starts, row_starts.
+GridArrays = tuple[FloatArray, float, IntArray, IntArray, IntArray, IntArray, IntArray]
 
 # Cell size over kernel radius in each grid: h / r_i in [_CELL_OVER_RADIUS, 2 * _CELL_OVER_RADIUS).
 _CELL_OVER_RADIUS = 0.5
@@ -68,6 +70,10 @@ class Grid:
             self.row_starts: IntArray = np.r_[0, np.cumsum(per_row)].astype(np.int64)
         else:
             self.row_starts = np.zeros(0, np.int64)
+
+    def arrays(self) -> GridArrays:
+        """The grid as the compiled kernels take it."""
+        return self.origin, self.h, self.axis_order, self.shape, self.cell_keys, self.cell_starts, self.row_starts
 
 
 def bounding_box(pts: FloatArray) -> tuple[FloatArray, FloatArray, float]:
@@ -151,13 +157,7 @@ def weighted_covariances(
             np.ascontiguousarray(noise_trace[order]),
             np.ascontiguousarray(noise_rows[order]) if noise is not None else noise_rows,
             noise is not None,
-            grid.origin,
-            grid.h,
-            grid.axis_order,
-            grid.shape,
-            grid.cell_keys,
-            grid.cell_starts,
-            grid.row_starts,
+            grid.arrays(),
             slack,
             out,
         )
@@ -288,13 +288,7 @@ def _accumulate(
     strace: FloatArray,
     snoise: FloatArray,
     with_noise: bool,
-    origin: FloatArray,
-    h: float,
-    axis_order: IntArray,
-    shape: IntArray,
-    cell_keys: IntArray,
-    cell_starts: IntArray,
-    row_starts: IntArray,
+    grid: GridArrays,
     slack: float,
     out: FloatArray,
 ) -> None:
@@ -304,6 +298,7 @@ def _accumulate(
     the largest of their radii.
     """
     d = spts.shape[1]
+    origin, h, axis_order, shape, cell_keys, cell_starts, row_starts = grid
     n_cells = cell_keys.shape[0]
     n_tasks = (n_cells + _CELLS_PER_TASK - 1) // _CELLS_PER_TASK
     for task in prange(n_tasks):
@@ -519,13 +514,7 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int, grids: dict[float, Grid] 
             order,
             pending[order],
             k,
-            grid.origin,
-            grid.h,
-            grid.axis_order,
-            grid.shape,
-            grid.cell_keys,
-            grid.cell_starts,
-            grid.row_starts,
+            grid.arrays(),
             slack,
             dist,
             done,
@@ -543,13 +532,7 @@ def _kth_distances(
     order: IntArray,
     query: NDArray[np.bool_],
     k: int,
-    origin: FloatArray,
-    h: float,
-    axis_order: IntArray,
-    shape: IntArray,
-    cell_keys: IntArray,
-    cell_starts: IntArray,
-    row_starts: IntArray,
+    grid: GridArrays,
     slack: float,
     dist: FloatArray,
     done: NDArray[np.bool_],
@@ -557,6 +540,7 @@ def _kth_distances(
     """k-th neighbour distance of the sorted points with ``query`` into ``dist[order[s]]``, marking ``done``
     where it is exact: no point outside the 3x3x3 cells around the point's own can be nearer."""
     d = spts.shape[1]
+    origin, h, axis_order, shape, cell_keys, cell_starts, row_starts = grid
     n_cells = cell_keys.shape[0]
     n_tasks = (n_cells + _CELLS_PER_TASK - 1) // _CELLS_PER_TASK
     for task in prange(n_tasks):
