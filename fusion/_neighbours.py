@@ -336,10 +336,8 @@ def _accumulate(
                 i = order[s]
                 if d == 3:
                     count = _candidates_3d(spts, s, ranges, m, sradius[s], near, near_d2)
-                    if with_noise:
-                        _noisy_sums_3d(spts, strace, snoise, s, near, near_d2, count, sradius[s], ssigma[s], out[i])
-                    else:
-                        _sums_3d(spts, s, near, near_d2, count, sradius[s], ssigma[s], out[i])
+                    r, sig = sradius[s], ssigma[s]
+                    _sums_3d(spts, strace, snoise, with_noise, s, near, near_d2, count, r, sig, acc, out[i])
                 else:
                     _sums_nd(spts, strace, snoise, with_noise, s, ranges, m, sradius[s], ssigma[s], acc, out[i])
 
@@ -373,57 +371,40 @@ def _candidates_3d(
 
 @njit(cache=True, inline="always")
 def _sums_3d(
-    spts: FloatArray, s: int, near: IntArray, near_d2: FloatArray, count: int, r: float, sigma: float, out: FloatArray
-) -> None:
-    """Eq. 3 for sorted point s in 3D: sum_j phi_ij p_ij p_ij^T over its candidates."""
-    inv_sig2 = 1.0 / (sigma * sigma)
-    x, y, z = spts[s, 0], spts[s, 1], spts[s, 2]
-    c0 = c1 = c2 = c3 = c4 = c5 = 0.0
-    for t in range(count):
-        d2 = near_d2[t]
-        if not _within(d2, r):
-            continue
-        j = near[t]
-        dx, dy, dz = x - spts[j, 0], y - spts[j, 1], z - spts[j, 2]
-        w = math.exp(-d2 * inv_sig2)
-        wx, wy, wz = w * dx, w * dy, w * dz
-        c0 += wx * dx
-        c1 += wx * dy
-        c2 += wx * dz
-        c3 += wy * dy
-        c4 += wy * dz
-        c5 += wz * dz
-    out[0, 0], out[0, 1], out[0, 2] = c0, c1, c2
-    out[1, 0], out[1, 1], out[1, 2] = c1, c3, c4
-    out[2, 0], out[2, 1], out[2, 2] = c2, c4, c5
-
-
-@njit(cache=True, inline="always")
-def _noisy_sums_3d(
     spts: FloatArray,
     strace: FloatArray,
     snoise: FloatArray,
+    with_noise: bool,
     s: int,
     near: IntArray,
     near_d2: FloatArray,
     count: int,
     r: float,
     sigma: float,
+    noise: FloatArray,
     out: FloatArray,
 ) -> None:
-    """Eq. 8 for sorted point s in 3D: weights phi^xi_ij (Eq. 7), j = s left out, plus the noise terms."""
+    """Eq. 3 for sorted point s in 3D, sum_j phi_ij p_ij p_ij^T over its candidates; with noise Eq. 8:
+    weights phi^xi_ij (Eq. 7), j = s left out, plus the noise terms (``noise`` is (3, 3) scratch)."""
     inv_sig2 = 1.0 / (sigma * sigma)
     x, y, z, tr = spts[s, 0], spts[s, 1], spts[s, 2], strace[s]
     c0 = c1 = c2 = c3 = c4 = c5 = wsum = 0.0
-    noise = np.zeros((3, 3))
+    if with_noise:
+        noise[:, :] = 0.0
     for t in range(count):
         d2 = near_d2[t]
         j = near[t]
-        if j == s or not _within(d2, r):
+        if (with_noise and j == s) or not _within(d2, r):
             continue
         dx, dy, dz = x - spts[j, 0], y - spts[j, 1], z - spts[j, 2]
-        w = math.exp(-(d2 + tr + strace[j]) * inv_sig2)
-        wsum += w
+        if with_noise:
+            w = math.exp(-(d2 + tr + strace[j]) * inv_sig2)
+            wsum += w
+            for a in range(3):
+                for b in range(3):
+                    noise[a, b] += w * snoise[j, a, b]
+        else:
+            w = math.exp(-d2 * inv_sig2)
         wx, wy, wz = w * dx, w * dy, w * dz
         c0 += wx * dx
         c1 += wx * dy
@@ -431,15 +412,13 @@ def _noisy_sums_3d(
         c3 += wy * dy
         c4 += wy * dz
         c5 += wz * dz
-        for a in range(3):
-            for b in range(3):
-                noise[a, b] += w * snoise[j, a, b]
     out[0, 0], out[0, 1], out[0, 2] = c0, c1, c2
     out[1, 0], out[1, 1], out[1, 2] = c1, c3, c4
     out[2, 0], out[2, 1], out[2, 2] = c2, c4, c5
-    for a in range(3):
-        for b in range(3):
-            out[a, b] += noise[a, b] + wsum * snoise[s, a, b]
+    if with_noise:
+        for a in range(3):
+            for b in range(3):
+                out[a, b] += noise[a, b] + wsum * snoise[s, a, b]
 
 
 @njit(cache=True, inline="always")
