@@ -29,6 +29,10 @@ GridArrays = tuple[FloatArray, float, IntArray, IntArray, IntArray, IntArray, In
 
 # Cell size over kernel radius in each grid: h / r_i in [_CELL_OVER_RADIUS, 2 * _CELL_OVER_RADIUS).
 _CELL_OVER_RADIUS = 0.5
+# Share of the points on each side of each axis that may lie outside the grids' box (clamped into edge cells).
+_OUTER_SHARE = 1e-3
+# k-NN leftovers searched by brute force (each costs O(N)) instead of in yet another grid.
+_BRUTE_FORCE_ROWS = 64
 # Levels with fewer of the points than this share are searched in the nearest larger level's grid.
 _MIN_LEVEL_SHARE = 0.03
 # First k-NN cell size over the k-th neighbour distance of N points spread evenly over a square of the box.
@@ -76,11 +80,26 @@ class Grid:
         return self.origin, self.h, self.axis_order, self.shape, self.cell_keys, self.cell_starts, self.row_starts
 
 
-def bounding_box(pts: FloatArray) -> tuple[FloatArray, FloatArray, float]:
-    """Lower and upper corners (3,) of the first min(d, 3) coordinates (0 beyond d) and max |coordinate|."""
+def bounding_box(pts: FloatArray) -> tuple[FloatArray, FloatArray, float, bool]:
+    """The grids' box: lower and upper corners (3,) over the first min(d, 3) coordinates (0 beyond d), max
+    |coordinate|, and whether all points coincide.
+
+    The box is that of the points without the 0.1% outermost on each axis, widened by a quarter of its
+    size on each side and cut to the points' box: points outside fall into the edge cells (cell indices
+    are clamped, which keeps every search exact), so that a few far outliers do not make the cells huge.
+    """
     lower, upper = np.zeros(3), np.zeros(3)
     absmax = _bounds(pts, lower, upper)
-    return lower, upper, absmax
+    coincident = bool((upper == lower).all())
+    axes = min(pts.shape[1], 3)
+    if pts.shape[0] >= 2000 and not coincident:
+        low, high = np.quantile(pts[:, :axes], [_OUTER_SHARE, 1.0 - _OUTER_SHARE], axis=0)
+        widen = 0.25 * (high - low)
+        core_lower = np.maximum(lower[:axes], low - widen)
+        core_upper = np.minimum(upper[:axes], high + widen)
+        if (core_upper > core_lower).any():
+            lower[:axes], upper[:axes] = core_lower, core_upper
+    return lower, upper, absmax, coincident
 
 
 @njit(cache=True, nogil=True)
@@ -135,7 +154,7 @@ def weighted_covariances(
         active &= query
     if not active.any():
         return out
-    lower, upper, absmax = bounding_box(pts)
+    lower, upper, absmax, _ = bounding_box(pts)
     extent = float((upper - lower).max())
     grids = {} if grids is None else grids
     level, sizes = _grid_levels(radius, active, extent, min(grids) if grids else None)
@@ -473,16 +492,16 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int, grids: dict[float, Grid] 
     if d == 2:
         pts = np.pad(pts, ((0, 0), (0, 1)))
         d = 3
-    lower, upper, absmax = bounding_box(pts)
+    lower, upper, absmax, coincident = bounding_box(pts)
     extent = float((upper - lower).max())
     dist = np.zeros(n)
-    if extent == 0:
+    if coincident:
         return dist
     h = max(_KNN_FIRST_CELL * extent * math.sqrt((k + 1) / (math.pi * n)), extent / _MAX_CELLS_PER_AXIS)
     pending = np.ones(n, np.bool_)
     slack = 1e-12 * absmax
     left = n
-    while left:
+    while left > _BRUTE_FORCE_ROWS:
         grid = Grid(pts, bounds=(lower, upper), h=h)
         if grids is not None:
             grids[h] = grid
@@ -502,7 +521,27 @@ def kth_neighbour_distance(pts: FloatArray, *, k: int, grids: dict[float, Grid] 
         left = int(np.count_nonzero(pending))
         # Few points left: a much coarser grid finishes them at once (each grid costs a sort of all N).
         h *= 2.0 if left > n // 100 else 8.0
+    if left:
+        rows = np.flatnonzero(pending)
+        dist[rows] = _brute_force_kth(pts, rows, k)
     return dist
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _brute_force_kth(pts: FloatArray, rows: IntArray, k: int) -> FloatArray:
+    """k-th neighbour distance of the given rows against all points, O(N) each."""
+    n, d = pts.shape
+    out = np.empty(rows.shape[0])
+    for t in prange(rows.shape[0]):
+        d2 = np.empty(n)
+        i = rows[t]
+        for j in range(n):
+            acc = 0.0
+            for a in range(d):
+                acc += (pts[i, a] - pts[j, a]) ** 2
+            d2[j] = acc
+        out[t] = math.sqrt(np.partition(d2, k)[k])
+    return out
 
 
 @njit(cache=True, nogil=True, parallel=True)

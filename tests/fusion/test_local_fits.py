@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 from pathlib import Path
 
 import numpy as np
@@ -227,3 +228,18 @@ def test_compiled_pass_handles_higher_dimensions(rng: np.random.Generator) -> No
     fits = fusion.analyze(pts, scale=1.5, k=6, cutoff=9.0)
     cov, _ = reference_covariances(pts, scale=1.5, k=6)
     assert _relative_error(fits.C, cov) < 1e-9
+
+
+def test_compiled_pass_is_exact_and_fast_with_far_outliers(rng: np.random.Generator) -> None:
+    """Outliers 10 km away fall into the grids' edge cells: sums stay exact and the cells stay small."""
+    surface = np.c_[rng.random((2400, 2)), 0.01 * rng.random(2400)]
+    outliers = rng.normal(size=(5, 3)) * 1e4
+    pts = np.vstack([surface, outliers])
+    fits = fusion.analyze(pts, scale=1.0, k=8, cutoff=9.0)
+    cov, _ = reference_covariances(pts, scale=1.0, k=8)
+    assert np.allclose(fits.spacing, reference_spacing(pts, k=8), rtol=1e-12)
+    assert _relative_error(fits.C, cov) < 1e-9
+    big = np.vstack([np.c_[rng.random((200_000, 2)), 0.01 * rng.random(200_000)], outliers])
+    start = time.perf_counter()
+    fusion.analyze(big)
+    assert time.perf_counter() - start < 20.0  # O(N^2) in one huge cell would take minutes
