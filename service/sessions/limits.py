@@ -1,6 +1,6 @@
 """What one station may hold on the server: the per-station and per-session quotas and their accounting.
 
-A refusal names its setting. A quota that frees up by itself (frames waiting for fusion) is a ``SessionBusy``
+A refusal names its setting. A quota that frees up by itself (frames waiting for fusion) is a ``StationBusy``
 (429, retry); one that only the station can free (a full session, the station's disk share) is a
 ``QuotaExceeded`` (403: stop sending, start a new session or delete old ones). Other stations never notice.
 """
@@ -8,7 +8,6 @@ A refusal names its setting. A quota that frees up by itself (frames waiting for
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,19 +84,6 @@ class StationLoad:
 
 
 def folder_bytes(folder: Path) -> int:
-    """Bytes of the files under ``folder`` (0 when it does not exist); read once, not per frame."""
-    return sum(path.stat().st_size for path in _files(folder))
-
-
-def _files(folder: Path) -> Iterator[Path]:
-    try:
-        entries: Iterable[Path] = list(folder.iterdir())
-    except OSError:
-        return
-    for entry in entries:
-        if entry.is_symlink():
-            continue
-        if entry.is_dir():
-            yield from _files(entry)
-        elif entry.is_file():
-            yield entry
+    """Bytes of the files under ``folder`` (0 when it does not exist; links not followed); read once, not per
+    frame."""
+    return sum(path.stat().st_size for path in folder.rglob("*") if path.is_file() and not path.is_symlink())
