@@ -3,9 +3,9 @@
 Cells are keyed by their integer voxel coordinates packed into one int64 (21 bits per axis, offset so
 that they are non-negative). Two levels, as in voxblox: a hash
 table (linear probing, at most half full) maps a 4x4x4 block to its index, and ``block_cells[index]``
-holds the slots of its 64 cells (-1 = no cell). A cell's 26 neighbours lie in at most 8 blocks, and a
-missing neighbour costs one array read instead of a probe run. All functions are pure over the
-arrays they are given.
+holds the slots of its 64 cells (-1 = no cell). The cells within a few rings of a cell lie in the 3x3x3
+blocks around its own (for up to 4 rings): a refresh gathers them once per block, for all of its cells.
+All functions are pure over the arrays they are given.
 """
 
 from __future__ import annotations
@@ -93,47 +93,6 @@ def lookup(
 
 
 @njit(cache=True)
-def neighbour_slots(
-    key: np.int64,
-    table_keys: NDArray[np.int64],
-    table_blocks: NDArray[np.int32],
-    block_cells: NDArray[np.int32],
-    out: NDArray[np.int64],
-    blocks: NDArray[np.int64],
-    corner: NDArray[np.int64],
-) -> None:
-    """Slots (or -1) of the 27 cells around ``key`` (itself included), in dx, dy, dz order, into out (27,).
-
-    The 27 cells lie in the 2x2x2 blocks from ``corner``; their indices are kept in ``blocks`` (8,) between
-    calls and looked up again only when the corner moves, which in block or image order is rare.
-    """
-    ix = (key >> 42) & _MASK
-    iy = (key >> 21) & _MASK
-    iz = key & _MASK
-    bx0, by0, bz0 = (ix - 1) >> 2, (iy - 1) >> 2, (iz - 1) >> 2
-    if bx0 != corner[0] or by0 != corner[1] or bz0 != corner[2]:
-        corner[0], corner[1], corner[2] = bx0, by0, bz0
-        for a in range(2):
-            for b in range(2):
-                for c in range(2):
-                    block = ((bx0 + a) << 38) | ((by0 + b) << 19) | (bz0 + c)
-                    blocks[a * 4 + b * 2 + c] = find_block(table_keys, table_blocks, block)
-    n = 0
-    for dx in range(-1, 2):
-        x = ix + dx
-        ia = (x >> 2) - bx0
-        for dy in range(-1, 2):
-            y = iy + dy
-            ib = (y >> 2) - by0
-            for dz in range(-1, 2):
-                z = iz + dz
-                ic = (z >> 2) - bz0
-                index = blocks[ia * 4 + ib * 2 + ic]
-                out[n] = -1 if index < 0 else block_cells[index, ((x & 3) << 4) | ((y & 3) << 2) | (z & 3)]
-                n += 1
-
-
-@njit(cache=True)
 def rebuild_table(
     block_keys: NDArray[np.int64], n_blocks: int, capacity: int
 ) -> tuple[NDArray[np.int64], NDArray[np.int32]]:
@@ -170,6 +129,7 @@ def accumulate(
     w_sum: NDArray[np.float64],
     w2_sum: NDArray[np.float32],
     s1: NDArray[np.float64],
+    m2: NDArray[np.float64],
     omega: NDArray[np.float32],
     n_touched: int,
     normals: NDArray[np.float32],
@@ -183,20 +143,22 @@ def accumulate(
 
     Returns (next point, n_blocks, n_cells, n_touched, n_pending); it stops early when the cell or block
     arrays are full (the caller grows them and calls again) and never lets the block table pass half full.
-    covariances are (N, 3, 3); a cell keeps their unique entries xx xy xz yy yz zz, weighted.
+    covariances are (N, 3, 3); a cell keeps their unique entries xx xy xz yy yz zz, weighted, and the weighted
+    second moment of its observations about the cell's centre, sum w (p - c)(p - c)^T (``m2``, same order):
+    about the centre, not the origin, so that the scatter inside a cell keeps its digits far from the origin.
     last_frame marks the cells seen in this frame (n_touched counts them); a cell not yet queued in this
     refresh epoch is appended to ``pending``. A new cell's normal starts as the direction to the viewpoint,
     which gives the refreshed normal its side.
     """
     table_mask = np.int64(table_keys.shape[0] - 1)
+    voxel = 1.0 / inv_voxel
     last_key = np.int64(EMPTY)
     slot = -1
     i = start
     while i < points.shape[0]:
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        key = pack(
-            np.int64(np.floor(x * inv_voxel)), np.int64(np.floor(y * inv_voxel)), np.int64(np.floor(z * inv_voxel))
-        )
+        ix, iy, iz = np.floor(x * inv_voxel), np.floor(y * inv_voxel), np.floor(z * inv_voxel)
+        key = pack(np.int64(ix), np.int64(iy), np.int64(iz))
         if key != last_key:  # neighbouring pixels usually share a cell
             block, local = _split(key)
             b = _bucket(block, table_mask)
@@ -244,6 +206,13 @@ def accumulate(
         s1[slot, 0] += w * x
         s1[slot, 1] += w * y
         s1[slot, 2] += w * z
+        ex, ey, ez = x - (ix + 0.5) * voxel, y - (iy + 0.5) * voxel, z - (iz + 0.5) * voxel
+        m2[slot, 0] += w * ex * ex
+        m2[slot, 1] += w * ex * ey
+        m2[slot, 2] += w * ex * ez
+        m2[slot, 3] += w * ey * ey
+        m2[slot, 4] += w * ey * ez
+        m2[slot, 5] += w * ez * ez
         omega[slot, 0] += w * covariances[i, 0, 0]
         omega[slot, 1] += w * covariances[i, 0, 1]
         omega[slot, 2] += w * covariances[i, 0, 2]
@@ -254,35 +223,64 @@ def accumulate(
     return i, n_blocks, n_cells, n_touched, n_pending
 
 
+_BLOCK_BITS = (1 << 19) - 1
+
+
+@njit(cache=True, inline="always")
+def _within(a: int, b: int, c: int, local: int, reach: int) -> bool:
+    """Whether cell ``local`` of the block at offset (a, b, c) blocks lies within ``reach`` rings of the block at
+    offset 0 (whose cells have in-block coordinates 0..3)."""
+    x, y, z = a * 4 + (local >> 4), b * 4 + ((local >> 2) & 3), c * 4 + (local & 3)
+    return -reach <= x <= 3 + reach and -reach <= y <= 3 + reach and -reach <= z <= 3 + reach
+
+
+@njit(cache=True, inline="always")
+def _block_coordinates(block: np.int64) -> tuple[np.int64, np.int64, np.int64]:
+    """The (offset) block coordinates of a block key (``_split``'s packing)."""
+    return block >> 38, (block >> 19) & _BLOCK_BITS, block & _BLOCK_BITS
+
+
 @njit(cache=True)
 def dirty_cells(
-    touched: NDArray[np.int32],
+    touched_blocks: NDArray[np.int64],
     table_keys: NDArray[np.int64],
     table_blocks: NDArray[np.int32],
     block_cells: NDArray[np.int32],
-    cell_keys: NDArray[np.int64],
     queued: NDArray[np.int32],
     epoch: int,
+    reach: int,
 ) -> NDArray[np.int32]:
-    """The touched cells and their 26 neighbours that exist, each once.
+    """Every cell whose statistics a cell of ``touched_blocks`` (unique block keys) enters, each once: the cells
+    within ``reach`` rings of a touched block (a superset of those within ``reach`` rings of a touched cell; the
+    blocks around are read whole, which costs less than visiting rings cell by cell).
 
     ``queued`` holds the epoch in which a cell was queued by ``accumulate``; here a listed cell is marked
     -(epoch + 2), which no epoch equals, so the same array serves both.
     """
     mark = -(epoch + 2)
-    out = np.empty(touched.shape[0] * 27, np.int32)
-    around = np.empty(27, np.int64)
-    blocks = np.empty(8, np.int64)
-    corner = np.full(3, -1, np.int64)
+    span = (reach + 3) >> 2
+    out = np.empty(max(touched_blocks.shape[0] * 64, 1024), np.int32)
     n = 0
-    for t in range(touched.shape[0]):
-        neighbour_slots(cell_keys[touched[t]], table_keys, table_blocks, block_cells, around, blocks, corner)
-        for j in range(27):
-            slot = around[j]
-            if slot >= 0 and queued[slot] != mark:
-                queued[slot] = mark
-                out[n] = slot
-                n += 1
+    for t in range(touched_blocks.shape[0]):
+        bx, by, bz = _block_coordinates(touched_blocks[t])
+        for a in range(-span, span + 1):
+            for b in range(-span, span + 1):
+                for c in range(-span, span + 1):
+                    index = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + b) << 19) | (bz + c))
+                    if index < 0:
+                        continue
+                    for local in range(64):
+                        slot = block_cells[index, local]
+                        if slot < 0 or not _within(a, b, c, local, reach):
+                            continue
+                        if queued[slot] != mark:
+                            queued[slot] = mark
+                            if n == out.shape[0]:
+                                grown = np.empty(2 * n, np.int32)
+                                grown[:n] = out
+                                out = grown
+                            out[n] = slot
+                            n += 1
     return out[:n]
 
 
@@ -327,76 +325,154 @@ def _smallest_eigenpair(
     return l_min, l_mid, l_max, nx, ny, nz
 
 
+_GATHERED = 17  # per gathered cell: mean (3), W, scatter S (6), sum w Omega (6), mean noise trace
+
+
+@njit(cache=True)
+def _gather(
+    bx: np.int64,
+    by: np.int64,
+    bz: np.int64,
+    reach: int,
+    table_keys: NDArray[np.int64],
+    table_blocks: NDArray[np.int32],
+    block_cells: NDArray[np.int32],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    m2: NDArray[np.float64],
+    omega: NDArray[np.float32],
+    voxel: float,
+    out: NDArray[np.float64],
+) -> int:
+    """Into ``out`` (rows of ``_GATHERED``), every cell within ``reach`` rings of the block (bx, by, bz): its mean,
+    weight, scatter about its mean (from the moment about its centre: S = M2 - W e e^T, e = mean - centre), noise
+    sum and mean noise trace. Returns the rows written."""
+    span = (reach + 3) >> 2
+    m = 0
+    for a in range(-span, span + 1):
+        for b in range(-span, span + 1):
+            for c in range(-span, span + 1):
+                index = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + b) << 19) | (bz + c))
+                if index < 0:
+                    continue
+                for local in range(64):
+                    slot = block_cells[index, local]
+                    if slot < 0 or not _within(a, b, c, local, reach):
+                        continue
+                    x, y, z = (bx + a) * 4 + (local >> 4), (by + b) * 4 + ((local >> 2) & 3), (bz + c) * 4 + (local & 3)
+                    w = w_sum[slot]
+                    mx, my, mz = s1[slot, 0] / w, s1[slot, 1] / w, s1[slot, 2] / w
+                    ex = mx - (x - _OFFSET + 0.5) * voxel
+                    ey = my - (y - _OFFSET + 0.5) * voxel
+                    ez = mz - (z - _OFFSET + 0.5) * voxel
+                    row = out[m]
+                    row[0], row[1], row[2], row[3] = mx, my, mz, w
+                    row[4] = m2[slot, 0] - w * ex * ex
+                    row[5] = m2[slot, 1] - w * ex * ey
+                    row[6] = m2[slot, 2] - w * ex * ez
+                    row[7] = m2[slot, 3] - w * ey * ey
+                    row[8] = m2[slot, 4] - w * ey * ez
+                    row[9] = m2[slot, 5] - w * ez * ez
+                    for k in range(6):
+                        row[10 + k] = omega[slot, k]
+                    row[16] = (omega[slot, 0] + omega[slot, 3] + omega[slot, 5]) / w
+                    m += 1
+    return m
+
+
 @njit(cache=True, parallel=True)
 def refresh_cells(
     cells: NDArray[np.int32],
+    starts: NDArray[np.int64],
     table_keys: NDArray[np.int64],
     table_blocks: NDArray[np.int32],
     block_cells: NDArray[np.int32],
     cell_keys: NDArray[np.int64],
     w_sum: NDArray[np.float64],
-    w2_sum: NDArray[np.float32],
     s1: NDArray[np.float64],
+    m2: NDArray[np.float64],
     omega: NDArray[np.float32],
-    kernel: NDArray[np.float64],
+    voxel: float,
+    sigma: float,
+    cutoff: float,
+    reach: int,
     with_noise: bool,
     cov: NDArray[np.float32],
     normals: NDArray[np.float32],
     variation: NDArray[np.float32],
 ) -> None:
-    """Recompute C_i (Eq. 3), or C-bar_i (Eq. 8) when with_noise, and lambda_i for the given cells.
+    """Recompute C_i (Eq. 3), or C-bar_i (Eq. 8) when with_noise, and lambda_i (Sec. 3.2) of the given cells,
+    sorted by block: the block ``g``'s cells are ``cells[starts[g]:starts[g + 1]]``.
 
-    The samples are the fused points: each cell's fidelity-weighted mean mu_c with its noise covariance
-    Omega_c = (sum w Omega / W) (sum w^2 / W^2), the covariance of a weighted mean of independent
-    observations. For cell i: C-bar_i = sum_{c != i} phi_c W_c ((mu_c - mu_i)(mu_c - mu_i)^T + Omega_c) over
-    the 26 neighbouring cells, phi_c = ``kernel[j]``, the Gaussian at the neighbour's centre offset (exact up
-    to the cell size), and W_c the cell's total fidelity weight (Sec. 6.2): a cell holding one stray noisy
-    observation barely counts next to one seen a hundred times. More observations shrink Omega_c and the
-    scatter of the means, so confidence rises where a surface is seen again and falls where it is noisy.
-    Normals keep the side of their previous value (new cells start facing their first viewpoint). Cells are
-    independent: the loop runs in parallel.
+    The moment form of Eq. 3 about the cell's mean mu_i: every cell c whose mean lies within ``cutoff * sigma``
+    of mu_i (the cell itself included; ``reach`` rings hold them all) adds
+        phi_c (S_c + W_c (mu_c - mu_i)(mu_c - mu_i)^T),   phi_c = exp(-|mu_c - mu_i|^2 / sigma^2)  (Eq. 11),
+    where W_c is the cell's weight and S_c = sum_j w_j (p_j - mu_c)(p_j - mu_c)^T the scatter of its
+    observations. This is sum_j w_j phi (p_j - mu_i)(p_j - mu_i)^T over the raw observations with phi taken at
+    each cell's mean instead of at each observation (the one approximation; see ``fusion.fused_cloud``). With
+    noise, phi also holds the noise traces of Eq. 7 (the cells' mean observation noise) and Eq. 8 adds
+    phi_c (W_c Omega_i + sum_{j in c} w_j Omega_j), Omega_i the mean observation noise of cell i. The cells
+    around a block are gathered once (``_gather``) for all of the block's cells. Normals keep the side of their
+    previous value (new cells start facing their first viewpoint). Blocks run in parallel.
     """
-    chunk = 512
-    for first in prange((cells.shape[0] + chunk - 1) // chunk):
-        around = np.empty(27, np.int64)
-        blocks = np.empty(8, np.int64)
-        corner = np.full(3, -1, np.int64)
-        for t in range(first * chunk, min(cells.shape[0], (first + 1) * chunk)):
-            slot = cells[t]
-            inv_w = 1.0 / w_sum[slot]
-            px, py, pz = s1[slot, 0] * inv_w, s1[slot, 1] * inv_w, s1[slot, 2] * inv_w
-            neighbour_slots(cell_keys[slot], table_keys, table_blocks, block_cells, around, blocks, corner)
-            c0 = c1 = c2 = c3 = c4 = c5 = 0.0
-            for j in range(27):
-                n = around[j]
-                if n < 0 or j == 13:  # j == 13 is the cell itself: Eq. 8 sums over the neighbours
-                    continue
-                wn = w_sum[n]
-                phi = kernel[j] * wn
-                dx, dy, dz = s1[n, 0] / wn - px, s1[n, 1] / wn - py, s1[n, 2] / wn - pz
-                c0 += phi * dx * dx
-                c1 += phi * dx * dy
-                c2 += phi * dx * dz
-                c3 += phi * dy * dy
-                c4 += phi * dy * dz
-                c5 += phi * dz * dz
+    span = (reach + 3) >> 2
+    rows = (2 * span + 1) ** 3 * 64
+    inv_s2 = 1.0 / (sigma * sigma)
+    limit = cutoff * cutoff * sigma * sigma
+    groups = starts.shape[0] - 1
+    chunk = 16
+    for first in prange((groups + chunk - 1) // chunk):
+        near = np.empty((rows, _GATHERED))
+        for g in range(first * chunk, min(groups, (first + 1) * chunk)):
+            key = cell_keys[cells[starts[g]]]
+            bx, by, bz = ((key >> 42) & _MASK) >> 2, ((key >> 21) & _MASK) >> 2, (key & _MASK) >> 2
+            m = _gather(bx, by, bz, reach, table_keys, table_blocks, block_cells, w_sum, s1, m2, omega, voxel, near)
+            for t in range(starts[g], starts[g + 1]):
+                slot = cells[t]
+                inv_w = 1.0 / w_sum[slot]
+                px, py, pz = s1[slot, 0] * inv_w, s1[slot, 1] * inv_w, s1[slot, 2] * inv_w
+                tr_i = (omega[slot, 0] + omega[slot, 3] + omega[slot, 5]) * inv_w
+                c0 = c1 = c2 = c3 = c4 = c5 = 0.0
+                k_sum = 0.0  # sum_c phi_c W_c, for Eq. 8's Omega_i term
+                for r in range(m):
+                    row = near[r]
+                    dx, dy, dz = row[0] - px, row[1] - py, row[2] - pz
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 > limit:
+                        continue
+                    phi = np.exp(-(d2 + tr_i + row[16]) * inv_s2) if with_noise else np.exp(-d2 * inv_s2)
+                    w = row[3]
+                    c0 += phi * (row[4] + w * dx * dx)
+                    c1 += phi * (row[5] + w * dx * dy)
+                    c2 += phi * (row[6] + w * dx * dz)
+                    c3 += phi * (row[7] + w * dy * dy)
+                    c4 += phi * (row[8] + w * dy * dz)
+                    c5 += phi * (row[9] + w * dz * dz)
+                    if with_noise:
+                        k_sum += phi * w
+                        c0 += phi * row[10]
+                        c1 += phi * row[11]
+                        c2 += phi * row[12]
+                        c3 += phi * row[13]
+                        c4 += phi * row[14]
+                        c5 += phi * row[15]
                 if with_noise:
-                    k = kernel[j] * w2_sum[n] / (wn * wn)
-                    c0 += k * omega[n, 0]
-                    c1 += k * omega[n, 1]
-                    c2 += k * omega[n, 2]
-                    c3 += k * omega[n, 3]
-                    c4 += k * omega[n, 4]
-                    c5 += k * omega[n, 5]
-            l0, l1, l2, nx, ny, nz = _smallest_eigenpair(c0, c1, c2, c3, c4, c5)
-            total = l0 + l1 + l2
-            ox, oy, oz = normals[slot, 0], normals[slot, 1], normals[slot, 2]
-            if nx * ox + ny * oy + nz * oz < 0:
-                nx, ny, nz = -nx, -ny, -nz
-            cov[slot, 0], cov[slot, 1], cov[slot, 2] = c0, c1, c2
-            cov[slot, 3], cov[slot, 4], cov[slot, 5] = c3, c4, c5
-            normals[slot, 0], normals[slot, 1], normals[slot, 2] = nx, ny, nz
-            variation[slot] = max(l0, 0.0) / total if total > 0 else 1.0 / 3.0
+                    f = k_sum * inv_w
+                    c0 += f * omega[slot, 0]
+                    c1 += f * omega[slot, 1]
+                    c2 += f * omega[slot, 2]
+                    c3 += f * omega[slot, 3]
+                    c4 += f * omega[slot, 4]
+                    c5 += f * omega[slot, 5]
+                l0, l1, l2, nx, ny, nz = _smallest_eigenpair(c0, c1, c2, c3, c4, c5)
+                total = l0 + l1 + l2
+                ox, oy, oz = normals[slot, 0], normals[slot, 1], normals[slot, 2]
+                if nx * ox + ny * oy + nz * oz < 0:
+                    nx, ny, nz = -nx, -ny, -nz
+                cov[slot, 0], cov[slot, 1], cov[slot, 2] = c0, c1, c2
+                cov[slot, 3], cov[slot, 4], cov[slot, 5] = c3, c4, c5
+                normals[slot, 0], normals[slot, 1], normals[slot, 2] = nx, ny, nz
+                variation[slot] = min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0
 
 
 @njit(cache=True)

@@ -1,12 +1,13 @@
 """Cell tables: the fused cloud's sufficient statistics as plain arrays, to merge and split anywhere.
 
-A cell keeps sums over its observations (count, W = sum w, sum w^2, S1 = sum w p, sum w Omega; see
+A cell keeps sums over its observations (count, W = sum w, sum w^2, S1 = sum w p, M2 = sum w (p - c)(p - c)^T
+about its centre c, sum w Omega; see
 :mod:`fusion.fused_cloud`), so two tables over the same voxel grid merge by adding the rows with equal keys:
 merging is associative and commutative, and the order only changes floating-point rounding. This is what
 lets a large archive be fused on many machines (``scanfuse batch``): each recording becomes a partial table,
 tables are split by spatial tile and reduced tile by tile, and C_i, normals and lambda_i (Eqs. 3, 8; Sec.
-3.2) of a tile's cells are computed from the tile plus a one-cell halo of its neighbours' cells, which is
-all a cell's 26-neighbourhood reaches.
+3.2) of a tile's cells are computed from the tile plus a halo of its neighbours' cells as wide as the
+kernel's reach (``fusion.fused_cloud.statistics_reach``).
 
 The one quantity that is not a sum is a normal's side: a new cell's normal starts facing the viewpoint of
 its first observation. A table keeps that orientation hint per cell with the rank (``order``) of the table
@@ -34,9 +35,10 @@ class CellTable:
     """Sufficient statistics of N fused cells, sorted by key (arrays of N rows).
 
     keys (N,) int64: packed voxel coordinates. count (N,) int32: observations. w (N,): sum of fidelity
-    weights. w2 (N,): sum of squared weights. s1 (N, 3): sum w p. omega (N, 6): sum w Omega, unique entries
-    xx xy xz yy yz zz. last_frame (N,) int32: last frame index that touched the cell. hint (N, 3) float32:
-    the orientation hint of the normal. order (N,) int32: rank of the table the hint came from.
+    weights. w2 (N,): sum of squared weights. s1 (N, 3): sum w p. m2 (N, 6): sum w (p - c)(p - c)^T about the
+    cell's centre c. omega (N, 6): sum w Omega. Both in unique entries xx xy xz yy yz zz. last_frame (N,)
+    int32: last frame index that touched the cell. hint (N, 3) float32: the orientation hint of the normal.
+    order (N,) int32: rank of the table the hint came from.
     voxel_size: cell edge in metres (tables merge only on the same grid).
     """
 
@@ -45,6 +47,7 @@ class CellTable:
     w: FloatArray
     w2: FloatArray
     s1: FloatArray
+    m2: FloatArray
     omega: FloatArray
     last_frame: NDArray[np.int32]
     hint: NDArray[np.float32]
@@ -80,6 +83,7 @@ def empty_table(voxel_size: float) -> CellTable:
         w=np.zeros(0),
         w2=np.zeros(0),
         s1=np.zeros((0, 3)),
+        m2=np.zeros((0, 6)),
         omega=np.zeros((0, 6)),
         last_frame=np.zeros(0, np.int32),
         hint=np.zeros((0, 3), np.float32),
@@ -92,10 +96,15 @@ def table_from_arrays(arrays: dict[str, NDArray[np.generic]], *, voxel_size: flo
     """A table from the arrays of :meth:`CellTable.arrays` (e.g. read back from disk), validated."""
     names = [f.name for f in fields(CellTable) if f.name != "voxel_size"]
     missing = [name for name in names if name not in arrays]
+    if missing == ["m2"]:
+        raise ValueError(
+            "cell table lacks the second moments (m2): it was written by a scanfuse before 2026-12 whose cells kept "
+            "no scatter; merge its scans again"
+        )
     if missing:
         raise ValueError(f"cell table lacks the arrays {missing}")
     n = len(arrays["keys"])
-    widths = {"s1": 3, "omega": 6, "hint": 3}
+    widths = {"s1": 3, "m2": 6, "omega": 6, "hint": 3}
     for name in names:
         shape = (n, widths[name]) if name in widths else (n,)
         if np.shape(arrays[name]) != shape:
@@ -112,6 +121,7 @@ def table_from_arrays(arrays: dict[str, NDArray[np.generic]], *, voxel_size: flo
         w=w,
         w2=np.asarray(arrays["w2"], np.float64),
         s1=np.asarray(arrays["s1"], np.float64),
+        m2=np.asarray(arrays["m2"], np.float64),
         omega=np.asarray(arrays["omega"], np.float64),
         last_frame=np.asarray(arrays["last_frame"], np.int32),
         hint=np.asarray(arrays["hint"], np.float32),
@@ -150,6 +160,7 @@ def merge_tables(tables: Sequence[CellTable]) -> CellTable:
         w=summed("w"),
         w2=summed("w2"),
         s1=summed("s1"),
+        m2=summed("m2"),
         omega=summed("omega"),
         last_frame=last.astype(np.int32),
         hint=np.concatenate([t.hint for t in tables])[rows][starts],

@@ -1,7 +1,8 @@
 """The likelihood and confidence maps of a fused cloud, from the cells near the queries.
 
-Each cell of a ``CloudSnapshot`` is one sample: position mu_i, kernel sigma_i = scale * voxel_size (Eq. 11
-with eta_i = the voxel size), C-bar_i and lambda_i as the fused cloud computed them (noise-aware, Eqs. 3, 8).
+Each cell of a ``CloudSnapshot`` is one sample: position mu_i, kernel sigma_i = the snapshot's kernel_sigma_m
+(Eq. 11; the same kernel the cells' statistics use), C-bar_i and lambda_i as the fused cloud computed them
+(noise-aware, Eqs. 3, 8).
 Only the cells whose kernels can reach the queries' bounding box are turned into fits, so a slice through
 a large cloud costs what the cells near it cost.
 
@@ -37,7 +38,7 @@ def snapshot_fits(
     """LocalFits of the snapshot's cells (all, or the indices ``cells``), for fusion.likelihood_map & co."""
     index = np.arange(len(snapshot)) if cells is None else np.asarray(cells)
     count = len(index)
-    sigma = snapshot.scale * snapshot.voxel_size
+    sigma = snapshot.kernel_sigma_m
     variation = snapshot.variation[index].astype(np.float64)
     return LocalFits(
         points=np.ascontiguousarray(snapshot.positions[index]),
@@ -57,7 +58,7 @@ def snapshot_fits(
 
 def cells_near(snapshot: CloudSnapshot, lower: ArrayLike, upper: ArrayLike, *, noise: bool = False) -> NDArray[np.intp]:
     """Indices of the cells whose kernels (cutoff * sigma, plus 3 noise sigmas) reach the box [lower, upper]."""
-    reach = DEFAULT_CUTOFF * snapshot.scale * snapshot.voxel_size
+    reach = DEFAULT_CUTOFF * snapshot.kernel_sigma_m
     if noise and len(snapshot):
         reach += 3.0 * float(np.sqrt(snapshot.covariance6[:, [0, 3, 5]].sum(axis=1).max()))
     lo = np.asarray(lower, dtype=np.float64) - reach

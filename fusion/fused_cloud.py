@@ -1,13 +1,23 @@
 """The incremental, confidence-weighted fused cloud: the one mutable object of the numerical core.
 
 A sparse voxel hash whose cells keep weighted sufficient statistics of the observations that fell in
-them (count, W = sum w, sum w^2, S1 = sum w p, sum w Omega). Each cell is one fused point: the
-fidelity-weighted mean S1 / W, with the covariance of that mean. Integrating a frame costs
-time proportional to the frame: its points are added to their cells, and the cells it touched are queued.
-C_i (Eq. 3; C-bar_i of Eq. 8 with noise), normals and lambda_i (Sec. 3.2) of the queued cells and their 26
-neighbours are recomputed from the neighbouring cells' moments, without revisiting raw points, when they
-are next read (``refresh()``, which ``snapshot()`` calls): a cell seen in many frames between two reads is
-recomputed once. The cost of a refresh is proportional to the cells touched since the last one.
+them (count, W = sum w, sum w^2, S1 = sum w p, the second moment M2 = sum w (p - c)(p - c)^T about the cell
+centre c, sum w Omega). Each cell is one fused point: the fidelity-weighted mean S1 / W, with the covariance
+of that mean. Integrating a frame costs time proportional to the frame: its points are added to their
+cells, and the cells it touched are queued. C_i (Eq. 3; C-bar_i of Eq. 8 with noise), normals and lambda_i
+(Sec. 3.2) of the queued cells and of the cells within the kernel's reach of them are recomputed from the
+cells' moments, without revisiting raw points, when they are next read (``refresh()``, which ``snapshot()``
+calls): a cell seen in many frames between two reads is recomputed once. The cost of a refresh is
+proportional to the cells touched since the last one.
+
+One kernel, phi(d) = exp(-d^2 / sigma^2) of Eq. 11 with sigma = ``kernel_sigma_m`` in metres, stated by every
+snapshot and used by ``fusion.cloud_maps`` and the regions too. A cell's C_i is Eq. 3 at its mean mu_i over
+the raw observations of every cell whose mean lies within ``cutoff`` sigma, exactly, except that phi is taken
+at each cell's mean rather than at each observation (``_cells.refresh_cells``). For an observation p at
+offset r from its cell's mean mu_c (|r| <= sqrt(3) h for cells of edge h) and mu_c at distance d from mu_i,
+phi(|p - mu_i|) / phi(d) = exp(-(2 r.(mu_c - mu_i) + |r|^2) / sigma^2) lies within exp(+-(2 d |r| + |r|^2) /
+sigma^2): the error shrinks as the cells get small against sigma and is measured against the literal Eq. 3
+in tests/fusion/test_cell_statistics.py and docs/BENCHMARKS.md.
 
 Fidelity weights (Sec. 6.2): an observation's weight is its confidence (when the caller has one, e.g.
 1 - d lambda from its own scan) times its inverse noise variance relative to 1 mm^2,
@@ -27,10 +37,13 @@ from numpy.typing import ArrayLike, NDArray
 from fusion import _cells
 from fusion._validation import as_positive_float
 from fusion.cell_tables import CellTable
+from fusion.local_fits import DEFAULT_CUTOFF
 from fusion.poses import check_rigid
 
 FloatArray = NDArray[np.float64]
 REFERENCE_VARIANCE = 1e-6  # (1 mm)^2: an observation with 1 mm sigma on each axis has fidelity 1
+DEFAULT_KERNEL_VOXELS = 1.5  # the default kernel sigma, in cells (measured: docs/BENCHMARKS.md, issue 16)
+MAX_REACH = 8
 _SYM_I = np.array(_cells.SYM_I)
 _SYM_J = np.array(_cells.SYM_J)
 
@@ -65,7 +78,9 @@ class CloudSnapshot:
     lambda_min of C_i, facing the sensors. local_covariance6 (N, 6): C_i or C-bar_i (Eqs. 3, 8), unique
     entries xx xy xz yy yz zz. covariance6 (N, 6): noise covariance of the fused position,
     (sum w Omega / W) * (sum w^2 / W^2) (exact for equal Omega). fidelity (N,): W. variation (N,): lambda_i.
-    confidence (N,): 1 - 3 lambda_i. count (N,): observations. last_frame (N,): frame index last seen.
+    confidence (N,): 1 - 3 lambda_i (higher = surer; the opposite polarity of the paper's map C_P, whose
+    higher values mean less confidence). count (N,): observations. last_frame (N,): frame index last seen.
+    kernel_sigma_m: sigma of the kernel phi (Eq. 11) of C_i, metres; cutoff: its truncation, in sigmas.
     """
 
     positions: FloatArray
@@ -78,11 +93,17 @@ class CloudSnapshot:
     last_frame: NDArray[np.int32]
     keys: NDArray[np.int64]
     voxel_size: float
-    scale: float
+    kernel_sigma_m: float
+    cutoff: float
     frames: int
 
     def __len__(self) -> int:
         return len(self.positions)
+
+    @property
+    def scale(self) -> float:
+        """The kernel's sigma in units of the cell size."""
+        return self.kernel_sigma_m / self.voxel_size
 
     @property
     def confidence(self) -> NDArray[np.float32]:
@@ -102,28 +123,30 @@ class CloudSnapshot:
 class FusedCloud:
     """Incremental confidence-weighted merged cloud on a sparse voxel hash.
 
-    voxel_size: cell edge in metres. scale: kernel sigma of the local fits in units of voxel_size (Eq. 11
-    with eta = voxel size); neighbourhoods are the 27 surrounding cells, so scale <= 1 keeps the kernel
-    within them. noise_aware: use C-bar_i (Eq. 8) instead of C_i. fidelity: weight observations (Sec. 6.2);
-    False gives every observation weight 1.
+    voxel_size: cell edge in metres. kernel_sigma_m: sigma of the kernel phi of C_i (Eq. 11), metres (default
+    ``DEFAULT_KERNEL_VOXELS`` cells); cutoff: phi is truncated at cutoff * sigma (the batch core's 3), which sets
+    how many rings of cells a refresh visits (``statistics_reach``, at most ``MAX_REACH``). noise_aware: use
+    C-bar_i (Eq. 8) instead of C_i. fidelity: weight observations (Sec. 6.2); False gives every observation
+    weight 1.
     """
 
     def __init__(
         self,
         voxel_size: float,
         *,
-        scale: float = 0.75,
+        kernel_sigma_m: float | None = None,
+        cutoff: float = DEFAULT_CUTOFF,
         noise_aware: bool = True,
         fidelity: bool = True,
         initial_cells: int = 1 << 16,
     ) -> None:
         self.voxel_size = as_positive_float(voxel_size, name="voxel_size")
-        self.scale = as_positive_float(scale, name="scale")
+        sigma = DEFAULT_KERNEL_VOXELS * self.voxel_size if kernel_sigma_m is None else kernel_sigma_m
+        self.kernel_sigma_m = as_positive_float(sigma, name="kernel_sigma_m")
+        self.cutoff = as_positive_float(cutoff, name="cutoff")
+        self.reach = statistics_reach(self.kernel_sigma_m, voxel_size=self.voxel_size, cutoff=self.cutoff)
         self.noise_aware = bool(noise_aware)
         self.fidelity = bool(fidelity)
-        offsets = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"), -1).reshape(27, 3)
-        # phi of Eq. 3 at each neighbour cell's centre offset, sigma = scale * voxel_size
-        self._kernel = np.exp(-np.sum(offsets**2, axis=1) / (2.0 * self.scale**2))
         self._lock = threading.Lock()
         self._n = 0
         self._n_blocks = 0
@@ -140,6 +163,7 @@ class FusedCloud:
         self._w = np.zeros(capacity)
         self._w2 = np.zeros(capacity, np.float32)
         self._s1 = np.zeros((capacity, 3))
+        self._m2 = np.zeros((capacity, 6))
         self._omega = np.zeros((capacity, 6), np.float32)
         self._c = np.zeros((capacity, 6), np.float32)
         self._normals = np.zeros((capacity, 3), np.float32)
@@ -258,7 +282,7 @@ class FusedCloud:
             done, self._n_blocks, self._n, n_touched, self._n_pending = _cells.accumulate(
                 pts, cov, weights, done, 1.0 / self.voxel_size, frame, self._table_keys, self._table_blocks,
                 self._block_keys, self._block_cells, self._n_blocks, self._keys, self._n, self._count,
-                self._last_frame, self._w, self._w2, self._s1, self._omega, n_touched,
+                self._last_frame, self._w, self._w2, self._s1, self._m2, self._omega, n_touched,
                 self._normals, origin, self._queued, self._epoch, self._pending, self._n_pending,
             )  # fmt: skip
             if done == len(pts):
@@ -284,6 +308,7 @@ class FusedCloud:
                 w=self._w[:n][rows],
                 w2=self._w2[:n][rows].astype(np.float64),
                 s1=self._s1[:n][rows],
+                m2=self._m2[:n][rows],
                 omega=self._omega[:n][rows].astype(np.float64),
                 last_frame=(self._last_frame[:n][rows] + np.int32(frame_offset)).astype(np.int32),
                 hint=self._normals[:n][rows],
@@ -293,11 +318,16 @@ class FusedCloud:
 
     @classmethod
     def from_table(
-        cls, table: CellTable, *, scale: float = 0.75, noise_aware: bool = True, fidelity: bool = True
+        cls,
+        table: CellTable,
+        *,
+        kernel_sigma_m: float | None = None,
+        noise_aware: bool = True,
+        fidelity: bool = True,
     ) -> FusedCloud:
         """A fused cloud holding the cells of ``table`` (their fits are computed on the next read), as if its
         observations had been integrated here; integrating more frames goes on from there."""
-        cloud = cls(table.voxel_size, scale=scale, noise_aware=noise_aware, fidelity=fidelity,
+        cloud = cls(table.voxel_size, kernel_sigma_m=kernel_sigma_m, noise_aware=noise_aware, fidelity=fidelity,
                     initial_cells=len(table) + 16)  # fmt: skip
         n = len(table)
         if n == 0:
@@ -312,6 +342,7 @@ class FusedCloud:
             cloud._w[:n] = table.w
             cloud._w2[:n] = table.w2
             cloud._s1[:n] = table.s1
+            cloud._m2[:n] = table.m2
             cloud._omega[:n] = table.omega
             cloud._last_frame[:n] = table.last_frame
             cloud._normals[:n] = table.hint
@@ -319,21 +350,26 @@ class FusedCloud:
         return cloud
 
     def refresh(self) -> int:
-        """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of their
-        neighbours; returns how many cells were recomputed."""
+        """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of the cells
+        within the kernel's reach of them; returns how many cells were recomputed."""
         with self._lock:
             return self._refresh_locked()
 
     def _refresh_locked(self) -> int:
         if self._n_pending == 0:
             return 0
-        touched = self._pending[: self._n_pending]
+        touched = np.unique(_block_keys(self._keys[self._pending[: self._n_pending]]))
         dirty = _cells.dirty_cells(
-            touched, self._table_keys, self._table_blocks, self._block_cells, self._keys, self._queued, self._epoch
+            touched, self._table_keys, self._table_blocks, self._block_cells, self._queued, self._epoch, self.reach
         )
+        blocks = _block_keys(self._keys[dirty])
+        order = np.argsort(blocks, kind="stable")
+        dirty, blocks = np.ascontiguousarray(dirty[order]), blocks[order]
+        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1], True]).astype(np.int64)
         _cells.refresh_cells(
-            dirty, self._table_keys, self._table_blocks, self._block_cells, self._keys, self._w, self._w2,
-            self._s1, self._omega, self._kernel, self.noise_aware, self._c, self._normals, self._variation,
+            dirty, starts, self._table_keys, self._table_blocks, self._block_cells, self._keys,
+            self._w, self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m, self.cutoff,
+            self.reach, self.noise_aware, self._c, self._normals, self._variation,
         )  # fmt: skip
         self._epoch += 1
         self._n_pending = 0
@@ -372,14 +408,38 @@ class FusedCloud:
             last_frame=last,
             keys=snap_keys,
             voxel_size=self.voxel_size,
-            scale=self.scale,
+            kernel_sigma_m=self.kernel_sigma_m,
+            cutoff=self.cutoff,
             frames=frames,
         )
 
 
-_CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_omega", "_c")
+_CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_m2", "_omega", "_c")
 _CELL_ARRAYS += ("_normals", "_variation", "_queued")
 _FILL = {"_last_frame": -1, "_queued": -1, "_variation": 1.0 / 3.0}
+
+
+def statistics_reach(kernel_sigma_m: float, *, voxel_size: float, cutoff: float) -> int:
+    """Rings of cells around a cell that may hold a mean within ``cutoff * kernel_sigma_m`` of its mean (means
+    lie anywhere in their cells: one ring more than the distance in cells); ValueError beyond ``MAX_REACH``."""
+    reach = int(np.floor(cutoff * kernel_sigma_m / voxel_size)) + 1
+    if reach > MAX_REACH:
+        raise ValueError(
+            f"kernel_sigma_m = {kernel_sigma_m:g} m reaches {reach} cells of {voxel_size:g} m at cutoff {cutoff:g}; "
+            f"at most {MAX_REACH} (a refresh visits (2 reach + 1)^3 cells per cell): use a smaller sigma or larger "
+            "cells"
+        )
+    return reach
+
+
+def _block_keys(cell_keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The keys of the 4x4x4 blocks holding the cells ``cell_keys`` (``_cells._split``'s packing)."""
+    return np.asarray(
+        ((cell_keys >> 44) << 38) | (((cell_keys >> 23) & _BLOCK_MASK) << 19) | ((cell_keys >> 2) & _BLOCK_MASK)
+    )
+
+
+_BLOCK_MASK = (1 << 19) - 1
 
 
 def _table_size(blocks: int) -> int:

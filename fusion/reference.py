@@ -69,3 +69,30 @@ def reference_maps(
     phi = np.exp(-r2 / sigma[None, :] ** 2)
     variation = reference_variation(cov)
     return (f_i * phi).sum(1), (variation[None, :] * phi).sum(1)
+
+
+def reference_covariance_at(
+    x: ArrayLike,
+    points: ArrayLike,
+    *,
+    sigma: float,
+    weights: ArrayLike | None = None,
+    covariances: ArrayLike | None = None,
+    x_covariance: ArrayLike | None = None,
+) -> FloatArray:
+    """C(x) of Eq. 3 at one place x (d,) over all samples (N, d), each weighted by ``weights`` (Sec. 6.2;
+    default 1), with the kernel of Eq. 11 at a fixed ``sigma``; with ``covariances`` (N, d, d) and the noise of
+    x, ``x_covariance`` (d, d), C-bar of Eq. 8 with the weights phi^xi of Eq. 7. No truncation. (d, d)."""
+    pts = as_points(points)
+    n, d = pts.shape
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(n)
+    diff = pts - np.asarray(x, dtype=np.float64).reshape(1, d)
+    d2 = (diff**2).sum(1)
+    if covariances is None:
+        phi = w * np.exp(-d2 / sigma**2)
+        return np.asarray(np.einsum("n,na,nb->ab", phi, diff, diff))
+    omega = as_covariances(covariances, count=n, dim=d)
+    own = np.zeros((d, d)) if x_covariance is None else np.asarray(x_covariance, dtype=np.float64).reshape(d, d)
+    tr = np.trace(omega, axis1=1, axis2=2)
+    phi = w * np.exp(-(d2 + np.trace(own) + tr) / sigma**2)
+    return np.asarray(np.einsum("n,na,nb->ab", phi, diff, diff) + own * phi.sum() + np.einsum("n,nab->ab", phi, omega))

@@ -6,17 +6,25 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from fusion._validation import as_positive_int
+from fusion.frame_fits import grid_fits_planes
 from ingest._kernels import backproject_rays, incidence_angles
 from ingest.errors import FrameError
 from ingest.frames import DepthFrame, Frame, PointSetFrame
 from ingest.noise import ray_aligned_covariances
 
 FloatArray = NDArray[np.float64]
+# Eq. 11's sigma_i of the frame's own fits, in footprints (pixel spacings at the pixel's depth). Measured on the
+# shipped recording's first frame, 5x5 window: mean confidence 0.76 as recorded, 0.59 with 2 mm and 0.47 with
+# 5 mm of extra depth noise; 1.5 footprints gives 0.86 / 0.62 / 0.51, 3 gives 0.67 / 0.59 / 0.52 (flatter), and
+# a 3x3 window rises again at 5 mm (its neighbours leave the kernel's 3 sigma reach): 2 separates best.
+FIT_KERNEL_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -42,6 +50,10 @@ class PointSet:
     covariances: (N, 3, 3) float64 noise covariances Omega_i in the same frame (Sec. 4 of the paper).
     pixels: (N,) flat indices into the (strided) depth image, or None for point-set frames.
     viewpoint: (3,) position of the camera in the same frame as the points.
+    confidence: (N,) float64 in [0, 1] per point, or None (no fit asked for, or a point-set frame): the
+    frame's own local fit, 1 - 3 lambda_i (``fusion.grid_fits`` over the pixel's image window), times the
+    sensor's confidence map mapped to [0, 1] (``map_confidence``) when the frame has one. For the fidelity
+    weights of Sec. 6.2 (``FusedCloud.integrate(..., confidence=)``).
     """
 
     points: FloatArray
@@ -53,6 +65,7 @@ class PointSet:
     seq: int
     timestamp: float
     sensor_id: str
+    confidence: FloatArray | None = None
 
     def __iter__(self) -> Iterator[FloatArray]:
         yield self.points
@@ -69,18 +82,29 @@ def frame_to_points(
     min_depth_m: float = 0.0,
     max_depth_m: float = math.inf,
     min_confidence: int | None = None,
+    fit_radius_px: int | None = None,
+    fit_kernel_px: float = FIT_KERNEL_PX,
 ) -> PointSet:
     """Back-project a frame's valid pixels and give each point its sensor's ray-aligned noise covariance.
 
     Valid pixels have finite depth in (min_depth_m, max_depth_m] and, when ``min_confidence`` is set and the
     frame has a confidence map, confidence >= min_confidence. ``stride`` > 1 keeps every stride-th row and
     column. Dropped pixels are counted in ``PointSet.dropped``.
+
+    ``fit_radius_px`` (r, e.g. 2 for a 5x5 window of the strided image) gives every point a
+    ``PointSet.confidence``: 1 - 3 lambda_i of its window's valid points (Eq. 3, Sec. 3.2; Eq. 11's sigma_i
+    = ``fit_kernel_px`` footprints z_i * stride / fx, the grid's spacing at the pixel's depth), times the
+    frame's confidence map through ``map_confidence`` when it has one. None (the default): no confidence.
     """
     if isinstance(frame, PointSetFrame):
         return _point_set_to_points(frame)
     if not isinstance(frame, DepthFrame):
         raise TypeError(f"frame_to_points needs a DepthFrame or PointSetFrame, got {type(frame).__name__}")
     stride = as_positive_int(stride, name="stride")
+    if fit_radius_px is not None:
+        fit_radius_px = as_positive_int(fit_radius_px, name="fit_radius_px")
+        if not (math.isfinite(fit_kernel_px) and fit_kernel_px > 0):
+            raise ValueError(f"fit_kernel_px must be finite and > 0, got {fit_kernel_px}")
     if not (0 <= min_depth_m < max_depth_m):
         raise ValueError(f"need 0 <= min_depth_m < max_depth_m, got {min_depth_m} and {max_depth_m}")
 
@@ -136,6 +160,14 @@ def frame_to_points(
         points,
         covariances,
     )
+    confidence = None
+    if fit_radius_px is not None:
+        fit = _grid_fit_confidence(
+            flat, valid, x_grid, y_grid, pixels, (height, width), fx_per_px=float(frame.K[0, 0]) / stride,
+            radius_px=fit_radius_px, kernel_px=fit_kernel_px,
+        )  # fmt: skip
+        sensor = None if frame.confidence is None else frame.confidence[::stride, ::stride].ravel()[pixels]
+        confidence = fit if sensor is None else fit * map_confidence(sensor)
     return PointSet(
         points=points,
         covariances=covariances,
@@ -146,7 +178,62 @@ def frame_to_points(
         seq=frame.seq,
         timestamp=frame.timestamp,
         sensor_id=frame.sensor_id,
+        confidence=confidence,
     )
+
+
+def map_confidence(values: NDArray[np.uint8]) -> FloatArray:
+    """A DepthAI v3 confidence map (uint8, larger = surer; StereoDepth's default threshold keeps values
+    over 55) as a factor in [0, 1]: value / 255, linear, so that 255 leaves the frame's own fit as it is."""
+    return np.asarray(values, dtype=np.float64) * (1.0 / 255.0)
+
+
+def _grid_fit_confidence(
+    depth: NDArray[np.floating[Any]],
+    kept: NDArray[np.bool_],
+    x_over_z: FloatArray,
+    y_over_z: FloatArray,
+    pixels: NDArray[np.int64],
+    shape: tuple[int, int],
+    *,
+    fx_per_px: float,
+    radius_px: int,
+    kernel_px: float,
+) -> FloatArray:
+    """1 - 3 lambda_i of each kept pixel's window of kept pixels, in the camera frame (N,).
+
+    depth, kept, x_over_z, y_over_z: flat (H*W,) over the strided image; pixels: the kept ones' indices."""
+    planes = np.empty((4, len(depth)), dtype=np.float32)  # x, y, z, sigma_i
+    _camera_planes(depth, kept, x_over_z, y_over_z, kernel_px / fx_per_px, planes)
+    x, y, z, sigma = (plane.reshape(shape) for plane in planes)
+    fits = grid_fits_planes(x, y, z, sigma_m=sigma, radius_px=radius_px)
+    return np.asarray(1.0 - 3.0 * fits.variation.ravel()[pixels])
+
+
+@njit(cache=True, nogil=True)
+def _camera_planes(
+    depth: NDArray[np.floating[Any]],
+    kept: NDArray[np.bool_],
+    x_over_z: FloatArray,
+    y_over_z: FloatArray,
+    sigma_per_depth: float,
+    planes: NDArray[np.float32],
+) -> None:
+    """Fill planes (4, N) float32 with the camera-frame x, y, z of each kept pixel and its kernel sigma
+    ``sigma_per_depth * z``; NaN coordinates (and sigma 1) where a pixel is not kept. Inputs flat (N,).
+    One compiled pass (the numpy scatter it replaced cost ~15 ms more a 640x480 frame)."""
+    for i in range(depth.shape[0]):
+        if kept[i]:
+            z = np.float64(depth[i])
+            planes[0, i] = x_over_z[i] * z
+            planes[1, i] = y_over_z[i] * z
+            planes[2, i] = z
+            planes[3, i] = sigma_per_depth * z
+        else:
+            planes[0, i] = np.nan
+            planes[1, i] = np.nan
+            planes[2, i] = np.nan
+            planes[3, i] = 1.0
 
 
 def pixel_rays(

@@ -38,5 +38,10 @@ def cloud_summary(snapshot: CloudSnapshot) -> dict[str, Any]:
         "cells": len(snapshot),
         "voxel_size_m": snapshot.voxel_size,
         "mean_confidence": round(float(np.mean(confidence)), 4) if len(snapshot) else None,
+        # the distribution of the cells' 1 - 3 lambda (higher = surer): its deciles, 0 % to 100 %
+        "confidence_deciles": [round(float(q), 4) for q in np.quantile(confidence, np.linspace(0, 1, 11))]
+        if len(snapshot)
+        else None,
+        "kernel_sigma_m": snapshot.kernel_sigma_m,
         "observations": int(snapshot.count.sum()),
     }

@@ -3,6 +3,10 @@
 Frames with a pose (recordings, datasets) are fused as they are. Frames without one are registered by
 point-to-plane ICP against the fused cloud, starting from the previous pose; the first frame defines the
 world frame. Frames that fail to register are rejected and reported, never fused.
+
+With fidelity weights on (the default), each depth frame's points carry the confidence of the frame's own
+local fit over a 5x5 pixel window, times the sensor's confidence map when it has one (``frame_to_points``'s
+``fit_radius_px``), and that confidence scales their fidelity weights (Sec. 6.2).
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from numpy.typing import NDArray
 
 from fusion import CloudSnapshot, FusedCloud, register_frame
 from ingest import Frame, PointSet, frame_to_points
+
+FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,8 @@ class ScanSession:
 
     ``_pose`` is the camera pose (4, 4) of the last frame registered without a pose of its own: the first such
     frame defines the world frame (identity), each later one starts ICP from the pose before it.
+    With ``fidelity``, ``points_options`` default ``fit_radius_px`` to ``FIT_RADIUS_PX``, and the points'
+    confidence scales their fidelity weights; without, no fit is computed.
     """
 
     def __init__(
@@ -81,9 +89,11 @@ class ScanSession:
         fidelity: bool = True,
         points_options: dict[str, Any] | None = None,
         registration_options: dict[str, Any] | None = None,
+        kernel_sigma_cells: float | None = None,
     ) -> None:
-        self.cloud = FusedCloud(voxel_size, fidelity=fidelity)
-        self.points_options = dict(points_options or {})
+        sigma = None if kernel_sigma_cells is None else kernel_sigma_cells * voxel_size  # None: FusedCloud's default
+        self.cloud = FusedCloud(voxel_size, kernel_sigma_m=sigma, fidelity=fidelity)
+        self.points_options = {"fit_radius_px": FIT_RADIUS_PX if fidelity else None, **(points_options or {})}
         self.registration_options = dict(registration_options or {})
         self.summary = SessionSummary()
         self._pose: NDArray[np.float64] | None = None
@@ -114,18 +124,19 @@ class ScanSession:
         (the first frame without a pose) or where ICP registers them against the cloud (or nowhere)."""
         if len(points) == 0:
             return _Placement(accepted=False, reason="no valid pixels in the frame")
+        confidence = points.confidence if self.cloud.fidelity else None
         if points.in_world:
-            self.cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint)
+            self.cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint, confidence=confidence)
             return _Placement(accepted=True)
         if self.cloud.cells == 0:
             self._pose = np.eye(4)
-            self.cloud.integrate(points.points, points.covariances, pose=self._pose)
+            self.cloud.integrate(points.points, points.covariances, pose=self._pose, confidence=confidence)
             return _Placement(accepted=True)
         initial = self._pose if self._pose is not None else np.eye(4)
         result = register_frame(self.cloud.snapshot(), points.points, initial_pose=initial, **self.registration_options)
         if result.accepted:
             self._pose = result.pose
-            self.cloud.integrate(points.points, points.covariances, pose=result.pose)
+            self.cloud.integrate(points.points, points.covariances, pose=result.pose, confidence=confidence)
         return _Placement(result.accepted, result.reason, result.fitness, result.rmse)
 
 

@@ -44,6 +44,13 @@ class FusionSettings(BaseModel):
     """The fused cloud (fusion.FusedCloud)."""
 
     voxel_size_m: float = Field(0.01, gt=0, description="cell size of the fused cloud, metres")
+    kernel_sigma_cells: float = Field(
+        1.5,
+        ge=0.25,
+        le=2.5,
+        description="sigma of the kernel phi (Eq. 11) of the cells' lambda, in cells (1.5: measured on the shipped "
+        "recording, docs/BENCHMARKS.md; a refresh costs about its cube)",
+    )
     fidelity: bool = Field(
         True,
         description="weight observations by their confidence and noise (Sec. 6.2); scanfuse replay, merge and "

@@ -75,6 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         points_options=points_options(settings),
         data_dir=settings.data_dir,
         limits=session_limits(settings),
+        kernel_sigma_cells=settings.fusion.kernel_sigma_cells,
     )
     hubs = LiveHubs(coverage_threshold=settings.regions.confidence_threshold)
     jobs = JobManager(

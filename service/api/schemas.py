@@ -19,7 +19,14 @@ from ingest.sources.synthetic import SCENE_NAMES
 
 SessionState = Literal["running", "reconnecting", "stopping", "stopped", "failed"]
 JobState = Literal["queued", "running", "done", "failed", "cancelled"]
-MapKind = Literal["likelihood", "confidence"]
+# the paper's maps: the likelihood F_P (Eq. 5) and C_P (Eq. 6), whose LARGER values mean LESS confidence (the
+# paper calls it the confidence map): "uncertainty" names it by what it shows, "confidence" is kept as an alias
+MapKind = Literal["likelihood", "uncertainty", "confidence"]
+MAP_KINDS = (
+    "likelihood: F_P of Eq. 5 (higher: a surface more likely there); uncertainty (alias confidence): C_P of Eq. 6, "
+    "the paper's confidence map (HIGHER: LESS sure)"
+)
+CELL_CONFIDENCE = "cell confidence 1 - 3 lambda_i (Sec. 3.2, Eq. 3 on the cell's observations): 0 to 1, higher = surer"
 # x, y, z in metres (a list, not a tuple: OpenAPI 3.0 readers take no prefixItems)
 Vector3 = Annotated[list[Annotated[float, Field(strict=True)]], Field(min_length=3, max_length=3)]
 # a place a station asks about: within a kilometre of the origin (no scan is larger; far beyond it the kernel's
@@ -196,7 +203,8 @@ class SessionStatus(BaseModel):
     points: int = Field(..., description="points of the fused frames")
     cells: int = Field(..., description="cells of the fused cloud")
     voxel_size_m: float
-    mean_confidence: float | None
+    mean_confidence: float | None = Field(..., description=f"mean {CELL_CONFIDENCE} (null: no cells)")
+    kernel_sigma_m: float | None = Field(None, description="sigma of the kernel phi (Eq. 11) of the cells' lambda, m")
     queue_depth: int
     journal_damage: JournalDamage | None = Field(
         None, description="what a restart found damaged in the session's journal (null: nothing)"
@@ -225,7 +233,7 @@ class CloudJson(BaseModel):
     step: int = Field(..., description="every step-th cell was kept")
     positions: list[Vector3]
     normals: list[Vector3]
-    confidence: list[float]
+    confidence: list[float] = Field(..., description=CELL_CONFIDENCE)
     count: list[int]
 
 
@@ -244,14 +252,14 @@ class RegionOut(BaseModel):
     bbox_max: Vector3
     point_count: int
     area_m2: float
-    mean_confidence: float
+    mean_confidence: float = Field(..., description=f"mean {CELL_CONFIDENCE} of the region's cells")
     normal: Vector3
     next_view: NextView
     gain: float
 
 
 class MapSlice(BaseModel):
-    kind: MapKind
+    kind: MapKind = Field(..., description=MAP_KINDS)
     shape: list[int] = Field(..., min_length=2, max_length=2, description="rows, columns")
     values: list[list[float]]
 
@@ -261,7 +269,7 @@ class QueryPoints(_Request):
 
 
 class MapValues(BaseModel):
-    kind: MapKind
+    kind: MapKind = Field(..., description=MAP_KINDS)
     values: list[float] = Field(..., description="one value per queried point")
 
 

@@ -32,6 +32,12 @@ SUM_COLUMNS = (
     "s1_x",
     "s1_y",
     "s1_z",
+    "m2_xx",
+    "m2_xy",
+    "m2_xz",
+    "m2_yy",
+    "m2_yz",
+    "m2_zz",
     "omega_xx",
     "omega_xy",
     "omega_xz",
@@ -47,7 +53,7 @@ def write_tile(out: str, tile: Tile, table: CellTable) -> tuple[Tile, int, int]:
 
     group: Any = zarr.open_group(str(Path(out) / CELLS), mode="a").require_group(tile_name(tile))
     ints = np.stack([table.keys, table.count, table.last_frame, table.order], axis=1).astype(np.int64)
-    sums = np.concatenate([table.w[:, None], table.w2[:, None], table.s1, table.omega], axis=1)
+    sums = np.concatenate([table.w[:, None], table.w2[:, None], table.s1, table.m2, table.omega], axis=1)
     group.create_array("ints", data=ints, overwrite=True)
     group.create_array("sums", data=sums, overwrite=True)
     group.create_array("hint", data=np.ascontiguousarray(table.hint), overwrite=True)
@@ -70,11 +76,17 @@ def _read_tile_cached(out: str, tile: Tile, voxel_size: float, store_id: str) ->
         ints, sums, hint = group["ints"][:], group["sums"][:], group["hint"][:]
     except (FileNotFoundError, KeyError):
         return None
+    if sums.ndim == 2 and sums.shape[1] == len(SUM_COLUMNS) - 6:
+        raise BatchError(
+            f"{out}: tile {tile_name(tile)} was written by a scanfuse whose cells kept no second moments (before "
+            "issue 16's statistic): merge the scans into a new store"
+        )
     if ints.ndim != 2 or ints.shape[1] != len(INT_COLUMNS) or sums.shape != (len(ints), len(SUM_COLUMNS)):
         raise BatchError(f"{out}: tile {tile_name(tile)} has arrays of the wrong shape")
     arrays = {
         "keys": ints[:, 0], "count": ints[:, 1], "last_frame": ints[:, 2], "order": ints[:, 3],
-        "w": sums[:, 0], "w2": sums[:, 1], "s1": sums[:, 2:5], "omega": sums[:, 5:11], "hint": hint,
+        "w": sums[:, 0], "w2": sums[:, 1], "s1": sums[:, 2:5], "m2": sums[:, 5:11], "omega": sums[:, 11:17],
+        "hint": hint,
     }  # fmt: skip
     try:
         return table_from_arrays(arrays, voxel_size=voxel_size)

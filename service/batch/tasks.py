@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from fusion import FusedCloud, cloud_maps
 from fusion.cell_tables import CellTable, Tile, merge_tables, neighbour_tiles, select_box, split_by_tile, tile_box
+from fusion.fused_cloud import DEFAULT_KERNEL_VOXELS, statistics_reach
 from fusion.local_fits import DEFAULT_CUTOFF
 from fusion.reconstruction import integrate_scan
 from service.applications import load_scan
@@ -18,7 +19,7 @@ from service.batch.executors import limit_threads
 from service.batch.store import MAPS, BatchError, read_tile, tile_name
 
 # the fused cloud's kernel: sigma = scale * voxel (FusedCloud's default, which scanfuse merge uses)
-CLOUD_SCALE = 0.75
+CLOUD_SCALE = DEFAULT_KERNEL_VOXELS
 
 
 def scan_partial(
@@ -72,7 +73,7 @@ def map_tile(
     likelihood: NDArray[np.float32] = np.zeros(0, np.float32)
     confidence = likelihood
     if cells is not None and len(cells):
-        snapshot = FusedCloud.from_table(cells, scale=CLOUD_SCALE).snapshot()
+        snapshot = FusedCloud.from_table(cells, kernel_sigma_m=CLOUD_SCALE * voxel).snapshot()
         inner_lower, inner_upper = tile_box(tile, tile_cells=edge)
         voxels = snapshot.voxels
         mine = np.flatnonzero(np.all((voxels >= inner_lower) & (voxels <= inner_upper), axis=1))
@@ -115,8 +116,9 @@ def _fit_arrays(snapshot: Any, rows: NDArray[np.intp]) -> dict[str, NDArray[Any]
 
 def map_halo_cells(scale: float) -> int:
     """Cells around a tile whose fits the tile's maps need: the kernels reach DEFAULT_CUTOFF * scale cells from
-    a cell's mean (anywhere inside its cell), plus one ring for those cells' own 26-neighbourhoods (Eq. 8)."""
-    return int(np.ceil(DEFAULT_CUTOFF * scale)) + 2
+    a cell's mean (anywhere inside its cell, one ring more), plus the rings those cells' own statistics reach
+    (Eq. 3 over the cells within the kernel's cutoff)."""
+    return int(np.ceil(DEFAULT_CUTOFF * scale)) + 1 + statistics_reach(scale, voxel_size=1.0, cutoff=DEFAULT_CUTOFF)
 
 
 def tile_samples(tile: Tile, *, tile_cells: int, stride: int, voxel_size: float) -> NDArray[np.float64]:

@@ -57,7 +57,12 @@ def run(args: argparse.Namespace) -> int:
             frames = itertools.islice(frames, args.frames)
             total = min(total, args.frames) if total else args.frames
         fidelity = settings.fusion.fidelity and not args.no_fidelity
-        session = ScanSession(voxel_size=voxel, fidelity=fidelity, points_options=points_options(settings))
+        session = ScanSession(
+            voxel_size=voxel,
+            fidelity=fidelity,
+            points_options=points_options(settings),
+            kernel_sigma_cells=settings.fusion.kernel_sigma_cells,
+        )
         sys.stdout.write(f"{NAME}: {kind} {source} -> {out}/ ({voxel * 100:g} cm cells)\n")
         with Progress(NAME, total=total) as progress:
             summary = replay(frames, session, progress=lambda outcome: progress.step(accepted=outcome.accepted))
@@ -69,9 +74,11 @@ def run(args: argparse.Namespace) -> int:
         result = write_outputs(out, source=source, summary=summary, snapshot=snapshot, regions=regions, start=start)
     except OSError as exc:
         return fail(NAME, f"cannot write into {out}: {exc}")
+    deciles = result["confidence_deciles"] or []
+    spread = f" (10/50/90 %: {deciles[1]:.2f} / {deciles[5]:.2f} / {deciles[9]:.2f})" if deciles else ""
     sys.stdout.write(
         f"done: {summary.frames} frames ({summary.frames_rejected} rejected), {len(snapshot)} fused points, "
-        f"mean confidence {result['mean_confidence']}, {len(regions)} low-confidence regions, "
+        f"mean confidence {result['mean_confidence']}{spread}, {len(regions)} low-confidence regions, "
         f"{result['seconds']:.1f} s -> {out.resolve()}\n"
     )
     return 0

@@ -38,8 +38,10 @@ class SessionManager(StationRegistry[Session]):
         points_options: dict[str, Any],
         data_dir: Path | None = None,
         limits: SessionLimits | None = None,
+        kernel_sigma_cells: float | None = None,
     ) -> None:
         super().__init__(SessionNotFound)
+        self.kernel_sigma_cells = kernel_sigma_cells
         self.queue_size = queue_size
         self.limits = limits or SessionLimits()
         self.load = StationLoad(self.limits.station_queued_frame_bytes)
@@ -83,7 +85,12 @@ class SessionManager(StationRegistry[Session]):
             id=session_id or uuid.uuid4().hex[:12],
             station=station,
             source=dict(source),
-            scan=ScanSession(voxel_size=voxel_size, fidelity=fidelity, points_options=self.points_options),
+            scan=ScanSession(
+                voxel_size=voxel_size,
+                fidelity=fidelity,
+                points_options=self.points_options,
+                kernel_sigma_cells=self.kernel_sigma_cells,
+            ),
             queue_size=self.queue_size,
             region_options=self.region_options,
             parameters={"voxel_size": voxel_size, "fidelity": fidelity},

@@ -372,6 +372,7 @@ class Session:
             "cells": len(snapshot),
             "voxel_size_m": snapshot.voxel_size,
             "mean_confidence": float(confidence.mean()) if len(snapshot) else None,
+            "kernel_sigma_m": snapshot.kernel_sigma_m,
             "queue_depth": self.queue_depth,
             "journal_damage": self.journal_damage,
             "passes": self.passes if loops(self.source) else None,

@@ -111,11 +111,12 @@ def test_tiles_partition_the_table_and_boxes_select_halos(rng: np.random.Generat
     assert (halo.voxels >= lower).all() and (halo.voxels <= upper).all()
 
 
-def test_fits_of_a_tile_with_a_one_cell_halo_equal_the_whole_cloud(rng: np.random.Generator) -> None:
+def test_fits_of_a_tile_with_a_halo_of_the_kernels_reach_equal_the_whole_cloud(rng: np.random.Generator) -> None:
     merged = merge_tables(partial_tables(scans(rng)))
-    whole = FusedCloud.from_table(merged).snapshot()
+    cloud = FusedCloud.from_table(merged)
+    whole = cloud.snapshot()
     for tile, table in list(split_by_tile(merged, tile_cells=8).items())[:10]:
-        lower, upper = tile_box(tile, tile_cells=8, halo=1)
+        lower, upper = tile_box(tile, tile_cells=8, halo=cloud.reach)
         local = FusedCloud.from_table(select_box(merged, lower, upper)).snapshot()
         mine = np.isin(local.keys, table.keys)
         rows = np.searchsorted(whole.keys, local.keys[mine])
@@ -143,9 +144,11 @@ def test_bad_tables_are_refused_with_the_problem_named() -> None:
         merge_tables([good, empty_table(0.02)])
     arrays = {**good.arrays(), "keys": np.array([3, 2]), "count": np.ones(2), "w": np.ones(2), "w2": np.ones(2)}
     arrays |= {"s1": np.zeros((2, 3)), "omega": np.zeros((2, 6)), "last_frame": np.zeros(2), "hint": np.zeros((2, 3))}
-    arrays |= {"order": np.zeros(2)}
+    arrays |= {"order": np.zeros(2), "m2": np.zeros((2, 6))}
     with pytest.raises(ValueError, match="not sorted and unique"):
         table_from_arrays(arrays, voxel_size=VOXEL)
+    with pytest.raises(ValueError, match="second moments"):  # a table from before cells kept their scatter
+        table_from_arrays({k: v for k, v in arrays.items() if k != "m2"}, voxel_size=VOXEL)
     with pytest.raises(ValueError, match="lacks the arrays \\['hint'\\]"):
         table_from_arrays({k: v for k, v in arrays.items() if k != "hint"}, voxel_size=VOXEL)
     with pytest.raises(ValueError, match="'s1' has shape"):

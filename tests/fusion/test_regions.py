@@ -49,15 +49,18 @@ def _directions(points: np.ndarray) -> np.ndarray:
     return points / np.linalg.norm(points, axis=1, keepdims=True)
 
 
-def _integrate(cloud: FusedCloud, views: list[PointSet], *, crop_gap: bool = False, noisy: bool = False) -> None:
-    """Fuse the views; crop_gap: leave out the cap around GAP_AXIS; noisy: perturb the cap around NOISE_AXIS."""
+def _integrate(
+    cloud: FusedCloud, views: list[PointSet], *, crop_gap: bool = False, noisy: bool = False, noise_m: float = 0.004
+) -> None:
+    """Fuse the views; crop_gap: leave out the cap around GAP_AXIS; noisy: perturb the cap around NOISE_AXIS by
+    ``noise_m`` along the rays."""
     rng = np.random.default_rng(3)
     for view in views:
         points, covariances = view.points.copy(), view.covariances.copy()
         directions = _directions(points)
         if noisy:
             patch = directions @ NOISE_AXIS > math.cos(NOISE_HALF_ANGLE)
-            points[patch] += directions[patch] * rng.normal(scale=0.004, size=(int(patch.sum()), 1))
+            points[patch] += directions[patch] * rng.normal(scale=noise_m, size=(int(patch.sum()), 1))
             covariances[patch] *= 25.0
         keep = directions @ GAP_AXIS < math.cos(GAP_HALF_ANGLE) if crop_gap else np.ones(len(points), bool)
         cloud.integrate(points[keep], covariances[keep], viewpoint=view.viewpoint)
@@ -105,7 +108,8 @@ def test_noise_in_one_area_gives_an_uncertain_region_there_and_none_elsewhere(sp
     assert low_confidence_regions(clean.snapshot()) == []
 
     cloud = FusedCloud(VOXEL)
-    _integrate(cloud, sphere_views, noisy=True)
+    # 6 mm along the rays: at the default kernel (1.5 cells) the cap's median confidence is ~0.6 (4 mm: ~0.8)
+    _integrate(cloud, sphere_views, noisy=True, noise_m=0.006)
     snapshot = cloud.snapshot()
     regions = low_confidence_regions(snapshot)
     uncertain = [region for region in regions if region.kind == "uncertain"]
@@ -129,7 +133,7 @@ def test_ids_persist_while_a_region_persists_and_a_new_region_gets_a_new_id(sphe
     first = low_confidence_regions(cloud.snapshot())
     assert [region.id for region in first] == [0]
 
-    _integrate(cloud, sphere_views[:3], crop_gap=True, noisy=True)  # more of the same, and noise around +y
+    _integrate(cloud, sphere_views[:3], crop_gap=True, noisy=True, noise_m=0.01)  # more, and noise around +y
     snapshot = cloud.snapshot()
     second = low_confidence_regions(snapshot, previous=first)
     gap = [region for region in second if region.kind == "sparse" and region.normal @ GAP_AXIS > 0.9]

@@ -1,4 +1,5 @@
-"""frame_to_points: geometry, invalid pixels, stride, poses, distortion, and the fused kernel vs numpy."""
+"""frame_to_points: geometry, invalid pixels, stride, poses, distortion, the fused kernel vs numpy, and the
+points' confidence from the frame's own fits and its DepthAI confidence map."""
 
 from __future__ import annotations
 
@@ -7,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from fusion import grid_fits
 from ingest import DepthFrame, FrameError, StereoNoise, StructuredLightNoise, frame_to_points
-from ingest.backprojection import pixel_rays
+from ingest.backprojection import map_confidence, pixel_rays
 from ingest.noise import ray_aligned_covariances
 from tests.utils.geometry import random_rotation
 
@@ -157,3 +159,54 @@ def test_inconsistent_frames_are_rejected(change: dict[str, object], message: st
     }
     with pytest.raises(FrameError, match=message):
         DepthFrame(**options)  # type: ignore[arg-type]
+
+
+def camera_grid(frame: DepthFrame, stride: int, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The strided frame's camera-frame points (H, W, 3), NaN where a pixel is not kept, and z / (fx / stride)."""
+    x, y = pixel_rays(height=frame.depth.shape[0], width=frame.depth.shape[1], K=frame.K)
+    x, y = x[::stride, ::stride], y[::stride, ::stride]
+    z = frame.depth[::stride, ::stride].astype(np.float64)
+    z = np.where(kept.reshape(z.shape), z, np.nan)
+    return np.stack([x * z, y * z, z], axis=-1), z * stride / frame.K[0, 0]
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_fit_confidence_is_one_minus_three_lambda_of_the_kept_pixels_window(
+    rng: np.random.Generator, stride: int
+) -> None:
+    height, width = 60, 80
+    rows, cols = np.mgrid[0:height, 0:width]
+    depth = 1.0 + 0.002 * cols + 0.1 * ((rows - 30) / 30.0) ** 2 + 0.0005 * rng.standard_normal((height, width))
+    depth[10:14, 20:30] = 0.0  # a hole: its pixels are nobody's neighbours
+    depth[40, 40] = 9.0  # a flying pixel, dropped by max_depth_m
+    frame = make_frame(depth, pose=rigid(rng))
+    result = frame_to_points(frame, stride=stride, max_depth_m=5.0, fit_radius_px=2, fit_kernel_px=1.5)
+    assert result.confidence is not None and result.confidence.shape == (len(result),)
+    kept = np.zeros((height // stride) * (width // stride), dtype=bool)
+    kept[result.pixels] = True
+    points, footprint = camera_grid(frame, stride, kept)
+    fits = grid_fits(points, sigma_m=1.5 * np.where(kept.reshape(footprint.shape), footprint, 1.0), radius_px=2)
+    expected = 1.0 - 3.0 * fits.variation.ravel()[result.pixels]
+    assert np.allclose(result.confidence, expected, atol=1e-6)
+    assert 0.0 <= result.confidence.min() and result.confidence.max() <= 1.0
+    assert np.ptp(result.confidence) > 0.1
+    assert frame_to_points(frame, stride=stride).confidence is None  # no fit asked for
+    with pytest.raises(ValueError, match="fit_kernel_px"):
+        frame_to_points(frame, fit_radius_px=2, fit_kernel_px=0.0)
+    with pytest.raises(ValueError, match="fit_radius_px"):
+        frame_to_points(frame, fit_radius_px=0)
+
+
+def test_the_depthai_confidence_map_scales_the_fit_confidence(rng: np.random.Generator) -> None:
+    depth = 1.5 + 0.0005 * rng.standard_normal((40, 50))
+    confidence = rng.integers(0, 256, (40, 50)).astype(np.uint8)
+    plain = frame_to_points(make_frame(depth), fit_radius_px=2)
+    mapped = frame_to_points(make_frame(depth, confidence=confidence), fit_radius_px=2, min_confidence=30)
+    assert plain.confidence is not None and mapped.confidence is not None
+    kept = confidence.ravel() >= 30
+    assert np.array_equal(mapped.pixels, np.flatnonzero(kept))
+    # the kept pixels' own fits (over kept neighbours only), times the map's value / 255
+    points, footprint = camera_grid(make_frame(depth), 1, kept)
+    own = 1.0 - 3.0 * grid_fits(points, sigma_m=2.0 * np.nan_to_num(footprint, nan=1.0)).variation.ravel()[kept]
+    assert np.allclose(mapped.confidence, own * confidence.ravel()[kept] / 255.0, atol=1e-6)
+    assert np.allclose(map_confidence(np.array([0, 51, 255], dtype=np.uint8)), [0.0, 0.2, 1.0])

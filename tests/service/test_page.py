@@ -166,9 +166,9 @@ def test_a_slice_image_renders_and_follows_the_controls(live: tuple[Page, Consol
     )
     assert colours > 10  # a map, not a flat image
     renders = page.evaluate("() => window.scanfuse.debug.sliceRenders")
-    page.select_option("#slice-kind", "confidence")
+    page.select_option("#slice-kind", "uncertainty")
     page.locator("#slice-elevation").fill("60")
-    wait_for(page, "() => document.getElementById('slice-info').textContent.startsWith('confidence')")
+    wait_for(page, "() => document.getElementById('slice-info').textContent.startsWith('uncertainty')")
     wait_for(page, f"() => window.scanfuse.debug.sliceRenders > {renders}")
     assert page.evaluate("() => window.scanfuse.debug.lastSliceMax") > 0
     assert log.errors == []

@@ -38,6 +38,10 @@ def test_replay_writes_the_cloud_the_regions_and_a_summary(tmp_path: Path) -> No
     cloud = read_cloud_ply(tmp_path / "out" / "cloud.ply")
     assert len(cloud.points) == summary["cells"]
     assert cloud.count is not None and int(cloud.count.sum()) == expected_points
+    assert cloud.confidence is not None  # the deciles reported are those of the cloud written
+    np.testing.assert_allclose(summary["confidence_deciles"], np.quantile(cloud.confidence, np.linspace(0, 1, 11)),
+                               atol=1e-3)  # fmt: skip
+    assert f"10/50/90 %: {summary['confidence_deciles'][1]:.2f}" in result.stdout
     assert cloud.covariances is not None and np.linalg.eigvalsh(cloud.covariances).min() >= 0
     regions = json.loads((tmp_path / "out" / "regions.json").read_text())
     assert len(regions) == summary["regions"]

@@ -91,6 +91,10 @@ def test_a_push_session_fuses_real_frames_and_serves_cloud_maps_and_regions(
         body={"points": [*positions[:50].tolist(), [100.0, 100.0, 100.0]]},
     )  # fmt: skip
     assert status == 200 and np.median(queried["values"][:50]) > 0 and queried["values"][-1] == 0
+    near = {"points": positions[:50].tolist()}
+    named = [call("POST", f"{server}/sessions/{session}/maps/{kind}/query", token=ALPHA, body=near)[1] for kind in
+             ("uncertainty", "confidence")]  # fmt: skip
+    assert named[0]["values"] == named[1]["values"] and named[0]["kind"] == "uncertainty"  # one map, two names
     for far in ([1.7976931348623157e308, 0.0, 0.0], [0.0, -2e3, 0.0]):  # the first gave a 500 (inf distances)
         status, answer = call(
             "POST", f"{server}/sessions/{session}/maps/confidence/query", token=ALPHA, body={"points": [far]}

@@ -27,3 +27,23 @@ def test_malformed_tokens_are_named(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SCANFUSE_TOKENS", "alpha=short,beta")
     with pytest.raises(ValueError, match="'alpha=short' is not 'station=token'"):
         station_tokens(Settings())
+
+
+def test_the_kernel_setting_reaches_the_sessions_cells(monkeypatch: pytest.MonkeyPatch) -> None:
+    """SCANFUSE_FUSION__KERNEL_SIGMA_CELLS sets the sigma of the cells' lambda, stated by the snapshot in metres."""
+    import numpy as np
+
+    from service.api.app import create_app
+
+    monkeypatch.setenv("SCANFUSE_FUSION__KERNEL_SIGMA_CELLS", "1.0")
+    app = create_app(Settings(data_dir=None, tokens=""))
+    manager = app.state.api.manager
+    session = manager.create(station="local", source={"kind": "push"}, voxel_size=0.02, fidelity=True)
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-0.2, 0.2, (2000, 2)), np.zeros(2000)]
+    session.scan.cloud.integrate(points, np.tile(np.eye(3) * 1e-6, (2000, 1, 1)))
+    assert session.status()["kernel_sigma_m"] == 0.02  # one cell of 2 cm
+    session.stop()
+    monkeypatch.setenv("SCANFUSE_FUSION__KERNEL_SIGMA_CELLS", "9")
+    with pytest.raises(ValueError, match="kernel_sigma_cells"):
+        Settings()

@@ -1,5 +1,6 @@
-"""The likelihood and confidence maps (Eqs. 3-4) of a session's cloud: ``GET /sessions/{id}/maps/{kind}`` (a
-plane slice as JSON, npy or PNG) and ``POST /sessions/{id}/maps/{kind}/query`` (values at given points)."""
+"""The likelihood and uncertainty maps of a session's cloud (Eqs. 5-6; ``uncertainty`` is the paper's "confidence
+map" C_P, larger = less sure, also served as ``confidence``): ``GET /sessions/{id}/maps/{kind}`` (a plane slice as
+JSON, npy or PNG) and ``POST /sessions/{id}/maps/{kind}/query`` (values at given points)."""
 
 from __future__ import annotations
 
@@ -53,10 +54,10 @@ def read_map_slice(
     resolution: Annotated[int, Query(ge=2, le=1024)] = 128,
     format: Literal["json", "npy", "png"] = "json",
 ) -> MapSlice | Response:
-    """A plane slice of a map, normal along ``axis`` or ``normal``; confidence map: LARGER means LESS
-    confident. png: jet colours (red high, blue low), scaled to the slice's maximum. Rows run along v (top
-    row +v), columns along u (see fusion.plane_points); the headers ``X-Slice-U``, ``X-Slice-V`` (x,y,z)
-    and ``X-Slice-Max`` (the value drawn red) place and scale it."""
+    """A plane slice of a map, normal along ``axis`` or ``normal``; ``uncertainty`` (alias ``confidence``) is the
+    paper's C_P (Eq. 6): LARGER means LESS confident. png: jet colours (red high, blue low), scaled to the
+    slice's maximum. Rows run along v (top row +v), columns along u (see fusion.plane_points); the headers
+    ``X-Slice-U``, ``X-Slice-V`` (x,y,z) and ``X-Slice-Max`` (the value drawn red) place and scale it."""
     centre = parse_vector(origin, VECTOR3, 3, "origin")
     direction = AXES[axis]
     if normal is not None:
@@ -83,7 +84,7 @@ def read_map_slice(
     responses=error_responses(401, 404, *BODY_ERRORS),
 )
 def query_map(session: SessionDep, kind: MapKind, body: QueryPoints) -> MapValues:
-    """Map values at the given points."""
+    """Map values at the given points (``uncertainty``/``confidence``: C_P, larger = less sure)."""
     points = np.asarray(body.points, dtype=np.float64).reshape(-1, 3)
     if not np.isfinite(points).all():
         raise HTTPException(422, "points must be finite")

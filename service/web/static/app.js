@@ -427,8 +427,9 @@ async function fetchSlice() {
     debug.sliceRenders += 1;
     debug.lastSliceMax = top;
     $('slice-max').textContent = top.toPrecision(3);
+    const polarity = params.kind === 'likelihood' ? 'red: a surface likely' : 'red: least sure';
     $('slice-info').textContent = `${params.kind} on a ${(params.extent * 100).toFixed(0)} cm plane through `
-      + `(${params.origin.map((x) => x.toFixed(2)).join(', ')}); red = ${top.toPrecision(3)}`;
+      + `(${params.origin.map((x) => x.toFixed(2)).join(', ')}); red = ${top.toPrecision(3)} (${polarity})`;
   } catch (error) {
     if (error.status !== 401) showBanner(`Could not compute the slice: ${error.message}`);
   } finally {

@@ -1,0 +1,170 @@
+"""The fused cloud's lambda_i is the paper's statistic: Eq. 3 / Eq. 8 evaluated literally on the raw observations.
+
+The reference (``fusion.reference.reference_covariance_at``) sums over every raw observation, with the kernel
+phi of Eq. 11 at the snapshot's ``kernel_sigma_m``, at each cell's mean; the cells only ever see their moments.
+Before issue 16 a cell's C_i came from its neighbours' means only (its own scatter thrown away) with a kernel
+sqrt(2) wider: 2 mm of noise at 5 mm cells gave a mean confidence of 0.60 where Eq. 3 gives 0.39, and fusing a
+surface again raised its confidence.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from fusion import CloudSnapshot, FusedCloud
+from fusion.fused_cloud import REFERENCE_VARIANCE
+from fusion.reference import reference_covariance_at
+from ingest import frame_to_points, open_source
+from ingest.sample_data import DEFAULT_RECORDING, sample_path
+
+SIZES = (0.005, 0.01, 0.02)
+
+
+def plane(rng: np.random.Generator, n: int, noise: float, *, z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """n observations of the plane at height z, 0.4 m square, with isotropic noise (reported as it is)."""
+    points = np.c_[rng.uniform(-0.2, 0.2, size=(n, 2)), z + rng.normal(0.0, noise, n)]
+    return points, np.tile(np.eye(3) * noise**2, (n, 1, 1))
+
+
+def literal_variation(
+    snapshot: CloudSnapshot,
+    points: np.ndarray,
+    covariances: np.ndarray,
+    rows: np.ndarray,
+    *,
+    noise_aware: bool = True,
+    fidelity: bool = True,
+) -> np.ndarray:
+    """lambda of Eq. 8 (Eq. 3 without noise) at the means of the cells ``rows``, summed over the raw
+    observations within 3 sigma, with each observation's fidelity weight (Sec. 6.2) and, as the noise of the
+    cell's mean, the weighted mean noise of its own observations."""
+    sigma = snapshot.kernel_sigma_m
+    weights = REFERENCE_VARIANCE * 3.0 / np.trace(covariances, axis1=1, axis2=2) if fidelity else np.ones(len(points))
+    tree = cKDTree(points)
+    own_cell = np.floor(points / snapshot.voxel_size).astype(np.int64)
+    out = np.empty(len(rows))
+    for k, (row, near) in enumerate(
+        zip(rows, tree.query_ball_point(snapshot.positions[rows], 3.0 * sigma), strict=True)
+    ):
+        near = np.asarray(near)
+        x = snapshot.positions[row]
+        if noise_aware:
+            mine = np.all(own_cell == snapshot.voxels[row], axis=1)
+            x_cov = np.einsum("n,nab->ab", weights[mine], covariances[mine]) / weights[mine].sum()
+            C = reference_covariance_at(
+                x, points[near], sigma=sigma, weights=weights[near], covariances=covariances[near], x_covariance=x_cov
+            )
+        else:
+            C = reference_covariance_at(x, points[near], sigma=sigma, weights=weights[near])
+        eig = np.linalg.eigvalsh(C)
+        out[k] = eig[0] / eig.sum()
+    return out
+
+
+def inner_rows(snapshot: CloudSnapshot, *, half: float = 0.2, at_most: int = 400) -> np.ndarray:
+    """Cells of the plane's own layer away from its rim (where the kernel sees the whole surface)."""
+    margin = 4 * snapshot.kernel_sigma_m
+    inner = np.all(np.abs(snapshot.positions[:, :2]) < half - margin, axis=1)
+    rows = np.flatnonzero(inner & (snapshot.count >= 3))
+    return rows[np.linspace(0, len(rows) - 1, min(at_most, len(rows))).astype(int)]
+
+
+def fused(points: np.ndarray, covariances: np.ndarray, voxel: float, **options: bool) -> CloudSnapshot:
+    cloud = FusedCloud(voxel, **options)
+    cloud.integrate(points, covariances, viewpoint=[0, 0, 1])
+    return cloud.snapshot()
+
+
+def test_where_phi_is_exact_the_cells_equal_the_literal_eq_8(rng: np.random.Generator) -> None:
+    """Observations that coincide inside each cell make the one approximation (phi at the cell's mean) exact,
+    so the moment form must equal Eq. 8 to storage precision: weights, noise terms, kernel and truncation."""
+    voxel = 0.01
+    sites = np.c_[rng.uniform(-0.1, 0.1, size=(600, 2)), rng.normal(0, 0.002, 600)]
+    cells = np.unique(np.floor(sites / voxel).astype(np.int64), axis=0)
+    sites = (cells + rng.uniform(0.1, 0.9, cells.shape)) * voxel  # anywhere in its cell, one site per cell
+    noise = rng.uniform(0.0005, 0.004, len(sites))  # one noise level per cell, several per cloud
+    points = np.repeat(sites, 3, axis=0)
+    covariances = np.repeat(np.eye(3)[None] * (noise**2)[:, None, None], 3, axis=0)
+    snapshot = fused(points, covariances, voxel)
+    rows = np.flatnonzero(np.all(np.abs(snapshot.positions[:, :2]) < 0.06, axis=1))
+    assert len(rows) > 30
+    expected = literal_variation(snapshot, points, covariances, rows)
+    np.testing.assert_allclose(snapshot.variation[rows], expected, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("voxel", SIZES)
+def test_noisy_planes_match_the_literal_eq_8_per_cell(rng: np.random.Generator, voxel: float) -> None:
+    points, covariances = plane(rng, 150_000, 0.002)
+    snapshot = fused(points, covariances, voxel)
+    rows = inner_rows(snapshot)
+    expected = literal_variation(snapshot, points, covariances, rows)
+    error = np.abs(snapshot.variation[rows] - expected)
+    assert np.median(error) <= 0.05 and np.median(error) < 0.2 * np.median(expected) + 0.01, (
+        np.median(error),
+        np.median(expected),
+    )
+
+
+def _real_frame_points(frame: object) -> tuple[np.ndarray, np.ndarray]:
+    points = frame_to_points(frame, max_depth_m=4.0)  # type: ignore[arg-type]
+    return points.points, points.covariances
+
+
+def _check_real_frame(points: np.ndarray, covariances: np.ndarray) -> float:
+    cloud = FusedCloud(0.01)
+    cloud.integrate(points, covariances)
+    snapshot = cloud.snapshot()
+    rows = np.flatnonzero(snapshot.count >= 3)
+    rows = rows[np.linspace(0, len(rows) - 1, 400).astype(int)]
+    expected = literal_variation(snapshot, points, covariances, rows)
+    return float(np.median(np.abs(snapshot.variation[rows] - expected)))
+
+
+def test_a_real_oak_frame_matches_the_literal_eq_8_per_cell() -> None:
+    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+    assert _check_real_frame(*_real_frame_points(frame)) <= 0.05
+
+
+@pytest.mark.shared_data
+def test_a_real_7_scenes_frame_matches_the_literal_eq_8_per_cell(shared_data: Path) -> None:
+    frame = next(iter(open_source("dataset", path=shared_data / "7scenes-redkitchen-subset", limit=1)))
+    assert _check_real_frame(*_real_frame_points(frame)) <= 0.05
+
+
+@pytest.mark.parametrize("voxel", SIZES)
+def test_seeing_a_surface_again_does_not_lower_its_confidence(rng: np.random.Generator, voxel: float) -> None:
+    once = fused(*plane(rng, 60_000, 0.002), voxel)
+    frames = [plane(rng, 60_000, 0.002) for _ in range(4)]
+    four = fused(np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames]), voxel)
+    rows_once, rows_four = inner_rows(once), inner_rows(four)
+    # the noise of the statistic itself: the spread of the cells' confidence in one frame, over sqrt(cells)
+    spread = float(np.std(once.confidence[rows_once])) / np.sqrt(len(rows_once))
+    drop = float(np.mean(once.confidence[rows_once]) - np.mean(four.confidence[rows_four]))
+    assert drop <= max(5 * spread, 0.01), (drop, spread)
+
+
+@pytest.mark.parametrize("voxel", SIZES)
+def test_a_2mm_double_sheet_lowers_confidence_at_least_half_as_much_as_eq_3(
+    rng: np.random.Generator, voxel: float
+) -> None:
+    """What a frame fused 2 mm out of register leaves: two sheets. Noise-free statistic (Eq. 3) on both sides."""
+    one = plane(rng, 80_000, 0.001)
+    two = plane(rng, 80_000, 0.001, z=0.002)
+    single = fused(*one, voxel, noise_aware=False, fidelity=False)
+    double_points, double_cov = np.r_[one[0], two[0]], np.r_[one[1], two[1]]
+    double = fused(double_points, double_cov, voxel, noise_aware=False, fidelity=False)
+    rows_single, rows_double = inner_rows(single, at_most=150), inner_rows(double, at_most=150)
+    options = {"noise_aware": False, "fidelity": False}
+    reference_drop = (
+        float(
+            np.mean(literal_variation(double, double_points, double_cov, rows_double, **options))
+            - np.mean(literal_variation(single, *one, rows_single, **options))
+        )
+        * 3.0
+    )  # confidence = 1 - 3 lambda
+    cell_drop = float(np.mean(single.confidence[rows_single]) - np.mean(double.confidence[rows_double]))
+    assert reference_drop > 0.005 and cell_drop >= 0.5 * reference_drop, (cell_drop, reference_drop)
