@@ -10,6 +10,8 @@ All functions are pure over the arrays they are given.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 from numba import njit, prange
@@ -129,26 +131,29 @@ def accumulate(
     w_sum: NDArray[np.float64],
     w2_sum: NDArray[np.float32],
     s1: NDArray[np.float64],
-    m2: NDArray[np.float64],
+    m2: NDArray[np.float32],
     omega: NDArray[np.float32],
     n_touched: int,
     normals: NDArray[np.float32],
     viewpoint: NDArray[np.float64],
-    queued: NDArray[np.int32],
-    epoch: int,
+    epoch_frame: int,
     pending: NDArray[np.int32],
     n_pending: int,
+    record: bool,
+    old: NDArray[np.float32],
 ) -> tuple[int, int, int, int, int]:
     """Add weighted observations points[start:] to their cells, inserting new cells and blocks.
 
     Returns (next point, n_blocks, n_cells, n_touched, n_pending); it stops early when the cell or block
     arrays are full (the caller grows them and calls again) and never lets the block table pass half full.
-    covariances are (N, 3, 3); a cell keeps their unique entries xx xy xz yy yz zz, weighted, and the weighted
-    second moment of its observations about the cell's centre, sum w (p - c)(p - c)^T (``m2``, same order):
-    about the centre, not the origin, so that the scatter inside a cell keeps its digits far from the origin.
-    last_frame marks the cells seen in this frame (n_touched counts them); a cell not yet queued in this
-    refresh epoch is appended to ``pending``. A new cell's normal starts as the direction to the viewpoint,
-    which gives the refreshed normal its side.
+    covariances are (N, 3, 3); a cell keeps their unique entries xx xy xz yy yz zz, weighted, its observations'
+    first moment about the cell's centre c, sum w (p - c) (``s1``: its digits kept far from the origin), and
+    their scatter about their mean, sum w (p - mu)(p - mu)^T (``m2``, same order; updated as in West 1979, so
+    that float32 keeps it without cancellation). last_frame marks the cells seen in this frame (n_touched counts
+    them); when ``record``, a cell first touched since frame ``epoch_frame`` (the last refresh) is appended to
+    ``pending``, and its sums as they were then go to the same row of ``old`` (W, s1, m2, noise sum: what
+    ``refresh_cells`` takes back out of its neighbours). A new cell's
+    normal starts as the direction to the viewpoint, which gives the refreshed normal its side.
     """
     table_mask = np.int64(table_keys.shape[0] - 1)
     voxel = 1.0 / inv_voxel
@@ -193,26 +198,43 @@ def accumulate(
                     normals[slot, 0], normals[slot, 1], normals[slot, 2] = dx / norm, dy / norm, dz / norm
             last_key = key
         if last_frame[slot] != frame:
+            seen = last_frame[slot]
             last_frame[slot] = frame
             n_touched += 1
-            if queued[slot] != epoch:
-                queued[slot] = epoch
+            if record and seen < epoch_frame:  # first touched since the last refresh
+                if n_pending >= pending.shape[0]:
+                    last_frame[slot] = seen  # not counted yet: counted again when called again
+                    n_touched -= 1
+                    return i, n_blocks, n_cells, n_touched, n_pending
                 pending[n_pending] = slot
+                was = old[n_pending]
+                was[0] = w_sum[slot]
+                for k in range(3):
+                    was[1 + k] = s1[slot, k]
+                for k in range(6):
+                    was[4 + k] = m2[slot, k]
+                    was[10 + k] = omega[slot, k]
                 n_pending += 1
         w = weights[i]
         count[slot] += 1
-        w_sum[slot] += w
+        w0 = w_sum[slot]
+        w_sum[slot] = w0 + w
         w2_sum[slot] += w * w
-        s1[slot, 0] += w * x
-        s1[slot, 1] += w * y
-        s1[slot, 2] += w * z
         ex, ey, ez = x - (ix + 0.5) * voxel, y - (iy + 0.5) * voxel, z - (iz + 0.5) * voxel
-        m2[slot, 0] += w * ex * ex
-        m2[slot, 1] += w * ex * ey
-        m2[slot, 2] += w * ex * ez
-        m2[slot, 3] += w * ey * ey
-        m2[slot, 4] += w * ey * ez
-        m2[slot, 5] += w * ez * ez
+        if w > 0:
+            # the scatter about the running mean (West's weighted update: no cancellation in float32)
+            inv = 1.0 / w0 if w0 > 0 else 0.0
+            dx, dy, dz = ex - s1[slot, 0] * inv, ey - s1[slot, 1] * inv, ez - s1[slot, 2] * inv
+            g = w * w0 / (w0 + w)
+            m2[slot, 0] += g * dx * dx
+            m2[slot, 1] += g * dx * dy
+            m2[slot, 2] += g * dx * dz
+            m2[slot, 3] += g * dy * dy
+            m2[slot, 4] += g * dy * dz
+            m2[slot, 5] += g * dz * dz
+            s1[slot, 0] += w * ex
+            s1[slot, 1] += w * ey
+            s1[slot, 2] += w * ez
         omega[slot, 0] += w * covariances[i, 0, 0]
         omega[slot, 1] += w * covariances[i, 0, 1]
         omega[slot, 2] += w * covariances[i, 0, 2]
@@ -227,61 +249,15 @@ _BLOCK_BITS = (1 << 19) - 1
 
 
 @njit(cache=True, inline="always")
-def _within(a: int, b: int, c: int, local: int, reach: int) -> bool:
-    """Whether cell ``local`` of the block at offset (a, b, c) blocks lies within ``reach`` rings of the block at
-    offset 0 (whose cells have in-block coordinates 0..3)."""
-    x, y, z = a * 4 + (local >> 4), b * 4 + ((local >> 2) & 3), c * 4 + (local & 3)
-    return -reach <= x <= 3 + reach and -reach <= y <= 3 + reach and -reach <= z <= 3 + reach
-
-
-@njit(cache=True, inline="always")
 def _block_coordinates(block: np.int64) -> tuple[np.int64, np.int64, np.int64]:
     """The (offset) block coordinates of a block key (``_split``'s packing)."""
     return block >> 38, (block >> 19) & _BLOCK_BITS, block & _BLOCK_BITS
 
 
-@njit(cache=True)
-def dirty_cells(
-    touched_blocks: NDArray[np.int64],
-    table_keys: NDArray[np.int64],
-    table_blocks: NDArray[np.int32],
-    block_cells: NDArray[np.int32],
-    queued: NDArray[np.int32],
-    epoch: int,
-    reach: int,
-) -> NDArray[np.int32]:
-    """Every cell whose statistics a cell of ``touched_blocks`` (unique block keys) enters, each once: the cells
-    within ``reach`` rings of a touched block (a superset of those within ``reach`` rings of a touched cell; the
-    blocks around are read whole, which costs less than visiting rings cell by cell).
-
-    ``queued`` holds the epoch in which a cell was queued by ``accumulate``; here a listed cell is marked
-    -(epoch + 2), which no epoch equals, so the same array serves both.
-    """
-    mark = -(epoch + 2)
-    span = (reach + 3) >> 2
-    out = np.empty(max(touched_blocks.shape[0] * 64, 1024), np.int32)
-    n = 0
-    for t in range(touched_blocks.shape[0]):
-        bx, by, bz = _block_coordinates(touched_blocks[t])
-        for a in range(-span, span + 1):
-            for b in range(-span, span + 1):
-                for c in range(-span, span + 1):
-                    index = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + b) << 19) | (bz + c))
-                    if index < 0:
-                        continue
-                    for local in range(64):
-                        slot = block_cells[index, local]
-                        if slot < 0 or not _within(a, b, c, local, reach):
-                            continue
-                        if queued[slot] != mark:
-                            queued[slot] = mark
-                            if n == out.shape[0]:
-                                grown = np.empty(2 * n, np.int32)
-                                grown[:n] = out
-                                out = grown
-                            out[n] = slot
-                            n += 1
-    return out[:n]
+@njit(cache=True, inline="always")
+def _cell_coordinates(key: np.int64) -> tuple[np.int64, np.int64, np.int64]:
+    """The (offset) voxel coordinates of a cell key."""
+    return (key >> 42) & _MASK, (key >> 21) & _MASK, key & _MASK
 
 
 @njit(cache=True, inline="always")
@@ -325,154 +301,424 @@ def _smallest_eigenpair(
     return l_min, l_mid, l_max, nx, ny, nz
 
 
-_GATHERED = 17  # per gathered cell: mean (3), W, scatter S (6), sum w Omega (6), mean noise trace
+SUMS = 10  # a cell's kernel sums about its centre: K, B (3), A (6; with noise, Eq. 8's noise terms included)
+_ROW = 3 + SUMS  # a sender's terms: its mean (3), then its weighted sums (SUMS), all about the refresh's anchor
+_PHI_STEPS = 4096  # samples of exp(-t) on [0, cutoff^2]: linear interpolation errs by < 1e-6 of phi(0)
 
 
 @njit(cache=True)
-def _gather(
-    bx: np.int64,
-    by: np.int64,
-    bz: np.int64,
-    reach: int,
-    table_keys: NDArray[np.int64],
-    table_blocks: NDArray[np.int32],
-    block_cells: NDArray[np.int32],
-    w_sum: NDArray[np.float64],
-    s1: NDArray[np.float64],
-    m2: NDArray[np.float64],
-    omega: NDArray[np.float32],
-    voxel: float,
+def phi_table(cutoff: float) -> NDArray[np.float64]:
+    """exp(-t) at ``_PHI_STEPS + 1`` even steps of t = d^2 / sigma^2 over [0, cutoff^2] (Eq. 11), plus a guard."""
+    top = cutoff * cutoff
+    table = np.empty(_PHI_STEPS + 2)
+    for k in range(_PHI_STEPS + 2):
+        table[k] = np.exp(-top * k / _PHI_STEPS)
+    return table
+
+
+@njit(cache=True, inline="always")
+def _terms(
     out: NDArray[np.float64],
-) -> int:
-    """Into ``out`` (rows of ``_GATHERED``), every cell within ``reach`` rings of the block (bx, by, bz): its mean,
-    weight, scatter about its mean (from the moment about its centre: S = M2 - W e e^T, e = mean - centre), noise
-    sum and mean noise trace. Returns the rows written."""
-    span = (reach + 3) >> 2
-    m = 0
-    for a in range(-span, span + 1):
-        for b in range(-span, span + 1):
-            for c in range(-span, span + 1):
-                index = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + b) << 19) | (bz + c))
-                if index < 0:
-                    continue
-                for local in range(64):
-                    slot = block_cells[index, local]
-                    if slot < 0 or not _within(a, b, c, local, reach):
-                        continue
-                    x, y, z = (bx + a) * 4 + (local >> 4), (by + b) * 4 + ((local >> 2) & 3), (bz + c) * 4 + (local & 3)
-                    w = w_sum[slot]
-                    mx, my, mz = s1[slot, 0] / w, s1[slot, 1] / w, s1[slot, 2] / w
-                    ex = mx - (x - _OFFSET + 0.5) * voxel
-                    ey = my - (y - _OFFSET + 0.5) * voxel
-                    ez = mz - (z - _OFFSET + 0.5) * voxel
-                    row = out[m]
-                    row[0], row[1], row[2], row[3] = mx, my, mz, w
-                    row[4] = m2[slot, 0] - w * ex * ex
-                    row[5] = m2[slot, 1] - w * ex * ey
-                    row[6] = m2[slot, 2] - w * ex * ez
-                    row[7] = m2[slot, 3] - w * ey * ey
-                    row[8] = m2[slot, 4] - w * ey * ez
-                    row[9] = m2[slot, 5] - w * ez * ez
-                    for k in range(6):
-                        row[10 + k] = omega[slot, k]
-                    row[16] = (omega[slot, 0] + omega[slot, 3] + omega[slot, 5]) / w
-                    m += 1
-    return m
+    w: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    scatter: NDArray[Any],
+    om: NDArray[Any],
+    ex: float,
+    ey: float,
+    ez: float,
+    with_noise: bool,
+    inv_s2: float,
+) -> None:
+    """A sender's terms into ``out`` (``_ROW``): from its weight w, its mean's offset v from its centre, the
+    scatter of its observations about their mean, its noise sum om and its centre's offset e from the anchor:
+    its mean d = e + v relative to the anchor, then K = f W, B = f W d and A = f (scatter + W d d^T), with noise
+    (Eq. 8) A += f om and f = exp(-tr Omega-bar_c / sigma^2) of Eq. 7's phi (else 1). w = 0: no terms."""
+    if not w > 0:
+        out[3] = 0.0
+        out[0] = out[1] = out[2] = 1e30  # far from every cell (finite: the refresh runs with fastmath)
+        return
+    f = np.exp(-(om[0] + om[3] + om[5]) / w * inv_s2) if with_noise else 1.0
+    dx, dy, dz = ex + vx, ey + vy, ez + vz
+    out[0], out[1], out[2] = dx, dy, dz
+    fw = f * w
+    out[3] = fw
+    out[4], out[5], out[6] = fw * dx, fw * dy, fw * dz
+    out[7] = f * scatter[0] + fw * dx * dx
+    out[8] = f * scatter[1] + fw * dx * dy
+    out[9] = f * scatter[2] + fw * dx * dz
+    out[10] = f * scatter[3] + fw * dy * dy
+    out[11] = f * scatter[4] + fw * dy * dz
+    out[12] = f * scatter[5] + fw * dz * dz
+    if with_noise:
+        for k in range(6):
+            out[7 + k] += f * om[k]
 
 
-@njit(cache=True, parallel=True)
-def refresh_cells(
-    cells: NDArray[np.int32],
-    starts: NDArray[np.int64],
-    table_keys: NDArray[np.int64],
-    table_blocks: NDArray[np.int32],
-    block_cells: NDArray[np.int32],
+@njit(cache=True, inline="always")
+def _cell_terms(
+    slot: int,
+    anchor: NDArray[np.int64],
     cell_keys: NDArray[np.int64],
     w_sum: NDArray[np.float64],
     s1: NDArray[np.float64],
-    m2: NDArray[np.float64],
+    m2: NDArray[np.float32],
+    omega: NDArray[np.float32],
+    voxel: float,
+    with_noise: bool,
+    inv_s2: float,
+    out: NDArray[np.float64],
+) -> None:
+    """The terms of the cell ``slot`` as it is now (``_terms``)."""
+    ix, iy, iz = _cell_coordinates(cell_keys[slot])
+    w = w_sum[slot]
+    inv_w = 1.0 / w if w > 0 else 0.0
+    vx, vy, vz = s1[slot, 0] * inv_w, s1[slot, 1] * inv_w, s1[slot, 2] * inv_w
+    ex, ey, ez = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
+    _terms(out, w, vx, vy, vz, m2[slot], omega[slot], ex, ey, ez, with_noise, inv_s2)
+
+
+@njit(cache=True, parallel=True)
+def _pending_terms(
+    pending: NDArray[np.int32],
+    old: NDArray[np.float32],
+    anchor: NDArray[np.int64],
+    cell_keys: NDArray[np.int64],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    m2: NDArray[np.float32],
+    omega: NDArray[np.float32],
+    voxel: float,
+    with_noise: bool,
+    inv_s2: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each pending cell's terms now and as they were at the last refresh (``old``; none for a cell new since)."""
+    n = pending.shape[0]
+    now = np.empty((n, _ROW))
+    before = np.empty((n, _ROW))
+    for r in prange(n):
+        slot = pending[r]
+        _cell_terms(slot, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, now[r])
+        ix, iy, iz = _cell_coordinates(cell_keys[slot])
+        ex, ey, ez = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
+        was = old[r]
+        w0 = np.float64(was[0])
+        inv_w = 1.0 / w0 if w0 > 0 else 0.0
+        vx, vy, vz = was[1] * inv_w, was[2] * inv_w, was[3] * inv_w
+        _terms(before[r], w0, vx, vy, vz, was[4:10], was[10:16], ex, ey, ez, with_noise, inv_s2)
+    return now, before
+
+
+@njit(cache=True)
+def _group_pending(
+    pending: NDArray[np.int32],
+    cell_keys: NDArray[np.int64],
+    table_keys: NDArray[np.int64],
+    table_blocks: NDArray[np.int32],
+    n_blocks: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int32]]:
+    """The pending rows grouped by block: block b's are ``rows[starts[b]:starts[b + 1]]``."""
+    block_of = np.empty(pending.shape[0], np.int32)
+    starts = np.zeros(n_blocks + 1, np.int64)
+    for r in range(pending.shape[0]):
+        block, _ = _split(cell_keys[pending[r]])
+        block_of[r] = find_block(table_keys, table_blocks, block)
+        starts[block_of[r] + 1] += 1
+    for b in range(n_blocks):
+        starts[b + 1] += starts[b]
+    fill = starts[:-1].copy()
+    rows = np.empty(pending.shape[0], np.int32)
+    for r in range(pending.shape[0]):
+        rows[fill[block_of[r]]] = r
+        fill[block_of[r]] += 1
+    return starts, rows
+
+
+@njit(cache=True)
+def _dirty_blocks(
+    pending_starts: NDArray[np.int64],
+    block_keys: NDArray[np.int64],
+    table_keys: NDArray[np.int64],
+    table_blocks: NDArray[np.int32],
+    n_blocks: int,
+    span: int,
+) -> NDArray[np.int32]:
+    """Indices of the blocks within ``span`` blocks of a block holding a pending cell, each once."""
+    mark = np.zeros(n_blocks, np.bool_)
+    for b in range(n_blocks):
+        if pending_starts[b + 1] == pending_starts[b]:
+            continue
+        bx, by, bz = _block_coordinates(block_keys[b])
+        for a in range(-span, span + 1):
+            for e in range(-span, span + 1):
+                for c in range(-span, span + 1):
+                    index = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + e) << 19) | (bz + c))
+                    if index >= 0:
+                        mark[index] = True
+    return np.flatnonzero(mark).astype(np.int32)
+
+
+@njit(cache=True, inline="always")
+def _gap(q: float, low: float) -> float:
+    """Distance from q to the interval [low, low + 4) (a block's extent in cells along one axis)."""
+    if q < low:
+        return low - q
+    if q > low + 4.0:
+        return q - low - 4.0
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def _span_gap(x: int) -> float:
+    """Gap in cells between the cell at x (its extent [x, x + 1)) and a block's extent [0, 4)."""
+    if x < 0:
+        return float(-x - 1)
+    if x > 3:
+        return float(x - 4)
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def _add(row: NDArray[np.float64], sign: float, qx: float, qy: float, qz: float, limit: float, inv_s2: float,
+         table: NDArray[np.float64], steps: float, total: NDArray[np.float64]) -> None:  # fmt: skip
+    """total += sign * phi(|mean - q|) * the row's sums, when the row's mean lies within sqrt(limit) of q."""
+    dx, dy, dz = row[0] - qx, row[1] - qy, row[2] - qz
+    d2 = dx * dx + dy * dy + dz * dz
+    if d2 > limit:
+        return
+    u = d2 * inv_s2 * steps
+    k = int(u)
+    phi = sign * (table[k] + (u - k) * (table[k + 1] - table[k]))
+    for j in range(SUMS):
+        total[j] += phi * row[3 + j]
+
+
+@njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
+def refresh_cells(
+    new_from: int,
+    rebuild: bool,
+    pending: NDArray[np.int32],
+    old: NDArray[np.float32],
+    table_keys: NDArray[np.int64],
+    table_blocks: NDArray[np.int32],
+    block_keys: NDArray[np.int64],
+    block_cells: NDArray[np.int32],
+    n_blocks: int,
+    cell_keys: NDArray[np.int64],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    m2: NDArray[np.float32],
     omega: NDArray[np.float32],
     voxel: float,
     sigma: float,
     cutoff: float,
-    reach: int,
     with_noise: bool,
-    cov: NDArray[np.float32],
+    sums: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    variation: NDArray[np.float32],
+) -> int:
+    """Bring the kernel sums of the cells that senders touched since the last refresh can reach up to date, then
+    their C_i (Eq. 3, or C-bar_i of Eq. 8 when with_noise) and lambda_i (Sec. 3.2); returns how many.
+
+    A cell i keeps, about its centre x_i, the sums over the cells c whose mean mu_c lies within ``cutoff * sigma``
+    of x_i of phi_c * (W_c, sum_j w_j (p_j - x_i), sum_j w_j (p_j - x_i)(p_j - x_i)^T, sum_j w_j Omega_j), with
+    phi_c = exp(-|mu_c - x_i|^2 / sigma^2) (Eq. 11), times exp(-tr Omega-bar_c / sigma^2) with noise (Eq. 7's
+    phi, Omega-bar_c the cell's mean observation noise). They are linear in the senders' moments, so a refresh
+    adds, for each pending sender c (``pending``; ``old`` holds its W, sum w (p - c), M2 and noise sum as they
+    were), its terms now minus its terms then; a cell new since (slot >= ``new_from``, or every cell in the
+    cloud when ``rebuild``) sums every sender afresh. C_i about the cell's mean mu_i follows exactly
+    (``_statistics``). A cell is refreshed when a block holding a pending sender lies within the kernel's cutoff
+    of its centre; blocks run in parallel, and each visits the blocks around it once for all of its cells.
+    """
+    # a cell's centre lies 0.5..3.5 cells into its block: the blocks s away start >= 4 s - 3.5 cells from it
+    span = int((cutoff * sigma / voxel + 3.5) // 4)
+    width = 2 * span + 1
+    inv_s2 = 1.0 / (sigma * sigma)
+    limit = cutoff * cutoff * sigma * sigma
+    limit_cells = limit / (voxel * voxel)
+    table = phi_table(cutoff)
+    steps = _PHI_STEPS / (cutoff * cutoff)
+    # the anchor: the first block's corner, in offset cell coordinates (all terms are about it during this call)
+    pending_starts, pending_rows = _group_pending(pending, cell_keys, table_keys, table_blocks, n_blocks)
+    if rebuild:
+        blocks = np.arange(n_blocks).astype(np.int32)
+    else:
+        blocks = _dirty_blocks(pending_starts, block_keys, table_keys, table_blocks, n_blocks, span)
+    if blocks.shape[0] == 0:
+        return 0
+    anchor = np.empty(3, np.int64)
+    bx0, by0, bz0 = _block_coordinates(block_keys[blocks[0]])
+    anchor[0], anchor[1], anchor[2] = bx0 * 4, by0 * 4, bz0 * 4
+    # the pending cells' terms in block order: each block's are contiguous
+    now, before = _pending_terms(
+        pending[pending_rows], old[pending_rows], anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2
+    )
+    done = np.zeros(blocks.shape[0], np.int64)
+    for g in prange(blocks.shape[0]):
+        index = blocks[g]
+        bx, by, bz = _block_coordinates(block_keys[index])
+        near = np.full(width**3, -1, np.int64)
+        corner = np.empty((width**3, 3), np.int64)
+        n_near = 0
+        for a in range(-span, span + 1):
+            for e in range(-span, span + 1):
+                for c in range(-span, span + 1):
+                    found = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + e) << 19) | (bz + c))
+                    if found >= 0:
+                        near[n_near] = found
+                        corner[n_near, 0], corner[n_near, 1] = (bx + a) * 4, (by + e) * 4
+                        corner[n_near, 2] = (bz + c) * 4
+                        n_near += 1
+        total = np.empty(SUMS)
+        # a block with a cell new since the last refresh: every sender's terms, gathered once per neighbour block
+        any_fresh = rebuild
+        for local in range(64):
+            slot = block_cells[index, local]
+            any_fresh = any_fresh or slot >= new_from
+        segment = np.zeros(n_near + 1, np.int64)
+        rows = np.empty((64 * n_near if any_fresh else 0, _ROW))
+        if any_fresh:
+            m = 0
+            for k in range(n_near):
+                # only the cells whose extent comes within the cutoff of this block's extent
+                ox, oy, oz = corner[k, 0] - bx * 4, corner[k, 1] - by * 4, corner[k, 2] - bz * 4
+                for j in range(64):
+                    sender = block_cells[near[k], j]
+                    if sender < 0:
+                        continue
+                    gx = _span_gap(ox + (j >> 4))
+                    gy = _span_gap(oy + ((j >> 2) & 3))
+                    gz = _span_gap(oz + (j & 3))
+                    if gx * gx + gy * gy + gz * gz > limit_cells:
+                        continue
+                    _cell_terms(sender, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows[m])
+                    m += 1
+                segment[k + 1] = m
+        for local in range(64):
+            slot = block_cells[index, local]
+            if slot < 0:
+                continue
+            fresh = rebuild or slot >= new_from
+            ix, iy, iz = _cell_coordinates(cell_keys[slot])
+            # the cell's centre, in cells from the anchor and in metres
+            cx, cy, cz = ix + 0.5, iy + 0.5, iz + 0.5
+            qx, qy, qz = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
+            total[:] = 0.0
+            reached = fresh
+            for k in range(n_near):
+                gx, gy, gz = _gap(cx, corner[k, 0]), _gap(cy, corner[k, 1]), _gap(cz, corner[k, 2])
+                if gx * gx + gy * gy + gz * gz > limit_cells:
+                    continue  # no mean in that block can lie within the kernel's cutoff
+                if fresh:
+                    for t in range(segment[k], segment[k + 1]):
+                        _add(rows[t], 1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+                    continue
+                other = near[k]
+                for t in range(pending_starts[other], pending_starts[other + 1]):
+                    reached = True
+                    _add(now[t], 1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+                    _add(before[t], -1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+            if not reached:
+                continue
+            # the sums about the anchor, moved to the cell's centre: p - x_i = (p - anchor) - q
+            k_w = total[0]
+            s = sums[slot]
+            moved = (
+                k_w,
+                total[1] - k_w * qx,
+                total[2] - k_w * qy,
+                total[3] - k_w * qz,
+                total[4] - 2.0 * qx * total[1] + k_w * qx * qx,
+                total[5] - qx * total[2] - qy * total[1] + k_w * qx * qy,
+                total[6] - qx * total[3] - qz * total[1] + k_w * qx * qz,
+                total[7] - 2.0 * qy * total[2] + k_w * qy * qy,
+                total[8] - qy * total[3] - qz * total[2] + k_w * qy * qz,
+                total[9] - 2.0 * qz * total[3] + k_w * qz * qz,
+            )
+            for j in range(SUMS):
+                s[j] = moved[j] if fresh else s[j] + moved[j]
+            _statistics(slot, s, w_sum, s1, omega, inv_s2, with_noise, normals, variation)
+            done[g] += 1
+    return int(done.sum())
+
+
+@njit(cache=True, inline="always")
+def _local_covariance(
+    slot: int,
+    s: NDArray[np.float32],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    omega: NDArray[np.float32],
+    inv_s2: float,
+    with_noise: bool,
+) -> tuple[float, float, float, float, float, float, float]:
+    """C_i about the cell's mean mu_i (xx xy xz yy yz zz) from its kernel sums about its centre x_i, and the
+    factor exp(-tr Omega-bar_i / sigma^2) of Eq. 7's phi that scales all of it (1 without noise): with
+    v = mu_i - x_i, C_i = A - B v^T - v B^T + K v v^T (+ K Omega-bar_i with noise, Eq. 8; A holds the rest)."""
+    inv_w = 1.0 / w_sum[slot]
+    vx, vy, vz = s1[slot, 0] * inv_w, s1[slot, 1] * inv_w, s1[slot, 2] * inv_w
+    k_w, bx, by, bz = np.float64(s[0]), np.float64(s[1]), np.float64(s[2]), np.float64(s[3])
+    c0 = s[4] - 2.0 * vx * bx + k_w * vx * vx
+    c1 = s[5] - vx * by - vy * bx + k_w * vx * vy
+    c2 = s[6] - vx * bz - vz * bx + k_w * vx * vz
+    c3 = s[7] - 2.0 * vy * by + k_w * vy * vy
+    c4 = s[8] - vy * bz - vz * by + k_w * vy * vz
+    c5 = s[9] - 2.0 * vz * bz + k_w * vz * vz
+    scale = 1.0
+    if with_noise:
+        f = k_w * inv_w
+        c0 += f * omega[slot, 0]
+        c1 += f * omega[slot, 1]
+        c2 += f * omega[slot, 2]
+        c3 += f * omega[slot, 3]
+        c4 += f * omega[slot, 4]
+        c5 += f * omega[slot, 5]
+        scale = np.exp(-(omega[slot, 0] + omega[slot, 3] + omega[slot, 5]) * inv_w * inv_s2)
+    return c0, c1, c2, c3, c4, c5, scale
+
+
+@njit(cache=True, inline="always")
+def _statistics(
+    slot: int,
+    s: NDArray[np.float32],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    omega: NDArray[np.float32],
+    inv_s2: float,
+    with_noise: bool,
     normals: NDArray[np.float32],
     variation: NDArray[np.float32],
 ) -> None:
-    """Recompute C_i (Eq. 3), or C-bar_i (Eq. 8) when with_noise, and lambda_i (Sec. 3.2) of the given cells,
-    sorted by block: the block ``g``'s cells are ``cells[starts[g]:starts[g + 1]]``.
+    """The cell's normal and lambda_i (Sec. 3.2) from C_i; the normal keeps the side of its previous value."""
+    c0, c1, c2, c3, c4, c5, _ = _local_covariance(slot, s, w_sum, s1, omega, inv_s2, with_noise)
+    l0, l1, l2, nx, ny, nz = _smallest_eigenpair(c0, c1, c2, c3, c4, c5)
+    total = l0 + l1 + l2
+    ox, oy, oz = normals[slot, 0], normals[slot, 1], normals[slot, 2]
+    if nx * ox + ny * oy + nz * oz < 0:
+        nx, ny, nz = -nx, -ny, -nz
+    normals[slot, 0], normals[slot, 1], normals[slot, 2] = nx, ny, nz
+    variation[slot] = min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0
 
-    The moment form of Eq. 3 about the cell's mean mu_i: every cell c whose mean lies within ``cutoff * sigma``
-    of mu_i (the cell itself included; ``reach`` rings hold them all) adds
-        phi_c (S_c + W_c (mu_c - mu_i)(mu_c - mu_i)^T),   phi_c = exp(-|mu_c - mu_i|^2 / sigma^2)  (Eq. 11),
-    where W_c is the cell's weight and S_c = sum_j w_j (p_j - mu_c)(p_j - mu_c)^T the scatter of its
-    observations. This is sum_j w_j phi (p_j - mu_i)(p_j - mu_i)^T over the raw observations with phi taken at
-    each cell's mean instead of at each observation (the one approximation; see ``fusion.fused_cloud``). With
-    noise, phi also holds the noise traces of Eq. 7 (the cells' mean observation noise) and Eq. 8 adds
-    phi_c (W_c Omega_i + sum_{j in c} w_j Omega_j), Omega_i the mean observation noise of cell i. The cells
-    around a block are gathered once (``_gather``) for all of the block's cells. Normals keep the side of their
-    previous value (new cells start facing their first viewpoint). Blocks run in parallel.
-    """
-    span = (reach + 3) >> 2
-    rows = (2 * span + 1) ** 3 * 64
+
+@njit(cache=True, parallel=True)
+def local_covariances(
+    n: int,
+    sums: NDArray[np.float32],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    omega: NDArray[np.float32],
+    sigma: float,
+    with_noise: bool,
+) -> NDArray[np.float32]:
+    """(n, 6) C_i (Eq. 3) or C-bar_i (Eq. 8) of the first n cells, from their kernel sums as last refreshed."""
+    out = np.empty((n, 6), np.float32)
     inv_s2 = 1.0 / (sigma * sigma)
-    limit = cutoff * cutoff * sigma * sigma
-    groups = starts.shape[0] - 1
-    chunk = 16
-    for first in prange((groups + chunk - 1) // chunk):
-        near = np.empty((rows, _GATHERED))
-        for g in range(first * chunk, min(groups, (first + 1) * chunk)):
-            key = cell_keys[cells[starts[g]]]
-            bx, by, bz = ((key >> 42) & _MASK) >> 2, ((key >> 21) & _MASK) >> 2, (key & _MASK) >> 2
-            m = _gather(bx, by, bz, reach, table_keys, table_blocks, block_cells, w_sum, s1, m2, omega, voxel, near)
-            for t in range(starts[g], starts[g + 1]):
-                slot = cells[t]
-                inv_w = 1.0 / w_sum[slot]
-                px, py, pz = s1[slot, 0] * inv_w, s1[slot, 1] * inv_w, s1[slot, 2] * inv_w
-                tr_i = (omega[slot, 0] + omega[slot, 3] + omega[slot, 5]) * inv_w
-                c0 = c1 = c2 = c3 = c4 = c5 = 0.0
-                k_sum = 0.0  # sum_c phi_c W_c, for Eq. 8's Omega_i term
-                for r in range(m):
-                    row = near[r]
-                    dx, dy, dz = row[0] - px, row[1] - py, row[2] - pz
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 > limit:
-                        continue
-                    phi = np.exp(-(d2 + tr_i + row[16]) * inv_s2) if with_noise else np.exp(-d2 * inv_s2)
-                    w = row[3]
-                    c0 += phi * (row[4] + w * dx * dx)
-                    c1 += phi * (row[5] + w * dx * dy)
-                    c2 += phi * (row[6] + w * dx * dz)
-                    c3 += phi * (row[7] + w * dy * dy)
-                    c4 += phi * (row[8] + w * dy * dz)
-                    c5 += phi * (row[9] + w * dz * dz)
-                    if with_noise:
-                        k_sum += phi * w
-                        c0 += phi * row[10]
-                        c1 += phi * row[11]
-                        c2 += phi * row[12]
-                        c3 += phi * row[13]
-                        c4 += phi * row[14]
-                        c5 += phi * row[15]
-                if with_noise:
-                    f = k_sum * inv_w
-                    c0 += f * omega[slot, 0]
-                    c1 += f * omega[slot, 1]
-                    c2 += f * omega[slot, 2]
-                    c3 += f * omega[slot, 3]
-                    c4 += f * omega[slot, 4]
-                    c5 += f * omega[slot, 5]
-                l0, l1, l2, nx, ny, nz = _smallest_eigenpair(c0, c1, c2, c3, c4, c5)
-                total = l0 + l1 + l2
-                ox, oy, oz = normals[slot, 0], normals[slot, 1], normals[slot, 2]
-                if nx * ox + ny * oy + nz * oz < 0:
-                    nx, ny, nz = -nx, -ny, -nz
-                cov[slot, 0], cov[slot, 1], cov[slot, 2] = c0, c1, c2
-                cov[slot, 3], cov[slot, 4], cov[slot, 5] = c3, c4, c5
-                normals[slot, 0], normals[slot, 1], normals[slot, 2] = nx, ny, nz
-                variation[slot] = min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0
+    for slot in prange(n):
+        c0, c1, c2, c3, c4, c5, scale = _local_covariance(slot, sums[slot], w_sum, s1, omega, inv_s2, with_noise)
+        out[slot, 0], out[slot, 1], out[slot, 2] = scale * c0, scale * c1, scale * c2
+        out[slot, 3], out[slot, 4], out[slot, 5] = scale * c3, scale * c4, scale * c5
+    return out
 
 
 @njit(cache=True)

@@ -1,23 +1,28 @@
 """The incremental, confidence-weighted fused cloud: the one mutable object of the numerical core.
 
 A sparse voxel hash whose cells keep weighted sufficient statistics of the observations that fell in
-them (count, W = sum w, sum w^2, S1 = sum w p, the second moment M2 = sum w (p - c)(p - c)^T about the cell
-centre c, sum w Omega). Each cell is one fused point: the fidelity-weighted mean S1 / W, with the covariance
-of that mean. Integrating a frame costs time proportional to the frame: its points are added to their
-cells, and the cells it touched are queued. C_i (Eq. 3; C-bar_i of Eq. 8 with noise), normals and lambda_i
-(Sec. 3.2) of the queued cells and of the cells within the kernel's reach of them are recomputed from the
-cells' moments, without revisiting raw points, when they are next read (``refresh()``, which ``snapshot()``
-calls): a cell seen in many frames between two reads is recomputed once. The cost of a refresh is
-proportional to the cells touched since the last one.
+them (count, W = sum w, sum w^2, sum w (p - c) about the cell centre c, the scatter sum w (p - mu)(p - mu)^T
+about their mean mu, sum w Omega). Each cell is one fused point: the fidelity-weighted mean mu, with the
+covariance of that mean. Integrating a frame costs time proportional to the frame: its points are added to
+their cells, and the cells it touched are queued with their sums as they were.
 
 One kernel, phi(d) = exp(-d^2 / sigma^2) of Eq. 11 with sigma = ``kernel_sigma_m`` in metres, stated by every
-snapshot and used by ``fusion.cloud_maps`` and the regions too. A cell's C_i is Eq. 3 at its mean mu_i over
-the raw observations of every cell whose mean lies within ``cutoff`` sigma, exactly, except that phi is taken
-at each cell's mean rather than at each observation (``_cells.refresh_cells``). For an observation p at
-offset r from its cell's mean mu_c (|r| <= sqrt(3) h for cells of edge h) and mu_c at distance d from mu_i,
-phi(|p - mu_i|) / phi(d) = exp(-(2 r.(mu_c - mu_i) + |r|^2) / sigma^2) lies within exp(+-(2 d |r| + |r|^2) /
-sigma^2): the error shrinks as the cells get small against sigma and is measured against the literal Eq. 3
-in tests/fusion/test_cell_statistics.py and docs/BENCHMARKS.md.
+snapshot and used by ``fusion.cloud_maps`` and the regions too. A cell i keeps kernel sums about its centre
+x_i over every cell c whose mean lies within ``cutoff`` sigma of x_i: phi(|mu_c - x_i|) times c's weight, first
+and second moments (and noise, Eq. 8). They are linear in the cells' moments, so a refresh (``refresh()``,
+which ``snapshot()`` calls unless told not to) adds each queued cell's terms now minus its terms then to the
+sums of the cells around it, and sums new cells afresh; C_i about the cell's mean, normals and lambda_i
+(Sec. 3.2) follow exactly from the sums (``_cells.refresh_cells``). The cost of a refresh is that of the cells
+touched since the last one times the cells within the kernel's reach of them.
+
+C_i is Eq. 3 at mu_i over the raw observations within the cutoff, exactly, except for two approximations:
+phi is taken at each cell's mean rather than at each observation, and centred at the cell's centre x_i rather
+than at its mean (|mu_i - x_i| <= sqrt(3) h / 2 for cells of edge h; the scatter itself is about mu_i). For an
+observation p at offset r from its cell's mean (|r| <= sqrt(3) h) at distance d from the kernel's centre,
+phi(|p - x|) / phi(d) lies within exp(+-(2 d |r| + |r|^2) / sigma^2); both errors shrink as the cells get small
+against sigma, vanish for observations at the cells' centres, and are measured against the literal Eq. 3 / 8
+in tests/fusion/test_cell_statistics.py (median |lambda error| <= 0.05 on noisy planes at 5, 10 and 20 mm
+cells and on real OAK and 7-Scenes frames).
 
 Fidelity weights (Sec. 6.2): an observation's weight is its confidence (when the caller has one, e.g.
 1 - d lambda from its own scan) times its inverse noise variance relative to 1 mm^2,
@@ -46,6 +51,13 @@ DEFAULT_KERNEL_VOXELS = 1.5  # the default kernel sigma, in cells (measured: doc
 MAX_REACH = 8
 _SYM_I = np.array(_cells.SYM_I)
 _SYM_J = np.array(_cells.SYM_J)
+
+
+def _outer6(s1c: FloatArray, w: FloatArray) -> FloatArray:
+    """(N, 6) W v v^T with v = s1c / W (xx xy xz yy yz zz): the scatter about a cell's centre minus the one about
+    its mean (W = 0 rows give 0)."""
+    v = s1c / np.where(w > 0, w, 1.0)[:, None]
+    return np.asarray((w[:, None] * v[:, _SYM_I] * v[:, _SYM_J]), dtype=np.float64)
 
 
 def sym6_to_matrices(sym6: NDArray[Any]) -> FloatArray:
@@ -81,6 +93,7 @@ class CloudSnapshot:
     confidence (N,): 1 - 3 lambda_i (higher = surer; the opposite polarity of the paper's map C_P, whose
     higher values mean less confidence). count (N,): observations. last_frame (N,): frame index last seen.
     kernel_sigma_m: sigma of the kernel phi (Eq. 11) of C_i, metres; cutoff: its truncation, in sigmas.
+    stale_frames: frames fused after the statistics were last refreshed (0 for a refreshed snapshot).
     """
 
     positions: FloatArray
@@ -96,6 +109,7 @@ class CloudSnapshot:
     kernel_sigma_m: float
     cutoff: float
     frames: int
+    stale_frames: int = 0
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -151,9 +165,12 @@ class FusedCloud:
         self._n = 0
         self._n_blocks = 0
         self._frames = 0
-        self._epoch = 0
+        self._epoch_frame = 0  # the frames from this one on are not refreshed yet
         self._n_pending = 0
-        self._pending = np.zeros(1 << 16, np.int32)
+        self._pending = np.zeros(1 << 12, np.int32)
+        self._old = np.zeros((1 << 12, 16), np.float32)
+        self._new_from = 0  # cells from this slot on were created since the last refresh
+        self._rebuild = False  # the next refresh sums every cell afresh (too many pending to keep their old sums)
         self._allocate(max(int(initial_cells), 16))
 
     def _allocate(self, capacity: int) -> None:
@@ -162,13 +179,12 @@ class FusedCloud:
         self._last_frame = np.full(capacity, -1, np.int32)
         self._w = np.zeros(capacity)
         self._w2 = np.zeros(capacity, np.float32)
-        self._s1 = np.zeros((capacity, 3))
-        self._m2 = np.zeros((capacity, 6))
+        self._s1 = np.zeros((capacity, 3))  # sum w (p - centre)
+        self._m2 = np.zeros((capacity, 6), np.float32)  # sum w (p - mean)(p - mean)^T
         self._omega = np.zeros((capacity, 6), np.float32)
-        self._c = np.zeros((capacity, 6), np.float32)
+        self._sums = np.zeros((capacity, _cells.SUMS), np.float32)
         self._normals = np.zeros((capacity, 3), np.float32)
         self._variation = np.full(capacity, 1.0 / 3.0, np.float32)
-        self._queued = np.full(capacity, -1, np.int32)
         blocks = max(capacity // 8, 16)
         self._block_keys = np.zeros(blocks, np.int64)
         self._block_cells = np.full((blocks, 64), -1, np.int32)
@@ -181,6 +197,18 @@ class FusedCloud:
             new = np.full((capacity, *old.shape[1:]), _FILL.get(name, 0), old.dtype)
             new[: self._n] = old[: self._n]
             setattr(self, name, new)
+
+    def _grow_pending(self) -> None:
+        if self._n_pending >= max(_PENDING_FLOOR, self._n // 4):
+            self._rebuild = True
+            self._n_pending = 0
+            self._pending, self._old = self._pending[:4096].copy(), self._old[:4096].copy()
+            return
+        size = 2 * len(self._pending)
+        pending, old = np.zeros(size, np.int32), np.zeros((size, 16), np.float32)
+        pending[: self._n_pending] = self._pending[: self._n_pending]
+        old[: self._n_pending] = self._old[: self._n_pending]
+        self._pending, self._old = pending, old
 
     def _grow_blocks(self) -> None:
         if self._n_blocks >= len(self._block_keys):
@@ -206,7 +234,7 @@ class FusedCloud:
     def nbytes(self) -> int:
         """Bytes held by the cell arrays and the hash table (capacity included)."""
         arrays = [getattr(self, name) for name in _CELL_ARRAYS]
-        arrays += [self._block_keys, self._block_cells, self._table_keys, self._table_blocks]
+        arrays += [self._block_keys, self._block_cells, self._table_keys, self._table_blocks, self._pending, self._old]
         return int(sum(a.nbytes for a in arrays))
 
     def integrate(
@@ -272,22 +300,25 @@ class FusedCloud:
     def _accumulate_locked(
         self, pts: FloatArray, cov: FloatArray, weights: FloatArray, frame: int, origin: FloatArray
     ) -> int:
-        """Add weighted observations to their cells (growing the arrays as needed); returns the cells touched."""
-        if len(self._pending) < self._n_pending + len(pts):
-            grown = np.zeros(max(2 * len(self._pending), self._n_pending + len(pts)), np.int32)
-            grown[: self._n_pending] = self._pending[: self._n_pending]
-            self._pending = grown
+        """Add weighted observations to their cells (growing the arrays as needed); returns the cells touched.
+
+        The cells queued for the next refresh keep their sums as they were (``_old``), so that the refresh can
+        take their old terms out of their neighbours' sums; when more would be queued than a quarter of the
+        cells (and at least ``_PENDING_FLOOR``), the next refresh sums every cell afresh instead."""
         done, n_touched = 0, 0
         while True:
             done, self._n_blocks, self._n, n_touched, self._n_pending = _cells.accumulate(
                 pts, cov, weights, done, 1.0 / self.voxel_size, frame, self._table_keys, self._table_blocks,
                 self._block_keys, self._block_cells, self._n_blocks, self._keys, self._n, self._count,
                 self._last_frame, self._w, self._w2, self._s1, self._m2, self._omega, n_touched,
-                self._normals, origin, self._queued, self._epoch, self._pending, self._n_pending,
+                self._normals, origin, self._epoch_frame, self._pending, self._n_pending,
+                not self._rebuild, self._old,
             )  # fmt: skip
             if done == len(pts):
                 return int(n_touched)
-            if self._n >= len(self._keys):
+            if not self._rebuild and self._n_pending >= len(self._pending):
+                self._grow_pending()
+            elif self._n >= len(self._keys):
                 self._grow_cells()
             else:
                 self._grow_blocks()
@@ -302,13 +333,15 @@ class FusedCloud:
         with self._lock:
             n = self._n
             rows = np.argsort(self._keys[:n], kind="stable")
+            keys, w, s1c = self._keys[:n][rows], self._w[:n][rows], self._s1[:n][rows]
+            centres = (_cells.unpack(keys) + 0.5) * self.voxel_size
             return CellTable(
-                keys=self._keys[:n][rows],
+                keys=keys,
                 count=self._count[:n][rows],
-                w=self._w[:n][rows],
+                w=w,
                 w2=self._w2[:n][rows].astype(np.float64),
-                s1=self._s1[:n][rows],
-                m2=self._m2[:n][rows],
+                s1=s1c + w[:, None] * centres,
+                m2=self._m2[:n][rows] + _outer6(s1c, w),
                 omega=self._omega[:n][rows].astype(np.float64),
                 last_frame=(self._last_frame[:n][rows] + np.int32(frame_offset)).astype(np.int32),
                 hint=self._normals[:n][rows],
@@ -341,11 +374,13 @@ class FusedCloud:
             cloud._count[:n] = table.count
             cloud._w[:n] = table.w
             cloud._w2[:n] = table.w2
-            cloud._s1[:n] = table.s1
-            cloud._m2[:n] = table.m2
+            s1c = table.s1 - table.w[:, None] * centres
+            cloud._s1[:n] = s1c
+            cloud._m2[:n] = table.m2 - _outer6(s1c, table.w)
             cloud._omega[:n] = table.omega
             cloud._last_frame[:n] = table.last_frame
             cloud._normals[:n] = table.hint
+            cloud._rebuild = True  # the pending cells' old sums were of the weightless placeholders
             cloud._frames = int(table.last_frame.max()) + 1
         return cloud
 
@@ -356,29 +391,36 @@ class FusedCloud:
             return self._refresh_locked()
 
     def _refresh_locked(self) -> int:
-        if self._n_pending == 0:
+        if self._n == 0 or (self._n_pending == 0 and not self._rebuild):
             return 0
-        touched = np.unique(_block_keys(self._keys[self._pending[: self._n_pending]]))
-        dirty = _cells.dirty_cells(
-            touched, self._table_keys, self._table_blocks, self._block_cells, self._queued, self._epoch, self.reach
-        )
-        blocks = _block_keys(self._keys[dirty])
-        order = np.argsort(blocks, kind="stable")
-        dirty, blocks = np.ascontiguousarray(dirty[order]), blocks[order]
-        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1], True]).astype(np.int64)
-        _cells.refresh_cells(
-            dirty, starts, self._table_keys, self._table_blocks, self._block_cells, self._keys,
-            self._w, self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m, self.cutoff,
-            self.reach, self.noise_aware, self._c, self._normals, self._variation,
+        pending = self._pending[: 0 if self._rebuild else self._n_pending]
+        done = _cells.refresh_cells(
+            self._new_from, self._rebuild, pending, self._old, self._table_keys, self._table_blocks,
+            self._block_keys, self._block_cells, self._n_blocks, self._keys, self._w, self._s1, self._m2,
+            self._omega, self.voxel_size, self.kernel_sigma_m, self.cutoff, self.noise_aware, self._sums,
+            self._normals, self._variation,
         )  # fmt: skip
-        self._epoch += 1
+        self._epoch_frame = self._frames
         self._n_pending = 0
-        return len(dirty)
+        self._new_from = self._n
+        self._rebuild = False
+        return int(done)
 
-    def snapshot(self) -> CloudSnapshot:
-        """An immutable, refreshed copy of the current cells (O(cells)); integration may go on meanwhile."""
+    @property
+    def stale_frames(self) -> int:
+        """Frames fused since the statistics (C_i, normals, lambda_i) were last refreshed."""
+        return self._frames - self._epoch_frame
+
+    def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
+        """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.
+
+        refresh: bring the statistics up to date first (the cost of the cells touched since the last refresh).
+        With False, the statistics are those of the last refresh (``stale_frames`` frames ago): cells created
+        since have no fit yet (lambda 1/3, confidence 0, zero C_i, normals facing their first viewpoint).
+        """
         with self._lock:
-            self._refresh_locked()
+            if refresh:
+                self._refresh_locked()
             n = self._n
             w = self._w[:n].copy()
             s1 = self._s1[:n].copy()
@@ -386,12 +428,15 @@ class FusedCloud:
             w2 = self._w2[:n].copy()
             snap_keys = self._keys[:n].copy()
             normals = self._normals[:n].copy()
-            local = self._c[:n].copy()
+            local = _cells.local_covariances(
+                n, self._sums, self._w, self._s1, self._omega, self.kernel_sigma_m, self.noise_aware
+            )
             variation = self._variation[:n].copy()
             count = self._count[:n].copy()
             last = self._last_frame[:n].copy()
             frames = self._frames
-        positions = s1 / w[:, None]
+            stale = self._frames - self._epoch_frame
+        positions = (_cells.unpack(snap_keys) + 0.5) * self.voxel_size + s1 / w[:, None]
         effective = (w2 / (w * w)).astype(np.float32)
         covariance6 = ((omega / w[:, None]) * effective[:, None]).astype(np.float32)
         arrays: list[NDArray[Any]] = [positions, normals, local, covariance6, w, variation, count, last, snap_keys]
@@ -411,12 +456,14 @@ class FusedCloud:
             kernel_sigma_m=self.kernel_sigma_m,
             cutoff=self.cutoff,
             frames=frames,
+            stale_frames=stale,
         )
 
 
-_CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_m2", "_omega", "_c")
-_CELL_ARRAYS += ("_normals", "_variation", "_queued")
-_FILL = {"_last_frame": -1, "_queued": -1, "_variation": 1.0 / 3.0}
+_CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_m2", "_omega")
+_CELL_ARRAYS += ("_normals", "_variation", "_sums")
+_PENDING_FLOOR = 1 << 18
+_FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0}
 
 
 def statistics_reach(kernel_sigma_m: float, *, voxel_size: float, cutoff: float) -> int:

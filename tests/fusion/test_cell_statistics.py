@@ -80,12 +80,13 @@ def fused(points: np.ndarray, covariances: np.ndarray, voxel: float, **options: 
 
 
 def test_where_phi_is_exact_the_cells_equal_the_literal_eq_8(rng: np.random.Generator) -> None:
-    """Observations that coincide inside each cell make the one approximation (phi at the cell's mean) exact,
-    so the moment form must equal Eq. 8 to storage precision: weights, noise terms, kernel and truncation."""
+    """Observations that coincide at each cell's centre make both approximations exact (phi taken at the
+    senders' means, the kernel centred at the receiver's centre), so the moment form must equal Eq. 8 to storage
+    precision: weights, noise terms, kernel and truncation."""
     voxel = 0.01
     sites = np.c_[rng.uniform(-0.1, 0.1, size=(600, 2)), rng.normal(0, 0.002, 600)]
     cells = np.unique(np.floor(sites / voxel).astype(np.int64), axis=0)
-    sites = (cells + rng.uniform(0.1, 0.9, cells.shape)) * voxel  # anywhere in its cell, one site per cell
+    sites = (cells + 0.5) * voxel  # one site per cell, at its centre
     noise = rng.uniform(0.0005, 0.004, len(sites))  # one noise level per cell, several per cloud
     points = np.repeat(sites, 3, axis=0)
     covariances = np.repeat(np.eye(3)[None] * (noise**2)[:, None, None], 3, axis=0)
