@@ -171,6 +171,7 @@ class FusedCloud:
         self._old = np.zeros((1 << 12, 16), np.float32)
         self._new_from = 0  # cells from this slot on were created since the last refresh
         self._rebuild = False  # the next refresh sums every cell afresh (too many pending to keep their old sums)
+        self._mean_confidence: float | None = None
         self._allocate(max(int(initial_cells), 16))
 
     def _allocate(self, capacity: int) -> None:
@@ -404,7 +405,13 @@ class FusedCloud:
         self._n_pending = 0
         self._new_from = self._n
         self._rebuild = False
+        self._mean_confidence = float(np.mean(1.0 - 3.0 * self._variation[: self._n]))
         return int(done)
+
+    @property
+    def mean_confidence(self) -> float | None:
+        """The cells' mean confidence (1 - 3 lambda) at the last refresh; None before any."""
+        return self._mean_confidence
 
     @property
     def stale_frames(self) -> int:
@@ -415,13 +422,14 @@ class FusedCloud:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.
 
         refresh: bring the statistics up to date first (the cost of the cells touched since the last refresh).
-        With False, the statistics are those of the last refresh (``stale_frames`` frames ago): cells created
-        since have no fit yet (lambda 1/3, confidence 0, zero C_i, normals facing their first viewpoint).
+        With False (cheap: what a live view reads while frames keep coming), the statistics are those of the last
+        refresh, ``stale_frames`` frames ago, and the snapshot holds only the cells that existed then (with their
+        current positions, weights and counts): cells created since have no statistics yet.
         """
         with self._lock:
             if refresh:
                 self._refresh_locked()
-            n = self._n
+            n = self._n if refresh else self._new_from
             w = self._w[:n].copy()
             s1 = self._s1[:n].copy()
             omega = self._omega[:n].copy()

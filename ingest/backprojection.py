@@ -13,7 +13,6 @@ from numba import njit
 from numpy.typing import NDArray
 
 from fusion._validation import as_positive_int
-from fusion.frame_fits import grid_fits_planes
 from ingest._kernels import backproject_rays, incidence_angles
 from ingest.errors import FrameError
 from ingest.frames import DepthFrame, Frame, PointSetFrame
@@ -203,6 +202,8 @@ def _grid_fit_confidence(
     """1 - 3 lambda_i of each kept pixel's window of kept pixels, in the camera frame (N,).
 
     depth, kept, x_over_z, y_over_z: flat (H*W,) over the strided image; pixels: the kept ones' indices."""
+    from fusion.frame_fits import grid_fits_planes  # loaded (with its compiled kernels) only when fits are asked for
+
     planes = np.empty((4, len(depth)), dtype=np.float32)  # x, y, z, sigma_i
     _camera_planes(depth, kept, x_over_z, y_over_z, kernel_px / fx_per_px, planes)
     x, y, z, sigma = (plane.reshape(shape) for plane in planes)

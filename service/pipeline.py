@@ -11,6 +11,7 @@ local fit over a 5x5 pixel window, times the sensor's confidence map when it has
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from fusion import CloudSnapshot, FusedCloud, register_frame
 from ingest import Frame, PointSet, frame_to_points
 
 FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
+LIVE_REFRESH_S = 0.5  # while frames keep coming, the statistics are refreshed at most this often
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,23 @@ class ScanSession:
         self.registration_options = dict(registration_options or {})
         self.summary = SessionSummary()
         self._pose: NDArray[np.float64] | None = None
+        self._refreshed_at = -math.inf
+        self.last_refresh_s = 0.0
+
+    def refresh_if_due(self, *, more_coming: bool, interval_s: float = LIVE_REFRESH_S) -> bool:
+        """Bring the cloud's statistics up to date when nothing more is waiting, else when ``interval_s`` has
+        passed since the last refresh and at least as long as that refresh took (so that fusing frames keeps at
+        least half of the time while they keep coming). True when it refreshed."""
+        if self.cloud.stale_frames == 0:
+            return False
+        since = time.monotonic() - self._refreshed_at
+        if more_coming and since < max(interval_s, self.last_refresh_s):
+            return False
+        start = time.perf_counter()
+        self.cloud.refresh()
+        self.last_refresh_s = time.perf_counter() - start
+        self._refreshed_at = time.monotonic()
+        return True
 
     def add_frame(self, frame: Frame) -> FrameOutcome:
         """Fuse one frame (registering it first when it has no pose); the outcome says whether it was fused."""

@@ -205,6 +205,11 @@ class SessionStatus(BaseModel):
     voxel_size_m: float
     mean_confidence: float | None = Field(..., description=f"mean {CELL_CONFIDENCE} (null: no cells)")
     kernel_sigma_m: float | None = Field(None, description="sigma of the kernel phi (Eq. 11) of the cells' lambda, m")
+    stale_frames: int = Field(
+        0,
+        description="frames fused since the cells' statistics (lambda, confidence, normals) were last refreshed: "
+        "while frames keep coming they are refreshed every 0.5 s or as often as fusion allows, else at once",
+    )
     queue_depth: int
     journal_damage: JournalDamage | None = Field(
         None, description="what a restart found damaged in the session's journal (null: nothing)"

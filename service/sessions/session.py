@@ -317,6 +317,7 @@ class Session:
         try:
             outcome = self.scan.add_frame(frame)
             accepted, reason = outcome.accepted, outcome.reason
+            self.scan.refresh_if_due(more_coming=self._more_coming())
         except ValueError as exc:  # a frame that cannot be fused is rejected; the session goes on
             self.scan.summary.frames += 1
             self.scan.summary.frames_rejected += 1
@@ -340,8 +341,16 @@ class Session:
             except Exception:  # a broken listener must not stop fusion
                 logger.exception("session %s: a frame listener failed", self.id)
 
+    def _more_coming(self) -> bool:
+        """Whether frames keep coming: a source session's, or pushed frames waiting in the queue."""
+        running = self.state in ("running", "reconnecting", "stopping")
+        return running and (self.source.get("kind") != "push" or self.queue_depth > 0)
+
     def snapshot(self) -> CloudSnapshot:
-        return self.scan.snapshot()
+        """The fused cloud. While frames keep coming, as of the last refresh of its statistics (the fusion
+        worker refreshes them at least every ``LIVE_REFRESH_S`` or as often as it can while keeping half of its
+        time for fusing); once they stop, brought up to date."""
+        return self.scan.cloud.snapshot(refresh=not self._more_coming())
 
     def regions(self) -> list[Region]:
         """Current low-confidence regions; ids persist across calls while a region persists."""
@@ -352,12 +361,13 @@ class Session:
 
     def status(self) -> dict[str, Any]:
         summary = self.scan.summary
-        # the state first: once it says stopped, the counters read after it are final; counters before the
-        # snapshot: the cells then hold at least the frames counted
+        # the state first: once it says stopped, the counters read after it are final. From counters, never a
+        # snapshot; the statistics as of their last refresh while frames keep coming, else brought up to date.
         state = self.state
         frames, rejected, points = summary.frames, summary.frames_rejected, summary.points
-        snapshot = self.snapshot()
-        confidence = snapshot.confidence
+        cloud = self.scan.cloud
+        if not self._more_coming():
+            cloud.refresh()
         return {
             "id": self.id,
             "station": self.station,
@@ -369,10 +379,11 @@ class Session:
             "frames_integrated": frames - rejected,
             "frames_rejected": rejected,
             "points": points,
-            "cells": len(snapshot),
-            "voxel_size_m": snapshot.voxel_size,
-            "mean_confidence": float(confidence.mean()) if len(snapshot) else None,
-            "kernel_sigma_m": snapshot.kernel_sigma_m,
+            "cells": cloud.cells,
+            "voxel_size_m": cloud.voxel_size,
+            "mean_confidence": cloud.mean_confidence if cloud.cells else None,
+            "kernel_sigma_m": cloud.kernel_sigma_m,
+            "stale_frames": cloud.stale_frames,
             "queue_depth": self.queue_depth,
             "journal_damage": self.journal_damage,
             "passes": self.passes if loops(self.source) else None,
