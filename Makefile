@@ -10,6 +10,7 @@ OUT    ?= out
 setup: $(STAMP)
 	@scripts/ensure-system-deps.sh
 	@$(BIN)/python -m service.web.vendor
+	@$(BIN)/python -m service.warmup
 
 # make test also needs a browser for the live page's tests
 setup-test: setup

@@ -68,6 +68,8 @@ RUN python -c "import depthai, open3d, numba.np.ufunc.omppool, service.api" \
     && scanfuse --help > /dev/null
 
 USER 10001:10001
+# Compile the numba kernels once, into the user's NUMBA_CACHE_DIR: a first session would wait ~1 min for them.
+RUN python -m service.warmup
 # DepthAI writes its .cache/ under the working directory: keep it (and relative paths) on the data volume.
 WORKDIR /data
 EXPOSE 8000

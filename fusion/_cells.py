@@ -379,7 +379,7 @@ def _cell_terms(
     _terms(out, w, vx, vy, vz, m2[slot], omega[slot], ex, ey, ez, with_noise, inv_s2)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _pending_terms(
     pending: NDArray[np.int32],
     old: NDArray[np.float32],
@@ -397,7 +397,7 @@ def _pending_terms(
     n = pending.shape[0]
     now = np.empty((n, _ROW))
     before = np.empty((n, _ROW))
-    for r in prange(n):
+    for r in range(n):  # cheap: a parallel loop here would cost its own compile time at every cold start
         slot = pending[r]
         _cell_terms(slot, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, now[r])
         ix, iy, iz = _cell_coordinates(cell_keys[slot])
@@ -701,7 +701,7 @@ def _statistics(
     variation[slot] = min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def local_covariances(
     n: int,
     sums: NDArray[np.float32],
@@ -714,7 +714,7 @@ def local_covariances(
     """(n, 6) C_i (Eq. 3) or C-bar_i (Eq. 8) of the first n cells, from their kernel sums as last refreshed."""
     out = np.empty((n, 6), np.float32)
     inv_s2 = 1.0 / (sigma * sigma)
-    for slot in prange(n):
+    for slot in range(n):
         c0, c1, c2, c3, c4, c5, scale = _local_covariance(slot, sums[slot], w_sum, s1, omega, inv_s2, with_noise)
         out[slot, 0], out[slot, 1], out[slot, 2] = scale * c0, scale * c1, scale * c2
         out[slot, 3], out[slot, 4], out[slot, 5] = scale * c3, scale * c4, scale * c5

@@ -10,9 +10,11 @@ still accepted). The server sends JSON text messages:
   "points", "queue_depth", "mean_confidence", "coverage", "cells"}`` after a frame is fused (or rejected).
   The last three are the latest statistics, computed from a snapshot at most every ``stats_interval_s``
   (they may lag the frame by that much; null before the first computation).
-- ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated"}`` when fresh statistics
-  were computed after the last frame message (so the final values arrive too). coverage: the share of cells
-  at or above the regions' confidence threshold.
+- ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated", "stale_frames"}`` when fresh
+  statistics were computed after the last frame message (so the final values arrive too). coverage: the share
+  of cells at or above the regions' confidence threshold. cells: all of the cloud's; mean_confidence and
+  coverage are over the cells whose statistics were refreshed, ``stale_frames`` frames before (0 once no
+  frame waits: the session's worker refreshes them every 0.5 s or as often as it can while frames keep coming).
 - ``{"type": "regions", "new": [region...], "changed": [region...], "resolved": [id...], "frames_integrated"}``
   when the best ``regions`` (default 50) low-confidence regions changed; computed at most every
   ``regions_interval_s``. Regions are diffed by their stable ids against what this client was last told:

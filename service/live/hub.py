@@ -158,18 +158,19 @@ class LiveHub:
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
         try:
-            confidence = self.session.snapshot().confidence
+            snapshot = self.session.snapshot()  # while frames keep coming: as of the last refresh (cheap)
         except Exception:  # a failing snapshot must not end the live view
             logger.exception("session %s: live statistics failed", self.session.id)
             return
-        cells = len(confidence)
+        confidence, cells = snapshot.confidence, max(self.session.scan.cloud.cells, len(snapshot))
         if not cells and self._stats is None:
             return  # nothing fused yet: nothing to tell
         stats = {
-            "mean_confidence": round(float(np.mean(confidence)), 6) if cells else None,
-            "coverage": round(float(np.mean(confidence >= self.coverage_threshold)), 6) if cells else None,
+            "mean_confidence": round(float(np.mean(confidence)), 6) if len(confidence) else None,
+            "coverage": round(float(np.mean(confidence >= self.coverage_threshold)), 6) if len(confidence) else None,
             "cells": cells,
             "frames_integrated": frames,
+            "stale_frames": snapshot.stale_frames,
         }
         with self._lock:
             self._stats = stats

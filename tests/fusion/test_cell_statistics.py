@@ -9,6 +9,7 @@ surface again raised its confidence.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -169,3 +170,36 @@ def test_a_2mm_double_sheet_lowers_confidence_at_least_half_as_much_as_eq_3(
     )  # confidence = 1 - 3 lambda
     cell_drop = float(np.mean(single.confidence[rows_single]) - np.mean(double.confidence[rows_double]))
     assert reference_drop > 0.005 and cell_drop >= 0.5 * reference_drop, (cell_drop, reference_drop)
+
+
+def test_refreshing_after_every_frame_equals_one_refresh_and_the_literal_eq_8(rng: np.random.Generator) -> None:
+    """The incremental path (each refresh adds the touched cells' terms now minus then to their neighbours) against
+    a cloud that sums everything once, and against Eq. 8 literally on all the observations. Frames overlap in
+    part, so every refresh has old cells, new cells and cells next to both."""
+    frames = []
+    for k in range(6):
+        points, covariances = plane(rng, 25_000, 0.002 + 0.0005 * k)
+        frames.append((points + np.array([0.03 * k, 0.0, 0.0]), covariances))  # each frame shifted 3 cm along x
+    stepwise, once = FusedCloud(0.01), FusedCloud(0.01)
+    stale = []
+    for points, covariances in frames:
+        stepwise.integrate(points, covariances, viewpoint=[0, 0, 1])
+        once.integrate(points, covariances, viewpoint=[0, 0, 1])
+        live = stepwise.snapshot(refresh=False)
+        stale.append((live.stale_frames, len(live)))
+        stepwise.snapshot()
+    # a snapshot without refresh holds the cells of the last refresh, and says how many frames it is behind
+    assert stale[0] == (1, 0) and all(frames_behind == 1 for frames_behind, _ in stale)
+    assert all(a[1] < b[1] for a, b in itertools.pairwise(stale))
+    a, b = stepwise.snapshot(), once.snapshot()
+    assert a.stale_frames == 0 and np.array_equal(a.keys, b.keys)
+    np.testing.assert_allclose(a.variation, b.variation, rtol=0, atol=1e-5)
+    trace = b.local_covariance6[:, [0, 3, 5]].sum(axis=1, keepdims=True)  # float32 sums: relative to each C_i
+    assert np.all(np.abs(a.local_covariance6 - b.local_covariance6) <= 1e-4 * trace)
+    points = np.concatenate([f[0] for f in frames])
+    covariances = np.concatenate([f[1] for f in frames])
+    x, y = a.positions[:, 0], a.positions[:, 1]
+    inner = (np.abs(x - 0.075) < 0.2) & (np.abs(y) < 0.14) & (a.count >= 3)  # 6 cm (4 sigma) from the rims
+    rows = np.flatnonzero(inner)[:: max(1, int(inner.sum()) // 300)]
+    error = np.abs(a.variation[rows] - literal_variation(a, points, covariances, rows))
+    assert np.median(error) <= 0.05, np.median(error)

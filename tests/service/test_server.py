@@ -61,11 +61,15 @@ def test_a_push_session_fuses_real_frames_and_serves_cloud_maps_and_regions(
     assert info["points"] == expected  # PNG in millimetres is exact for these Kinect frames
     assert info["cells"] > 10_000 and 0 < info["mean_confidence"] < 1
 
+    assert info["stale_frames"] == 0  # nothing waits: the statistics are up to date
+
     status, cloud = call("GET", f"{server}/sessions/{session}/cloud?max_points=5000", token=ALPHA)
     assert status == 200 and cloud["cells"] == info["cells"]
     positions = np.array(cloud["positions"])
     assert len(positions) == len(range(0, cloud["cells"], cloud["step"])) and positions.shape[1] == 3
     assert sum(cloud["count"]) > 0 and all(0 <= c <= 1 for c in cloud["confidence"])
+    whole = call("GET", f"{server}/sessions/{session}/cloud?max_points=5000000", token=ALPHA)[1]
+    assert abs(np.mean(whole["confidence"]) - info["mean_confidence"]) < 1e-4  # the status' mean: the cloud's
 
     status, regions = call("GET", f"{server}/sessions/{session}/regions?limit=20", token=ALPHA)
     assert status == 200 and 0 < len(regions) <= 20

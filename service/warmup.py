@@ -1,0 +1,45 @@
+"""Compile the live path's numba kernels once, so that no session pays for it: ``python -m service.warmup``.
+
+numba compiles a kernel at its first call and caches the machine code beside its source (or in
+``NUMBA_CACHE_DIR``); later processes load it in milliseconds. Cold, the fused cloud's refresh alone takes about a
+minute to compile on a 2-core machine, which a session's first refresh (and the reads waiting on it) would pay.
+``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
+a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, a live
+and a full snapshot, the maps and the regions) and prints how long that took.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+def warm_up() -> float:
+    """Run the kernels of a session on small synthetic data; returns the seconds it took."""
+    from fusion import FusedCloud, cloud_maps_on_plane, low_confidence_regions
+    from ingest import frame_to_points, open_source
+
+    start = time.perf_counter()
+    frames = list(open_source("synthetic", frames=2, width=64, height=48, focal_px=60.0, fps=1000.0))
+    cloud = FusedCloud(0.02)
+    for frame in frames:
+        points = frame_to_points(frame, fit_radius_px=2)
+        cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
+        cloud.snapshot(refresh=False)
+        cloud.refresh()  # the first: new cells summed afresh; the second: old ones updated incrementally
+    snapshot = cloud.snapshot()
+    if len(snapshot):
+        centre = snapshot.positions.mean(axis=0)
+        cloud_maps_on_plane(snapshot, origin=centre, normal=[0, 0, 1], extent=0.2, resolution=(8, 8))
+        low_confidence_regions(snapshot)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    seconds = warm_up()
+    sys.stdout.write(f"scanfuse: compiled the numerical kernels ({seconds:.0f} s; cached for later runs)\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
