@@ -170,7 +170,8 @@ def test_a_slice_image_renders_and_follows_the_controls(live: tuple[Page, Consol
     page.locator("#slice-elevation").fill("60")
     wait_for(page, "() => document.getElementById('slice-info').textContent.startsWith('uncertainty')")
     wait_for(page, f"() => window.scanfuse.debug.sliceRenders > {renders}")
-    assert page.evaluate("() => window.scanfuse.debug.lastSliceMax") > 0
+    # while the session runs the maps read the cells of the last refresh: a tilted slice can miss them at first
+    wait_for(page, "() => window.scanfuse.debug.lastSliceMax > 0")
     assert log.errors == []
 
 
