@@ -74,16 +74,14 @@ def reference(scans: list[Path]) -> CloudSnapshot:
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    """2 single-threaded workers with an empty numba cache: they compile the kernels themselves, as on a fresh
-    install (numba once refused to compile in a worker whose thread count came from NUMBA_NUM_THREADS)."""
+def cluster() -> Iterator[Any]:
+    """2 single-threaded workers with the project's numba cache (compiled by the tests before, or by them)."""
     from distributed import Client, LocalCluster
 
-    env = {TASK_THREADS: "1", "NUMBA_CACHE_DIR": str(tmp_path_factory.mktemp("numba-cache"))}
     with (
         LocalCluster(
             n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR,
-            env=env,
+            env={TASK_THREADS: "1"},
         ) as local,
         Client(local) as client,
     ):  # fmt: skip
@@ -168,6 +166,34 @@ def test_cli_on_a_local_cluster_equals_scanfuse_merge(
     np.testing.assert_allclose(fits["normals"][order], merged.normals, atol=1e-5)
     np.testing.assert_allclose(fits["confidence"][order], merged.confidence, atol=1e-5)
     np.testing.assert_array_equal(fits["count"][order], merged.count)
+
+
+def test_a_fresh_worker_compiles_the_kernels_itself_and_equals_this_process(scans: list[Path], tmp_path: Path) -> None:
+    """As on a fresh install: a single-threaded worker with an empty numba cache (numba once refused to compile
+    in a worker whose thread count came from NUMBA_NUM_THREADS) runs a scan task, parallel kernels included
+    (a PLY scan: its scale-space fits; a recording's would compile the live path too, minutes cold)."""
+    from distributed import Client, LocalCluster
+
+    from service.batch.tasks import scan_partial
+
+    cache = tmp_path / "numba-cache"
+    options = {"voxel_size": VOXEL, "fidelity": True, "sigma_mm": SIGMA_MM, "tile_cells": TILE}
+    with (
+        LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR,
+            env={TASK_THREADS: "1", "NUMBA_CACHE_DIR": str(cache)},
+        ) as local,
+        Client(local) as client,
+    ):  # fmt: skip
+        there = client.submit(scan_partial, str(scans[3]), 3, **options).result(timeout=300)
+    assert list(cache.rglob("*.nbi")), "the worker should have compiled and cached the kernels itself"
+    here = scan_partial(str(scans[3]), 3, **options)
+    assert sorted(there) == sorted(here) and sum(len(table) for table in here.values()) > 20
+    for tile, table in here.items():
+        np.testing.assert_array_equal(there[tile].keys, table.keys)
+        np.testing.assert_array_equal(there[tile].count, table.count)
+        np.testing.assert_allclose(there[tile].w, table.w, rtol=1e-12)
+        np.testing.assert_allclose(there[tile].s1, table.s1, rtol=1e-12)
 
 
 def test_a_worker_killed_mid_job_gives_the_same_result(

@@ -106,6 +106,9 @@ def test_updates_are_coalesced_and_a_screenshot_is_saved(live: tuple[Page, Conso
     wait_for(page, "() => window.scanfuse.debug.sliceRenders > 0 && window.scanfuse.state.regions.size > 0")
     start = page.evaluate("() => ({...window.scanfuse.debug, t: performance.now()})")
     page.wait_for_timeout(4000)
+    # at least 4 s with a frame message in them: a refresh of the statistics (seconds at 1 cm on a slow machine)
+    # pauses the replay's frames, not the coalescing measured here
+    wait_for(page, f"() => window.scanfuse.debug.frameMessages > {start['frameMessages']}", timeout_s=60)
     end = page.evaluate("() => ({...window.scanfuse.debug, t: performance.now()})")
     seconds = (end["t"] - start["t"]) / 1000
     frames = end["frameMessages"] - start["frameMessages"]

@@ -106,6 +106,29 @@ def test_a_push_session_fuses_real_frames_and_serves_cloud_maps_and_regions(
         assert status == 422 and "points" in json.dumps(answer) and "1000" in json.dumps(answer), answer
 
 
+def test_a_cloud_download_follows_the_cloud_and_repeats_while_it_is_unchanged(server: str) -> None:
+    status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+    assert status == 201, created
+    session = created["id"]
+    frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:2]
+    cloud = f"{server}/sessions/{session}/cloud?max_points=5000000"
+    seen = []
+    for number, frame in enumerate(frames, start=1):
+        url = f"{server}/sessions/{session}/frames?{frame_query(frame)}"
+        assert call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")[0] == 202
+        deadline = time.monotonic() + 120
+        while call("GET", f"{server}/sessions/{session}", token=ALPHA)[1]["frames_integrated"] < number:
+            assert time.monotonic() < deadline, "the frame was not fused in 2 minutes"
+            time.sleep(0.1)
+        info = call("GET", f"{server}/sessions/{session}", token=ALPHA)[1]
+        first, again = call("GET", cloud, token=ALPHA)[1], call("GET", cloud, token=ALPHA)[1]
+        assert first == again and first["cells"] == info["cells"] == len(first["positions"])
+        assert abs(np.mean(first["confidence"]) - info["mean_confidence"]) < 1e-4
+        seen.append(first)
+    assert seen[1]["cells"] > seen[0]["cells"]  # the second frame's cells are in the second download
+    assert call("DELETE", f"{server}/sessions/{session}", token=ALPHA)[0] == 204
+
+
 def test_tokens_and_ownership(server: str, pushed: tuple[str, list[Any]]) -> None:
     session, _ = pushed
     assert call("GET", f"{server}/health")[0] == 200
@@ -531,26 +554,50 @@ def test_unstamped_frames_get_the_servers_receive_time_increasing_and_never_repe
     assert received == sorted(received) and len(set(received)) == 3, received
 
 
-def test_slow_cloud_downloads_do_not_starve_health_or_pushes(server: str, pushed: tuple[str, list[Any]]) -> None:
-    import threading
+VIEWERS = """
+import json, sys, threading, time, urllib.request
+url, token, stop_file, count = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+errors, downloads = [], []
 
+def view():
+    while True:
+        try:
+            request = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
+            with urllib.request.urlopen(request, timeout=60) as response:
+                downloads.append(len(response.read()))
+        except OSError as exc:
+            errors.append(repr(exc))
+        try:
+            open(stop_file).close()
+            return
+        except FileNotFoundError:
+            pass
+
+threads = [threading.Thread(target=view) for _ in range(count)]
+for thread in threads:
+    thread.start()
+for thread in threads:
+    thread.join()
+print(json.dumps({"errors": errors, "downloads": len(downloads)}))
+"""
+
+
+def test_slow_cloud_downloads_do_not_starve_health_or_pushes(
+    server: str, pushed: tuple[str, list[Any]], tmp_path: Path
+) -> None:
     session, frames = pushed
     cloud = f"{server}/sessions/{session}/cloud?format=json&max_points=5000000"
     start = time.perf_counter()
     assert call("GET", cloud, token=ALPHA)[0] == 200
     one = time.perf_counter() - start
-    stop, errors = threading.Event(), []
-
-    def download() -> None:
-        while not stop.is_set():
-            try:
-                call("GET", cloud, token=ALPHA)
-            except OSError as exc:
-                errors.append(exc)
-
-    downloads = [threading.Thread(target=download) for _ in range(48)]  # more than the sync routes' 40 threads
-    for thread in downloads:
-        thread.start()
+    # the viewers are other machines: in a process of their own, so that their reading does not compete with
+    # this one's timing of /health and pushes for its GIL
+    stop_file = tmp_path / "stop"
+    viewers = subprocess.Popen(
+        [sys.executable, "-c", VIEWERS, cloud, ALPHA, str(stop_file), "48"],  # more than the sync routes' 40 threads
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         time.sleep(max(1.0, 2 * one))  # every thread of the shared pool busy
         health, push = [], []
@@ -564,9 +611,9 @@ def test_slow_cloud_downloads_do_not_starve_health_or_pushes(server: str, pushed
             assert status in (202, 429), answer  # admitted or shed, but answered
             push.append(time.perf_counter() - start)
     finally:
-        stop.set()
-        for thread in downloads:
-            thread.join(timeout=120)
-    assert errors == []
+        stop_file.touch()
+        output, _ = viewers.communicate(timeout=180)
+    viewed = json.loads(output)
+    assert viewed["errors"] == [] and viewed["downloads"] >= 48
     assert max(health) < 5.0, (health, one)  # 12-19 s before, on 2 shared cores; ~0.5-3 s now
     assert max(push) < 20.0, (push, one)  # before: over 60 s (timed out); 0.5-9 s now, on loaded shared cores

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import io
 import math
-from typing import Annotated, Literal
+import threading
+import weakref
+from collections.abc import Callable
+from typing import Annotated, Any, Literal
 
 import anyio.to_thread
 import numpy as np
+import pydantic_core
 from fastapi import APIRouter, Query, Response
 
 from fusion import CloudSnapshot
@@ -43,28 +47,81 @@ async def read_cloud(
 
 
 def cloud_answer(session: Session, format: str, max_points: int) -> Response:
-    """The answer of :func:`read_cloud`, rendered."""
+    """The answer of :func:`read_cloud`, rendered once per state of the cloud (see :class:`RenderedClouds`)."""
     snapshot = session.snapshot()
     step = max(1, math.ceil(len(snapshot) / max_points))
+    version = (snapshot.frames, snapshot.stale_frames, len(snapshot))
+    rendered = RENDERED.get(session, (format, step), version, lambda: render_cloud(snapshot, format, step))
+    body, media_type, headers = rendered
+    return Response(body, media_type=media_type, headers=headers)
+
+
+Rendered = tuple[bytes, str, dict[str, str]]
+
+
+def render_cloud(snapshot: CloudSnapshot, format: str, step: int) -> Rendered:
+    """Every ``step``-th cell of ``snapshot`` in ``format``: (body, media type, headers)."""
     if format == "bin":
         rows = np.empty((len(snapshot.positions[::step]), 4), dtype="<f4")
         rows[:, :3] = snapshot.positions[::step]
         rows[:, 3] = snapshot.confidence[::step]
         headers = {"X-Cells": str(len(snapshot)), "X-Step": str(step), "X-Voxel-Size": f"{snapshot.voxel_size:g}"}
-        return Response(rows.tobytes(), media_type="application/octet-stream", headers=headers)
+        return rows.tobytes(), "application/octet-stream", headers
     if format == "ply":
-        return Response(cloud_ply(snapshot, step=step), media_type="application/octet-stream")
-    body = CloudJson(
-        cells=len(snapshot),
-        step=step,
-        positions=np.round(snapshot.positions[::step], 5).tolist(),
-        normals=np.round(snapshot.normals[::step].astype(np.float64), 4).tolist(),
-        confidence=np.round(snapshot.confidence[::step].astype(np.float64), 4).tolist(),
-        count=snapshot.count[::step].tolist(),
-    )
+        return cloud_ply(snapshot, step=step), "application/octet-stream", {}
+    # CloudJson's fields, from plain lists: validating a model of 10^5 vectors cost half of the rendering
+    body = {
+        "cells": len(snapshot),
+        "step": step,
+        "positions": np.round(snapshot.positions[::step], 5).tolist(),
+        "normals": np.round(snapshot.normals[::step].astype(np.float64), 4).tolist(),
+        "confidence": np.round(snapshot.confidence[::step].astype(np.float64), 4).tolist(),
+        "count": snapshot.count[::step].tolist(),
+    }
     # rendered here, on this route's thread: FastAPI would render a returned model on the event loop, where a
     # large cloud's JSON holds up every other request (forty at once: /health took 15 s)
-    return Response(body.model_dump_json(), media_type="application/json")
+    return pydantic_core.to_json(body), "application/json", {}
+
+
+class RenderedClouds:
+    """The last rendering of each session's cloud per (format, step), kept while the cloud is unchanged.
+
+    A cloud changes only by fusing a frame or refreshing its statistics, so its (frames, stale frames, cells)
+    names what a snapshot holds. Viewers reading an unchanged cloud share one rendering (a large cloud's JSON is
+    ~1 s of CPU: forty viewers at once timed out); requests for the same rendering wait for the one under way
+    instead of rendering it again. At most one rendering per (format, step) per session is kept, dropped with the
+    session."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._slots: dict[int, dict[Any, _Slot]] = {}  # by id(session), dropped when the session is
+
+    def get(self, session: object, kind: Any, version: Any, render: Callable[[], Rendered]) -> Rendered:
+        """The rendering of ``kind`` at ``version``: the kept one, or ``render()`` (kept in its place)."""
+        with self._lock:
+            slots = self._slots.get(id(session))
+            if slots is None:
+                slots = self._slots[id(session)] = {}
+                weakref.finalize(session, self._slots.pop, id(session), None)
+            slot = slots.setdefault(kind, _Slot())
+        with slot.lock:
+            if slot.rendered is None or slot.version != version:
+                slot.rendered, slot.version = render(), version
+            return slot.rendered
+
+    def __len__(self) -> int:
+        """Sessions with a rendering kept."""
+        return len(self._slots)
+
+
+class _Slot:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.version: Any = None
+        self.rendered: Rendered | None = None
+
+
+RENDERED = RenderedClouds()
 
 
 def cloud_ply(snapshot: CloudSnapshot, *, step: int) -> bytes:
