@@ -200,7 +200,7 @@ class FusedCloud:
             setattr(self, name, new)
 
     def _grow_pending(self) -> None:
-        if self._n_pending >= min(_PENDING_MOST, max(_PENDING_FLOOR, self._n // 4)):
+        if self._n_pending >= min(_PENDING_MOST, max(_PENDING_FLOOR, int(_PENDING_SHARE * self._n))):
             self._rebuild = True
             self._n_pending = 0
             self._pending, self._old = self._pending[:4096].copy(), self._old[:4096].copy()
@@ -304,8 +304,8 @@ class FusedCloud:
         """Add weighted observations to their cells (growing the arrays as needed); returns the cells touched.
 
         The cells queued for the next refresh keep their sums as they were (``_old``), so that the refresh can
-        take their old terms out of their neighbours' sums; when more would be queued than a quarter of the
-        cells (between ``_PENDING_FLOOR`` and ``_PENDING_MOST``), the next refresh sums every cell afresh instead."""
+        take their old terms out of their neighbours' sums; when more would be queued than ``_PENDING_SHARE`` of
+        the cells (between ``_PENDING_FLOOR`` and ``_PENDING_MOST``), the next refresh sums every cell afresh."""
         done, n_touched = 0, 0
         while True:
             done, self._n_blocks, self._n, n_touched, self._n_pending = _cells.accumulate(
@@ -472,6 +472,9 @@ _CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", 
 _CELL_ARRAYS += ("_normals", "_variation", "_sums")
 _PENDING_FLOOR = 1 << 16
 _PENDING_MOST = 1 << 18  # 18 MB of old sums at most; beyond, a refresh sums everything afresh
+# beyond this share of the cells queued, the next refresh sums every cell afresh: 0.25 and 0.75 cost the same on
+# a live replay at 1 cm (benchmarks/bench_refresh_policy.py, docs/BENCHMARKS.md), so the smaller buffer is kept
+_PENDING_SHARE = 0.25
 _FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0}
 
 
