@@ -58,3 +58,20 @@ def test_a_renderer_that_fails_keeps_nothing_and_the_next_read_renders() -> None
     with pytest.raises(MemoryError, match="no room"):
         cache.get(owner, "json", 1, fail)
     assert cache.get(owner, "json", 1, lambda: (b"ok", "application/json", {}))[0] == b"ok"
+
+
+def test_beyond_the_byte_budget_the_least_recently_used_rendering_is_dropped() -> None:
+    cache, owner, renders = RenderedClouds(kept_bytes=10), Owner(), []
+
+    def render(tag: bytes) -> tuple[bytes, str, dict[str, str]]:
+        renders.append(tag)
+        return tag * 6, "application/octet-stream", {}
+
+    assert cache.get(owner, "a", 1, lambda: render(b"a"))[0] == b"aaaaaa" and cache.bytes_kept == 6
+    assert cache.get(owner, "b", 1, lambda: render(b"b"))[0] == b"bbbbbb"
+    assert cache.bytes_kept == 6  # 12 bytes would exceed 10: "a", used least recently, went
+    assert cache.get(owner, "b", 1, lambda: render(b"again"))[0] == b"bbbbbb"  # "b" is kept
+    assert cache.get(owner, "a", 1, lambda: render(b"a"))[0] == b"aaaaaa"  # "a" is rendered again
+    assert renders == [b"a", b"b", b"a"] and cache.bytes_kept == 6
+    big = RenderedClouds(kept_bytes=3)  # a rendering larger than the budget is still answered, kept alone
+    assert big.get(owner, "a", 1, lambda: render(b"x"))[0] == b"xxxxxx" and big.bytes_kept == 6

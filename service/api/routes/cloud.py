@@ -6,6 +6,7 @@ import io
 import math
 import threading
 import weakref
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
@@ -84,34 +85,61 @@ def render_cloud(snapshot: CloudSnapshot, format: str, step: int) -> Rendered:
 
 
 class RenderedClouds:
-    """The last rendering of each session's cloud per (format, step), kept while the cloud is unchanged.
+    """Renderings of sessions' clouds per (format, step), kept while the cloud is unchanged, least recently used
+    dropped beyond ``kept_bytes`` in all.
 
     A cloud changes only by fusing a frame or refreshing its statistics, so its (frames, stale frames, cells)
     names what a snapshot holds. Viewers reading an unchanged cloud share one rendering (a large cloud's JSON is
-    ~1 s of CPU: forty viewers at once timed out); requests for the same rendering wait for the one under way
-    instead of rendering it again. At most one rendering per (format, step) per session is kept, dropped with the
-    session."""
+    ~0.4 s of CPU: forty viewers at once timed out); requests for the same rendering wait for the one under way
+    instead of rendering it again. A session's renderings are dropped with it."""
 
-    def __init__(self) -> None:
+    def __init__(self, kept_bytes: int = 256 << 20) -> None:
+        self.kept_bytes = kept_bytes
         self._lock = threading.Lock()
-        self._slots: dict[int, dict[Any, _Slot]] = {}  # by id(session), dropped when the session is
+        self._slots: OrderedDict[tuple[int, Any], _Slot] = OrderedDict()  # by (id(session), kind), oldest first
+        self._sessions: set[int] = set()
 
     def get(self, session: object, kind: Any, version: Any, render: Callable[[], Rendered]) -> Rendered:
         """The rendering of ``kind`` at ``version``: the kept one, or ``render()`` (kept in its place)."""
+        key = (id(session), kind)
         with self._lock:
-            slots = self._slots.get(id(session))
-            if slots is None:
-                slots = self._slots[id(session)] = {}
-                weakref.finalize(session, self._slots.pop, id(session), None)
-            slot = slots.setdefault(kind, _Slot())
+            if id(session) not in self._sessions:
+                self._sessions.add(id(session))
+                weakref.finalize(session, self._forget, id(session))
+            slot = self._slots.setdefault(key, _Slot())
+            self._slots.move_to_end(key)
         with slot.lock:
             if slot.rendered is None or slot.version != version:
                 slot.rendered, slot.version = render(), version
+                self._trim(keep=key)
             return slot.rendered
+
+    def _trim(self, *, keep: tuple[int, Any]) -> None:
+        with self._lock:
+            total = sum(len(slot.rendered[0]) for slot in self._slots.values() if slot.rendered is not None)
+            for key in list(self._slots):
+                if total <= self.kept_bytes:
+                    break
+                rendered = self._slots[key].rendered
+                if key != keep and rendered is not None:
+                    del self._slots[key]  # a reader holding it still answers with it
+                    total -= len(rendered[0])
+
+    def _forget(self, session_id: int) -> None:
+        with self._lock:
+            self._sessions.discard(session_id)
+            for key in [key for key in self._slots if key[0] == session_id]:
+                del self._slots[key]
+
+    @property
+    def bytes_kept(self) -> int:
+        with self._lock:
+            return sum(len(slot.rendered[0]) for slot in self._slots.values() if slot.rendered is not None)
 
     def __len__(self) -> int:
         """Sessions with a rendering kept."""
-        return len(self._slots)
+        with self._lock:
+            return len({key[0] for key in self._slots})
 
 
 class _Slot:
