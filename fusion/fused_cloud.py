@@ -22,7 +22,7 @@ observation p at offset r from its cell's mean (|r| <= sqrt(3) h) at distance d 
 phi(|p - x|) / phi(d) lies within exp(+-(2 d |r| + |r|^2) / sigma^2); both errors shrink as the cells get small
 against sigma, vanish for observations at the cells' centres, and are measured against the literal Eq. 3 / 8
 in tests/fusion/test_cell_statistics.py (median |lambda error| <= 0.05 on noisy planes at 5, 10 and 20 mm
-cells and on real OAK and 7-Scenes frames).
+cells and on two real 7-Scenes Kinect frames; no real OAK depth frame was available).
 
 Fidelity weights (Sec. 6.2): an observation's weight is its confidence (when the caller has one, e.g.
 1 - d lambda from its own scan) times its inverse noise variance relative to 1 mm^2,

@@ -126,14 +126,18 @@ def _check_real_frame(points: np.ndarray, covariances: np.ndarray) -> float:
     return float(np.median(np.abs(snapshot.variation[rows] - expected)))
 
 
-def test_a_real_oak_frame_matches_the_literal_eq_8_per_cell() -> None:
+def test_the_shipped_recordings_real_kinect_frame_matches_the_literal_eq_8_per_cell() -> None:
+    """The first frame of the shipped DepthAI recording (7-Scenes frame 0; no real OAK depth frame exists to
+    test with: ../shared/data/PROVENANCE.md)."""
     frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
     assert _check_real_frame(*_real_frame_points(frame)) <= 0.05
 
 
 @pytest.mark.shared_data
-def test_a_real_7_scenes_frame_matches_the_literal_eq_8_per_cell(shared_data: Path) -> None:
-    frame = next(iter(open_source("dataset", path=shared_data / "7scenes-redkitchen-subset", limit=1)))
+def test_another_real_7_scenes_frame_matches_the_literal_eq_8_per_cell(shared_data: Path) -> None:
+    """The 60th frame of the 7-Scenes subset, another view than the shipped recording's first."""
+    frames = open_source("dataset", path=shared_data / "7scenes-redkitchen-subset", limit=60)
+    frame = next(itertools.islice(frames, 59, None))
     assert _check_real_frame(*_real_frame_points(frame)) <= 0.05
 
 
