@@ -116,7 +116,7 @@ class RenderedClouds:
 
     def _trim(self, *, keep: tuple[int, Any]) -> None:
         with self._lock:
-            total = sum(len(slot.rendered[0]) for slot in self._slots.values() if slot.rendered is not None)
+            total = self._bytes_locked()
             for key in list(self._slots):
                 if total <= self.kept_bytes:
                     break
@@ -134,7 +134,10 @@ class RenderedClouds:
     @property
     def bytes_kept(self) -> int:
         with self._lock:
-            return sum(len(slot.rendered[0]) for slot in self._slots.values() if slot.rendered is not None)
+            return self._bytes_locked()
+
+    def _bytes_locked(self) -> int:
+        return sum(len(slot.rendered[0]) for slot in self._slots.values() if slot.rendered is not None)
 
     def __len__(self) -> int:
         """Sessions with a rendering kept."""
