@@ -130,14 +130,20 @@ def test_regions_are_listed_by_rank_and_a_click_moves_the_camera_to_the_next_vie
     live: tuple[Page, ConsoleLog],
 ) -> None:
     page, log = live
-    wait_for(page, "() => document.querySelectorAll('#region-list li').length > 0")
-    regions = page.evaluate("() => window.scanfuse.regionIds().map((id) => window.scanfuse.state.regions.get(id))")
+    # the state and the list are read in one evaluation, once the list shows the state: the live replay relabels
+    # regions as frames come, and the list is redrawn on the next animation frame
+    regions, texts = wait_for(
+        page,
+        """() => {
+            const texts = [...document.querySelectorAll('#region-list li')].map((li) => li.innerText);
+            if (window.scanfuse.state.regionsDirty || texts.length === 0) return null;
+            return [window.scanfuse.regionIds().map((id) => window.scanfuse.state.regions.get(id)), texts];
+        }""",
+    )
     gains = [r["gain"] for r in regions]
     assert gains == sorted(gains, reverse=True) and len(regions) <= 50
-    items = page.locator("#region-list li")
-    assert items.count() == len(regions) and counter(page, "regions") >= len(regions)
-    first_text = items.nth(0).inner_text()
-    assert regions[0]["kind"] in first_text and "cm²" in first_text
+    assert len(texts) == len(regions) and counter(page, "regions") >= len(regions)
+    assert regions[0]["kind"] in texts[0] and "cm²" in texts[0]
 
     before = page.evaluate("() => window.scanfuse.camera()")
     target_id = regions[min(1, len(regions) - 1)]["id"]
@@ -216,6 +222,43 @@ def test_a_page_opened_on_a_session_shows_it_and_asks_for_a_token(browser: Brows
         wait_for(page, "() => document.getElementById('banner').textContent.includes('no-such-session')")
     finally:
         page.close()
+
+
+def test_a_camera_without_poses_shows_its_tracking_state_and_when_it_is_lost(
+    browser: Browser, replaying_server: str
+) -> None:
+    from ingest import open_source
+    from ingest.sample_data import DEFAULT_RECORDING, sample_path
+    from tests.utils.server import frame_query, png16
+
+    created = call("POST", f"{replaying_server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})[1]
+    session = created["id"]
+    frames = [f for f in open_source("recording", path=sample_path(DEFAULT_RECORDING)) if f.seq in (0, 1, 2, 400)]
+
+    def push(frame: Any) -> None:
+        query = "&".join(p for p in frame_query(frame).split("&") if not p.startswith("pose="))
+        answer = call(
+            "POST",
+            f"{replaying_server}/sessions/{session}/frames?{query}",
+            token=ALPHA,
+            body=png16(frame.depth),
+            content_type="image/png",
+        )
+        assert answer[0] == 202, answer
+
+    page = browser.new_page()
+    try:
+        for frame in frames[:3]:
+            push(frame)
+        page.goto(f"{replaying_server}/view/{session}?token={ALPHA}")
+        wait_for(page, "() => document.getElementById('count-tracking').textContent === 'tracking'")
+        push(frames[3])  # seq 400 looks where frames 0-2 barely saw: lost
+        wait_for(page, "() => document.getElementById('count-tracking').textContent === 'lost'")
+        assert page.get_attribute("#count-tracking", "class") == "tracking lost"
+        assert counter(page, "rejected") == 1
+    finally:
+        page.close()
+        call("DELETE", f"{replaying_server}/sessions/{session}", token=ALPHA)
 
 
 def test_without_webgl_counters_regions_and_the_slice_still_update(browser: Browser, replaying_server: str) -> None:
