@@ -43,7 +43,7 @@ from fusion import _cells
 from fusion._validation import as_positive_float
 from fusion.cell_tables import CellTable
 from fusion.local_fits import DEFAULT_CUTOFF
-from fusion.poses import check_rigid
+from fusion.poses import check_rigid, pose_point_covariances
 
 FloatArray = NDArray[np.float64]
 REFERENCE_VARIANCE = 1e-6  # (1 mm)^2: an observation with 1 mm sigma on each axis has fidelity 1
@@ -247,11 +247,15 @@ class FusedCloud:
         confidence: ArrayLike | None = None,
         viewpoint: ArrayLike | None = None,
         sensor: str | None = None,
+        pose_covariance: ArrayLike | None = None,
     ) -> IntegrationReport:
         """Fuse one frame: points (N, 3) and noise covariances (N, 3, 3), in the world frame, or in the sensor
         frame when ``pose`` (4x4 T_world_sensor) is given. confidence: optional (N,) per-observation confidence
         in [0, 1] for the fidelity weights. viewpoint: sensor position (3,), which normals are turned to face
-        (default: the pose's translation, else the origin).
+        (default: the pose's translation, else the origin). pose_covariance: optional (6, 6) covariance of the
+        pose (a left perturbation (omega, t) in the world frame, e.g. ``TrackingResult.covariance``): each
+        point's covariance gains J Sigma_pose J^T (``poses.pose_point_covariances``), so that a weakly
+        constrained frame is fused with less weight.
 
         Everything is validated before anything changes: on ValueError the cloud is as it was.
         """
@@ -264,8 +268,10 @@ class FusedCloud:
             matrix = check_rigid(pose, "pose")
             rotation, translation = matrix[:3, :3], matrix[:3, 3].copy()
             pts = pts @ rotation.T + translation
-            cov = np.ascontiguousarray(np.einsum("ij,njk,lk->nil", rotation, cov, rotation))
+            cov = np.ascontiguousarray(np.einsum("ij,njk,lk->nil", rotation, cov, rotation, optimize=True))
             origin = translation
+        if pose_covariance is not None:
+            cov = np.ascontiguousarray(cov + pose_point_covariances(pts, _as_pose_covariance(pose_covariance)))
         if viewpoint is not None:
             origin = np.asarray(viewpoint, dtype=np.float64).reshape(3)
             if not np.isfinite(origin).all():
@@ -418,6 +424,14 @@ class FusedCloud:
         """Frames fused since the statistics (C_i, normals, lambda_i) were last refreshed."""
         return self._frames - self._epoch_frame
 
+    def cell_means(self) -> tuple[FloatArray, FloatArray]:
+        """(positions (N, 3), weights (N,)): every cell's fidelity-weighted mean position and its fidelity W,
+        those fused since the last refresh included (what tracking renders; no statistics are computed)."""
+        with self._lock:
+            n = self._n
+            keys, w, s1 = self._keys[:n].copy(), self._w[:n].copy(), self._s1[:n].copy()
+        return np.asarray((_cells.unpack(keys) + 0.5) * self.voxel_size + s1 / w[:, None]), w
+
     def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.
 
@@ -528,3 +542,14 @@ def _as_array(values: ArrayLike, name: str, shape: tuple[int, ...]) -> FloatArra
     if array.shape != expected:
         raise ValueError(f"{name} must have shape {expected}, got {array.shape}")
     return array
+
+
+def _as_pose_covariance(values: ArrayLike) -> FloatArray:
+    """A (6, 6) symmetric positive semi-definite float64 matrix, or ValueError naming what is wrong."""
+    sigma = np.asarray(values, dtype=np.float64)
+    if sigma.shape != (6, 6) or not np.isfinite(sigma).all():
+        raise ValueError(f"pose_covariance must be a finite (6, 6) matrix, got shape {sigma.shape}")
+    scale = float(np.abs(sigma).max()) or 1.0
+    if np.abs(sigma - sigma.T).max() > 1e-9 * scale or np.linalg.eigvalsh(sigma)[0] < -1e-9 * scale:
+        raise ValueError("pose_covariance must be symmetric positive semi-definite")
+    return sigma

@@ -102,3 +102,44 @@ def quaternion_from_rotation(rotation: ArrayLike) -> FloatArray:
     from scipy.spatial.transform import Rotation
 
     return np.asarray(Rotation.from_matrix(nearest_rotation(rotation)).as_quat())
+
+
+def pose_point_covariances(points_world: ArrayLike, covariance: ArrayLike) -> FloatArray:
+    """(N, 3, 3) covariance J Sigma_pose J^T that a pose's uncertainty adds to points (N, 3) in the world frame.
+
+    covariance: (6, 6) of a left perturbation (omega, t) in the world frame; a point p moves by
+    omega x p + t = J (omega, t) with J = [-[p]_x, I].
+    """
+    points = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    sigma = np.asarray(covariance, dtype=np.float64)
+    if sigma.shape != (6, 6) or not np.isfinite(sigma).all():
+        raise ValueError(f"covariance must be a finite (6, 6) matrix, got shape {sigma.shape}")
+    from fusion._tracking import point_covariances_of_pose  # compiled: numpy's 3x6 batched products are slow
+
+    return np.asarray(point_covariances_of_pose(np.ascontiguousarray(points), np.ascontiguousarray(sigma)))
+
+
+def integrate_gyro(timestamps: ArrayLike, rates: ArrayLike, *, start: float, end: float) -> FloatArray:
+    """The rotation (3, 3) R_start_end of a body between ``start`` and ``end`` (seconds) from gyroscope rates
+    (N, 3) rad/s about its own axes at ``timestamps`` (N,), increasing: each rate held until the next sample
+    (the first one back to ``start``), R = prod exp([w_k dt_k]_x), multiplied on the right (body rates). So
+    R_world_body(end) = R_world_body(start) @ R. ValueError when no sample lies at or before ``end``."""
+    from scipy.spatial.transform import Rotation
+
+    times = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    omega = np.asarray(rates, dtype=np.float64).reshape(-1, 3)
+    if len(times) != len(omega) or not len(times):
+        raise ValueError(f"need as many timestamps as rates, at least one: got {len(times)} and {len(omega)}")
+    if not end >= start:
+        raise ValueError(f"end ({end}) is before start ({start})")
+    if times[0] > end:
+        raise ValueError(f"no gyroscope sample at or before {end:.6f} s (the first is at {times[0]:.6f} s)")
+    # the rate holds from each sample to the next, clipped to [start, end]
+    edges = np.clip(np.append(times, np.inf), start, end)
+    edges[0] = start
+    steps = np.diff(edges)
+    used = steps > 0
+    rotation = Rotation.identity()
+    for rotvec in omega[used] * steps[used, None]:
+        rotation = rotation * Rotation.from_rotvec(rotvec)
+    return np.asarray(rotation.as_matrix())
