@@ -7,6 +7,7 @@ nodes (ReplayMessage in a host-only pipeline).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import math
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 from ingest.errors import CalibrationError, DeviceDisconnectedError, FrameError
 from ingest.frames import DepthFrame
 from ingest.images import depth_units_to_metres
+from ingest.imu import GyroSamples, gyro_from_imudata
 from ingest.noise import NoiseModel, StereoNoise
 
 FloatArray = NDArray[np.float64]
@@ -147,15 +149,21 @@ def frames_from_queues(
     unit_m: float = DEFAULT_DEPTH_UNIT_M,
     frame_timeout_s: float = 3.0,
     end_is_error: bool = True,
+    imu_queue: dai.MessageQueue | None = None,
+    rotation_camera_imu: NDArray[np.float64] | None = None,
 ) -> Iterator[DepthFrame]:
     """Depth frames from a DepthAI output queue until the pipeline stops.
 
     A pipeline that stops, a queue that raises (device unplugged) or no frame for ``frame_timeout_s``
     raise DeviceDisconnectedError when ``end_is_error`` (a live camera never ends on its own); with
     ``end_is_error=False`` (a replay) the stream just ends once the queue is drained.
-    Confidence maps are paired with depth by sequence number.
+    Confidence maps are paired with depth by sequence number. With an ``imu_queue`` (IMUData), each frame gets
+    the gyroscope samples up to its timestamp that came since the frame before it (and the last one before that),
+    rotated into the camera frame by ``rotation_camera_imu`` (default identity): ``DepthFrame.gyro``.
     """
     pending_confidence: dict[int, NDArray[np.uint8]] = {}
+    gyro = GyroSamples.empty()
+    imu_rotation = np.eye(3) if rotation_camera_imu is None else rotation_camera_imu
     last_frame = time.monotonic()
     poll = datetime.timedelta(milliseconds=50)
     while True:
@@ -190,4 +198,13 @@ def frames_from_queues(
         confidence = pending_confidence.pop(seq, None)
         for stale in [s for s in pending_confidence if s < seq]:
             del pending_confidence[stale]
-        yield depth_frame_from_imgframe(message, noise=noise, sensor_id=sensor_id, unit_m=unit_m, confidence=confidence)
+        frame = depth_frame_from_imgframe(
+            message, noise=noise, sensor_id=sensor_id, unit_m=unit_m, confidence=confidence
+        )
+        if imu_queue is not None:
+            gyro = gyro.joined(gyro_from_imudata(imu_queue.tryGetAll(), rotation_camera_imu=imu_rotation))
+            upto = int(np.searchsorted(gyro.timestamps, frame.timestamp, side="right"))
+            mine = GyroSamples(gyro.timestamps[:upto], gyro.rates[:upto])
+            frame = dataclasses.replace(frame, gyro=mine)
+            gyro = gyro.since(frame.timestamp)  # the rest, and the rate at the frame's time
+        yield frame

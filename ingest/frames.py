@@ -9,6 +9,7 @@ from numpy.typing import NDArray
 
 from fusion.poses import check_rigid
 from ingest.errors import FrameError
+from ingest.imu import GyroSamples
 from ingest.noise import NoiseModel
 
 FloatArray = NDArray[np.float64]
@@ -25,6 +26,7 @@ class DepthFrame:
     pose: T_world_camera (4, 4), mapping camera to world coordinates, or None when unknown.
     timestamp: seconds (host-synchronised clock where the source has one). seq: sequence number.
     confidence: optional (H, W) per-pixel confidence, larger = more confident (DepthAI v3 semantics).
+    gyro: the camera's gyroscope samples since the frame before it (``ingest.imu``), or None without an IMU.
     """
 
     depth: NDArray[np.float32]
@@ -37,6 +39,7 @@ class DepthFrame:
     distortion: FloatArray | None = None
     confidence: NDArray[np.uint8] | None = None
     ground_truth: NDArray[np.float32] | None = field(default=None, repr=False)
+    gyro: GyroSamples | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         check_depth_frame(self)

@@ -203,3 +203,12 @@ def ray_aligned_covariances(*, rays: FloatArray, sigma_lateral: FloatArray, sigm
     diagonal = cov.reshape(len(rays), 9)[:, ::4]
     diagonal += lateral_var[:, None]
     return cov
+
+
+def depth_sigmas(noise: NoiseModel, *, depth: NDArray[np.float32], focal_px: float) -> NDArray[np.float32]:
+    """(H, W) float32: the sensor's axial sigma (metres) at each pixel of a depth image (H, W) in metres, at
+    frontal incidence (what tracking weighs a pixel's residual by); 0 where there is no measurement."""
+    values = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(values) & (values > 0)
+    _, axial = noise.sigmas(depth=np.where(valid, values, 1.0), incidence=None, focal_px=float(focal_px))
+    return np.where(valid, axial, 0.0).astype(np.float32)

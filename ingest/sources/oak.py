@@ -50,10 +50,11 @@ class StereoSettings:
     preset: str = "ROBOTICS"
     fractional_bits: int = 5
     confidence_map: bool = True
+    imu_rate_hz: int = 200  # gyroscope reports per second when the device has an IMU (0: not read)
 
 
-def build_stereo_pipeline(settings: StereoSettings, *, device_id: str | None = None) -> tuple[Any, Any, Any, Any]:
-    """(pipeline, stereo node, depth queue, confidence queue or None) on a connected device."""
+def build_stereo_pipeline(settings: StereoSettings, *, device_id: str | None = None) -> tuple[Any, Any, Any, Any, Any]:
+    """(pipeline, stereo node, depth queue, confidence queue or None, IMU queue or None) on a connected device."""
     import depthai as dai
 
     if not list_devices():
@@ -77,7 +78,14 @@ def build_stereo_pipeline(settings: StereoSettings, *, device_id: str | None = N
     confidence_queue = (
         stereo.confidenceMap.createOutputQueue(maxSize=4, blocking=False) if settings.confidence_map else None
     )
-    return pipeline, stereo, depth_queue, confidence_queue
+    imu_queue = None
+    if settings.imu_rate_hz > 0 and str(device.getConnectedIMU()) not in ("", "NONE"):
+        imu = pipeline.create(dai.node.IMU)
+        imu.enableIMUSensor(dai.IMUSensor.GYROSCOPE_CALIBRATED, settings.imu_rate_hz)
+        imu.setBatchReportThreshold(1)
+        imu.setMaxBatchReports(10)
+        imu_queue = imu.out.createOutputQueue(maxSize=64, blocking=False)
+    return pipeline, stereo, depth_queue, confidence_queue, imu_queue
 
 
 class OakSource:
@@ -92,14 +100,18 @@ class OakSource:
         import depthai as dai
 
         from ingest.depthai_io import frames_from_queues, stereo_noise_from_calibration
+        from ingest.imu import imu_to_camera_rotation
 
-        pipeline, stereo, depth_queue, confidence_queue = build_stereo_pipeline(self.settings, device_id=self.device_id)
+        pipeline, stereo, depth_queue, confidence_queue, imu_queue = build_stereo_pipeline(
+            self.settings, device_id=self.device_id
+        )
         with pipeline:
             pipeline.start()
             device = pipeline.getDefaultDevice()
             config = stereo.initialConfig
+            calibration = device.readCalibration()
             noise = stereo_noise_from_calibration(
-                device.readCalibration(),
+                calibration,
                 subpixel=config.getSubpixel(),
                 fractional_bits=config.getSubpixelFractionalBits(),
                 where=f"OAK {device.getDeviceId()}",
@@ -107,9 +119,13 @@ class OakSource:
             unit_m = {dai.LengthUnit.MILLIMETER: 0.001, dai.LengthUnit.METER: 1.0, dai.LengthUnit.CENTIMETER: 0.01}[
                 config.getDepthUnit()
             ]
+            # depth is aligned to the rectified right camera: its small rectification turn is left out
+            rotation = None if imu_queue is None else imu_to_camera_rotation(calibration, dai.CameraBoardSocket.CAM_C)
             yield from frames_from_queues(
                 depth_queue,
                 confidence_queue=confidence_queue,
+                imu_queue=imu_queue,
+                rotation_camera_imu=rotation,
                 is_running=pipeline.isRunning,
                 noise=noise,
                 sensor_id=f"oak-{device.getDeviceId()}",
@@ -159,7 +175,9 @@ def record_from_device(
     folder = Path(out)
     if folder.exists() and any(folder.iterdir()):
         raise DeviceError(f"{folder}: already exists and is not empty")
-    pipeline, stereo, depth_queue, _ = build_stereo_pipeline(settings, device_id=device_id)
+    # recordings hold depth (and confidence) only: the recording source does not read IMU streams yet
+    no_imu = StereoSettings(**{**settings.__dict__, "imu_rate_hz": 0})
+    pipeline, stereo, depth_queue, _, _ = build_stereo_pipeline(no_imu, device_id=device_id)
     folder.mkdir(parents=True, exist_ok=True)
     depth_recorder = pipeline.create(dai.node.RecordMessage)
     depth_recorder.setRecordFile(folder / DEPTH_STREAM)

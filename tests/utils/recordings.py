@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime
 import time
 from pathlib import Path
 
@@ -67,3 +68,31 @@ def record_with_depthai(folder: Path, messages: list[dai.ImgFrame], calib: dai.C
     if calib is not None:
         calib.eepromToJsonFile(str(folder / CALIBRATION))
     return folder
+
+
+def imu_messages(times: np.ndarray, rates: np.ndarray, *, per_message: int = 4) -> list[dai.IMUData]:
+    """DepthAI IMUData messages carrying gyroscope reports (rad/s, the IMU's axes) at ``times`` (seconds), a few
+    reports per message as an OAK batches them."""
+    messages = []
+    for first in range(0, len(times), per_message):
+        packets = []
+        for k in range(first, min(first + per_message, len(times))):
+            report = dai.IMUReportGyroscope()
+            report.x, report.y, report.z = (float(v) for v in rates[k])
+            whole, fraction = divmod(float(times[k]), 1.0)
+            stamp = report.timestamp
+            stamp.sec, stamp.nsec = int(whole), round(fraction * 1e9)
+            report.timestamp = stamp
+            report.tsDevice = stamp
+            report.sequence = k
+            packet = dai.IMUPacket()
+            packet.gyroscope = report
+            packets.append(packet)
+        message = dai.IMUData()
+        message.packets = packets
+        last = datetime.timedelta(seconds=float(times[min(first + per_message, len(times)) - 1]))
+        message.setTimestamp(last)
+        message.setTimestampDevice(last)
+        message.setSequenceNum(first // per_message)
+        messages.append(message)
+    return messages
