@@ -1,8 +1,15 @@
 """A scan session: frames from any ingest source -> points and covariances -> pose -> the fused cloud.
 
-Frames with a pose (recordings, datasets) are fused as they are. Frames without one are registered by
-point-to-plane ICP against the fused cloud, starting from the previous pose; the first frame defines the
-world frame. Frames that fail to register are rejected and reported, never fused.
+Frames with a pose (recordings, datasets) are fused as they are. Depth frames without one are tracked against
+the fused model (``fusion.tracking``: projective point-to-plane ICP from a constant-velocity prior); the first
+defines the world frame. A frame that fails any of tracking's checks is not fused, and the session is
+``lost``: each later frame is relocalised against the model (from the last good pose, then by FPFH + RANSAC
+global registration), a relocalised frame makes it ``relocalizing``, and tracking resumes (``tracking``) only
+when the next frame tracks from that pose and passes every check. A fused frame's points carry its pose's
+uncertainty (J Sigma_pose J^T). Point sets without a pose (not pinhole images) are registered by ICP against
+the cloud (``fusion.register_frame``). Frames that fail are rejected and reported, never fused. With
+gyroscope samples (``DepthFrame.gyro``: an OAK's IMU) the prior's rotation is theirs, integrated since the last
+fused frame.
 
 With fidelity weights on (the default), each depth frame's points carry the confidence of the frame's own
 local fit over a 5x5 pixel window, times the sensor's confidence map when it has one (``frame_to_points``'s
@@ -11,6 +18,7 @@ local fit over a 5x5 pixel window, times the sensor's confidence map when it has
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -21,15 +29,34 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion import CloudSnapshot, FusedCloud, register_frame
-from ingest import Frame, PointSet, frame_to_points
+from fusion.poses import integrate_gyro
+from fusion.tracking import TrackingBounds, TrackingResult, predict_pose, track_depth
+from ingest import DepthFrame, Frame, PointSet, frame_to_points
+from ingest.imu import GyroSamples
+from ingest.noise import depth_sigmas
 
 FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
 LIVE_REFRESH_S = 0.5  # while frames keep coming, the statistics are refreshed at most this often
+DEFAULT_FRAME_INTERVAL_S = 1 / 30  # for the speed bound when a frame's timestamp does not advance
+TRACKING, LOST, RELOCALIZING = "tracking", "lost", "relocalizing"
+TRACKING_STATES = (TRACKING, LOST, RELOCALIZING)
+GLOBAL_VOXELS = 5  # global registration (relocalising) runs on a grid of this many cells
+RANSAC_ITERATIONS = 20_000  # about 0.3 s (a guess only: tracking verifies it)
+GLOBAL_INTERVAL_S = 1.0  # while lost, a global registration at most this often (other frames: from the last pose)
+# a relocalised frame must explain this share of the model's view from its pose (fusion.tracking.TrackingBounds)
+RELOCALISED_MODEL_COVERAGE = 0.85
+GYRO_MAX_GAP_S = 0.05  # gyroscope samples further apart (or from the frames) are not trusted as the prior
+GYRO_KEEP_S = 1.0
+MAX_PRIOR_FRACTION = 3.0  # the motion prior extrapolates at most 3 intervals (a gap beyond: slower, not farther)
 
 
 @dataclass(frozen=True)
 class FrameOutcome:
-    """What happened to one frame."""
+    """What happened to one frame. For depth frames without a pose: ``tracking`` is the session's state after
+    it; fitness is the share of its pixels that found the model and rmse its point-to-plane rms (m);
+    pose_sigma_m / pose_sigma_deg the largest translation / rotation sigma of its pose's covariance (fused
+    frames); tracking_seconds the pose's part of ``seconds``; prior_deviation_m / _deg how far the pose found
+    lies from the prior (the motion model's, or the gyroscope's rotation)."""
 
     seq: int
     timestamp: float
@@ -39,6 +66,12 @@ class FrameOutcome:
     fitness: float | None = None
     rmse: float | None = None
     seconds: float = 0.0
+    tracking: str | None = None
+    pose_sigma_m: float | None = None
+    pose_sigma_deg: float | None = None
+    tracking_seconds: float | None = None
+    prior_deviation_m: float | None = None
+    prior_deviation_deg: float | None = None
 
 
 @dataclass
@@ -73,15 +106,20 @@ class _Placement:
     reason: str = ""
     fitness: float | None = None
     rmse: float | None = None
+    pose_covariance: NDArray[np.float64] | None = None
+    tracking_seconds: float | None = None  # the pose's part: tracking (and relocalising) the frame
+    tracked: TrackingResult | None = None  # the last tracking of the frame
 
 
 class ScanSession:
     """Fuses a stream of frames; one per scanning session. Not thread-safe for writers; snapshots are.
 
-    ``_pose`` is the camera pose (4, 4) of the last frame registered without a pose of its own: the first such
-    frame defines the world frame (identity), each later one starts ICP from the pose before it.
-    With ``fidelity``, ``points_options`` default ``fit_radius_px`` to ``FIT_RADIUS_PX``, and the points'
-    confidence scales their fidelity weights; without, no fit is computed.
+    ``_pose`` is the camera pose (4, 4) of the last frame fused without a pose of its own (the first such frame
+    defines the world frame, identity), ``_pose_before`` the one before it (the motion prior), ``_pose_time``
+    its timestamp. ``tracking`` is None until a depth frame without a pose comes, then one of
+    ``TRACKING_STATES``. With ``fidelity``, ``points_options`` default ``fit_radius_px`` to ``FIT_RADIUS_PX``, and
+    the points' confidence scales their fidelity weights; without, no fit is computed. ``tracking_options``:
+    fields of ``fusion.tracking.TrackingBounds``.
     """
 
     def __init__(
@@ -91,14 +129,30 @@ class ScanSession:
         fidelity: bool = True,
         points_options: dict[str, Any] | None = None,
         registration_options: dict[str, Any] | None = None,
+        tracking_options: dict[str, Any] | None = None,
         kernel_sigma_cells: float | None = None,
     ) -> None:
         sigma = None if kernel_sigma_cells is None else kernel_sigma_cells * voxel_size  # None: FusedCloud's default
         self.cloud = FusedCloud(voxel_size, kernel_sigma_m=sigma, fidelity=fidelity)
         self.points_options = {"fit_radius_px": FIT_RADIUS_PX if fidelity else None, **(points_options or {})}
         self.registration_options = dict(registration_options or {})
+        self.tracking_bounds = TrackingBounds(**(tracking_options or {}))  # TypeError names an unknown bound
+        # after a loss there is no motion prior: only the speed bound holds, and the frame must explain the model
+        self._unbounded = dataclasses.replace(
+            self.tracking_bounds,
+            max_prior_deviation_m=math.inf,
+            max_prior_deviation_deg=math.inf,
+            min_model_coverage=max(self.tracking_bounds.min_model_coverage, RELOCALISED_MODEL_COVERAGE),
+        )
         self.summary = SessionSummary()
+        self.tracking: str | None = None
         self._pose: NDArray[np.float64] | None = None
+        self._pose_before: NDArray[np.float64] | None = None
+        self._pose_time = self._time_before = 0.0
+        self._global_at = -math.inf  # frame time of the last global registration
+        self._gyro = GyroSamples.empty()  # recent gyroscope samples, camera frame (frames' ``gyro``)
+        self._candidate: tuple[NDArray[np.float64], float] | None = None  # relocalised (pose, time), unconfirmed
+        self.tracked_poses: dict[int, NDArray[np.float64]] = {}  # seq -> pose of each frame fused without one
         self._refreshed_at = -math.inf
         self.last_refresh_s = 0.0
 
@@ -121,7 +175,12 @@ class ScanSession:
         """Fuse one frame (registering it first when it has no pose); the outcome says whether it was fused."""
         start = time.perf_counter()
         points = frame_to_points(frame, **self.points_options)
-        placement = self._place(points)
+        placement = self._place(frame, points)
+        sigma_m = sigma_deg = None
+        if placement.pose_covariance is not None:
+            covariance = placement.pose_covariance
+            sigma_deg = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3])[-1]), 0.0)))
+            sigma_m = math.sqrt(max(float(np.linalg.eigvalsh(covariance[3:, 3:])[-1]), 0.0))
         outcome = FrameOutcome(
             seq=points.seq,
             timestamp=points.timestamp,
@@ -131,6 +190,12 @@ class ScanSession:
             fitness=placement.fitness,
             rmse=placement.rmse,
             seconds=time.perf_counter() - start,
+            tracking=self.tracking,
+            pose_sigma_m=sigma_m,
+            pose_sigma_deg=sigma_deg,
+            tracking_seconds=placement.tracking_seconds,
+            prior_deviation_m=None if placement.tracked is None else placement.tracked.prior_deviation_m,
+            prior_deviation_deg=None if placement.tracked is None else placement.tracked.prior_deviation_deg,
         )
         self.summary.count(outcome)
         return outcome
@@ -138,9 +203,9 @@ class ScanSession:
     def snapshot(self) -> CloudSnapshot:
         return self.cloud.snapshot()
 
-    def _place(self, points: PointSet) -> _Placement:
+    def _place(self, frame: Frame, points: PointSet) -> _Placement:
         """Fuse ``points`` where they belong: as they are (already in the world frame), at the world's origin
-        (the first frame without a pose) or where ICP registers them against the cloud (or nowhere)."""
+        (the first frame without a pose), where tracking or ICP places them against the cloud, or nowhere."""
         if len(points) == 0:
             return _Placement(accepted=False, reason="no valid pixels in the frame")
         confidence = points.confidence if self.cloud.fidelity else None
@@ -148,15 +213,172 @@ class ScanSession:
             self.cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint, confidence=confidence)
             return _Placement(accepted=True)
         if self.cloud.cells == 0:
-            self._pose = np.eye(4)
+            self._pose, self._pose_before, self._pose_time = np.eye(4), None, points.timestamp
+            self.tracking = TRACKING if isinstance(frame, DepthFrame) else None
+            self.tracked_poses[points.seq] = self._pose
             self.cloud.integrate(points.points, points.covariances, pose=self._pose, confidence=confidence)
             return _Placement(accepted=True)
+        if isinstance(frame, DepthFrame):
+            return self._track(frame, points, confidence, time.perf_counter())
         initial = self._pose if self._pose is not None else np.eye(4)
         result = register_frame(self.cloud.snapshot(), points.points, initial_pose=initial, **self.registration_options)
         if result.accepted:
             self._pose = result.pose
+            self.tracked_poses[points.seq] = np.array(result.pose)
             self.cloud.integrate(points.points, points.covariances, pose=result.pose, confidence=confidence)
         return _Placement(result.accepted, result.reason, result.fitness, result.rmse)
+
+    def _track(self, frame: DepthFrame, points: PointSet, confidence: NDArray[Any] | None, start: float) -> _Placement:
+        """Track a depth frame without a pose against the model (the states: the class's docstring)."""
+        if frame.gyro is not None:
+            self._gyro = self._gyro.joined(frame.gyro).since(min(self._pose_time, frame.timestamp) - GYRO_KEEP_S)
+        last = self._pose if self._pose is not None else np.eye(4)
+        track = _Tracker(frame, self.cloud, self.tracking_bounds)
+        if self.tracking == RELOCALIZING and self._candidate is not None:
+            candidate, when = self._candidate  # no motion prior yet: only the speed bound
+            result = track(predicted=candidate, previous=candidate, dt_s=frame.timestamp - when, bounds=self._unbounded)
+            if not result.accepted:
+                self.tracking, self._candidate = LOST, None
+                return _rejected(result, "lost: the relocalised pose was not confirmed", start)
+            self._pose_before, self._time_before = candidate, when
+        elif self.tracking == LOST:
+            relocalised = self._relocalise(track, frame, points, last)
+            if relocalised.accepted:
+                self.tracking, self._candidate = RELOCALIZING, (np.array(relocalised.pose), frame.timestamp)
+                return _rejected(relocalised, "relocalised: waiting for the next frame to confirm", start)
+            return _rejected(relocalised, "lost", start)
+        else:
+            dt = frame.timestamp - self._pose_time
+            before = self._pose_time - self._time_before
+            fraction = dt / before if dt > 0 and before > 0 else 1.0
+            predicted = predict_pose(last, self._pose_before, fraction=min(fraction, MAX_PRIOR_FRACTION))
+            turned = self._gyro_rotation(frame.timestamp)
+            if turned is not None:  # the gyroscope's rotation since the last pose, instead of the constant one
+                predicted = predicted.copy()
+                predicted[:3, :3] = last[:3, :3] @ turned
+            result = track(predicted=predicted, previous=last, dt_s=dt)
+            if not result.accepted:
+                self.tracking = LOST
+                return _rejected(result, "tracking lost", start)
+            self._pose_before, self._time_before = last, self._pose_time
+        seconds = time.perf_counter() - start
+        self.tracking, self._candidate = TRACKING, None
+        self._pose, self._pose_time = np.array(result.pose), frame.timestamp
+        self.tracked_poses[frame.seq] = self._pose
+        self.cloud.integrate(
+            points.points,
+            points.covariances,
+            pose=result.pose,
+            confidence=confidence,
+            pose_covariance=result.covariance,
+        )
+        return _Placement(True, "", result.inlier_ratio, result.rmse_m, np.array(result.covariance), seconds, result)
+
+    def _gyro_rotation(self, until: float) -> NDArray[np.float64] | None:
+        """R_last_now (3, 3) from the gyroscope samples between the last fused pose and ``until``, or None when
+        they do not cover that time (no IMU, or a gap longer than ``GYRO_MAX_GAP_S``)."""
+        samples = self._gyro.since(self._pose_time)
+        if len(samples) == 0 or samples.timestamps[0] > self._pose_time + GYRO_MAX_GAP_S:
+            return None
+        if (
+            until - samples.timestamps[-1] > GYRO_MAX_GAP_S
+            or np.diff(samples.timestamps).max(initial=0.0) > GYRO_MAX_GAP_S
+        ):
+            return None
+        return np.asarray(integrate_gyro(samples.timestamps, samples.rates, start=self._pose_time, end=until))
+
+    def _relocalise(self, track: _Tracker, frame: DepthFrame, points: PointSet, last: NDArray[Any]) -> TrackingResult:
+        """A pose for a frame after a loss: tracked from the last good pose (turned by the gyroscope when there is
+        one) with no motion prior, else (at most
+        every ``GLOBAL_INTERVAL_S`` of frame time) from a global registration (FPFH features + RANSAC) of the frame
+        against the model; speed bounded by the time since the last good frame."""
+        unbounded = self._unbounded
+        dt = frame.timestamp - self._pose_time
+        start_from = last.copy()
+        turned = self._gyro_rotation(frame.timestamp)
+        if turned is not None:  # the camera's turn since the last good frame, when the gyroscope saw it all
+            start_from[:3, :3] = last[:3, :3] @ turned
+        result = track(predicted=start_from, previous=last, dt_s=dt, bounds=unbounded)
+        if result.accepted or frame.timestamp - self._global_at < GLOBAL_INTERVAL_S:
+            return result
+        self._global_at = frame.timestamp
+        guess = _global_registration(points.points, self.cloud, voxel=GLOBAL_VOXELS * self.cloud.voxel_size)
+        if guess is None:
+            return result
+        return track(predicted=guess, previous=last, dt_s=dt, bounds=unbounded)
+
+
+class _Tracker:
+    """``track_depth`` of one frame against the cloud as it is now, with any prior."""
+
+    def __init__(self, frame: DepthFrame, cloud: FusedCloud, bounds: TrackingBounds) -> None:
+        self.frame, self.bounds = frame, bounds
+        self.positions, self.weights = cloud.cell_means()
+        self.voxel_size = cloud.voxel_size
+
+    def __call__(
+        self, *, predicted: NDArray[Any], previous: NDArray[Any], dt_s: float, bounds: TrackingBounds | None = None
+    ) -> TrackingResult:
+        return track_depth(
+            self.frame.depth,
+            K=self.frame.K,
+            sigma_m=self._sigmas,
+            model_positions=self.positions,
+            model_weights=self.weights,
+            voxel_size=self.voxel_size,
+            predicted_pose=predicted,
+            previous_pose=previous,
+            dt_s=dt_s if dt_s > 0 else DEFAULT_FRAME_INTERVAL_S,
+            bounds=bounds or self.bounds,
+        )
+
+    def _sigmas(self, depth: NDArray[np.float32]) -> NDArray[np.float32]:
+        return depth_sigmas(self.frame.noise, depth=depth, focal_px=float(self.frame.K[0, 0]))
+
+
+def _rejected(result: TrackingResult, state: str, start: float) -> _Placement:
+    reason = f"{state}: {result.reason}" if result.reason else state
+    return _Placement(False, reason, result.inlier_ratio, result.rmse_m, None, time.perf_counter() - start, result)
+
+
+def _global_registration(points_sensor: NDArray[Any], cloud: FusedCloud, *, voxel: float) -> NDArray[Any] | None:
+    """T_world_sensor (4, 4) from Open3D's FPFH + RANSAC feature matching of a frame's points (N, 3, sensor
+    frame) against the model's cells on a grid of ``voxel``, or None when it finds nothing; a guess only (the
+    caller verifies it by tracking)."""
+    import open3d as o3d  # lazily: only a lost session needs it
+
+    registration = o3d.pipelines.registration
+    clouds = []
+    for array in (points_sensor, cloud.cell_means()[0]):
+        downsampled = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(array))).voxel_down_sample(voxel)
+        downsampled.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        clouds.append(downsampled)
+    if min(len(c.points) for c in clouds) < 50:
+        return None
+    features = [
+        registration.compute_fpfh_feature(
+            c, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100), list(range(len(c.points)))
+        )
+        for c in clouds
+    ]
+    found = registration.registration_ransac_based_on_feature_matching(
+        clouds[0],
+        clouds[1],
+        features[0],
+        features[1],
+        True,
+        1.5 * voxel,
+        registration.TransformationEstimationPointToPoint(False),
+        3,
+        [
+            registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+            registration.CorrespondenceCheckerBasedOnDistance(1.5 * voxel),
+        ],
+        registration.RANSACConvergenceCriteria(RANSAC_ITERATIONS, 0.999),
+    )
+    if found.fitness <= 0:
+        return None
+    return np.asarray(found.transformation, dtype=np.float64)
 
 
 def replay(

@@ -13,6 +13,10 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
+from fusion.tracking import TrackingBounds
+
+_BOUNDS = TrackingBounds()
+
 
 class AnalysisSettings(BaseModel):
     """Parameters of the local fits (fusion.analyze)."""
@@ -55,6 +59,24 @@ class FusionSettings(BaseModel):
         True,
         description="weight observations by their confidence and noise (Sec. 6.2); scanfuse replay, merge and "
         "batch merge turn it off with --no-fidelity",
+    )
+
+
+class TrackingSettings(BaseModel):
+    """What a frame without a pose must satisfy to be fused (fusion.tracking.TrackingBounds: defaults and docs)."""
+
+    min_inlier_ratio: float = Field(_BOUNDS.min_inlier_ratio, ge=0, le=1, description="pixels that found the model")
+    max_normalised_rmse: float = Field(_BOUNDS.max_normalised_rmse, gt=0, description="rms residual / sensor sigma")
+    min_condition: float = Field(
+        _BOUNDS.min_condition, ge=0, le=1, description="smallest/largest eigenvalue of the normal equations"
+    )
+    max_speed_m_s: float = Field(_BOUNDS.max_speed_m_s, gt=0, description="camera speed bound, m/s")
+    max_speed_deg_s: float = Field(_BOUNDS.max_speed_deg_s, gt=0, description="rotation speed bound, degrees/s")
+    max_prior_deviation_m: float = Field(
+        _BOUNDS.max_prior_deviation_m, gt=0, description="distance from the constant-velocity prediction, m"
+    )
+    max_prior_deviation_deg: float = Field(
+        _BOUNDS.max_prior_deviation_deg, gt=0, description="rotation from the constant-velocity prediction, degrees"
     )
 
 
@@ -177,6 +199,7 @@ class Settings(BaseSettings):
     ingest: IngestSettings = IngestSettings()
     fusion: FusionSettings = FusionSettings()
     regions: RegionSettings = RegionSettings()
+    tracking: TrackingSettings = TrackingSettings()
     server: ServerSettings = ServerSettings()
     batch: BatchSettings = BatchSettings()
     tokens: str = Field("", description="station tokens: 'station=token,station2=token2' (none: local use only)")

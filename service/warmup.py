@@ -5,7 +5,7 @@ numba compiles a kernel at its first call and caches the machine code beside its
 minute to compile on a 2-core machine, which a session's first refresh (and the reads waiting on it) would pay.
 ``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
 a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, a live
-and a full snapshot, the maps and the regions) and prints how long that took.
+and a full snapshot, tracking frames without poses, the maps and the regions) and prints how long that took.
 """
 
 from __future__ import annotations
@@ -27,12 +27,30 @@ def warm_up() -> float:
         cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
         cloud.snapshot(refresh=False)
         cloud.refresh()  # the first: new cells summed afresh; the second: old ones updated incrementally
+    _warm_tracking()
     snapshot = cloud.snapshot()
     if len(snapshot):
         centre = snapshot.positions.mean(axis=0)
         cloud_maps_on_plane(snapshot, origin=centre, normal=[0, 0, 1], extent=0.2, resolution=(8, 8))
         low_confidence_regions(snapshot)
     return time.perf_counter() - start
+
+
+def _warm_tracking() -> None:
+    """Tracking's kernels, as a session without poses runs them (its frames tracked, fused with their pose's
+    covariance)."""
+    import dataclasses
+
+    from ingest import open_source
+    from ingest.sources.synthetic import SyntheticSource
+    from service.pipeline import ScanSession
+
+    box = open_source("synthetic", scene="box", frames=8, width=160, height=120, focal_px=130.0)
+    assert isinstance(box, SyntheticSource)  # for mypy: the synthetic source is one
+    session = ScanSession(voxel_size=0.02)
+    first = dataclasses.replace(box.frame(1), pose=None)  # 45 degrees round: three faces of the box
+    for k in range(2):  # the same view twice: the second is tracked, then fused with its pose's covariance
+        session.add_frame(dataclasses.replace(first, seq=k, timestamp=k / 30))
 
 
 def main() -> int:

@@ -18,6 +18,7 @@ from ingest.sources.synthetic import MAX_FRAMES as SYNTHETIC_MAX_FRAMES
 from ingest.sources.synthetic import SCENE_NAMES
 
 SessionState = Literal["running", "reconnecting", "stopping", "stopped", "failed"]
+TrackingState = Literal["tracking", "lost", "relocalizing"]
 JobState = Literal["queued", "running", "done", "failed", "cancelled"]
 # the paper's maps: the likelihood F_P (Eq. 5) and C_P (Eq. 6), whose LARGER values mean LESS confidence (the
 # paper calls it the confidence map): "uncertainty" names it by what it shows, "confidence" is kept as an alias
@@ -209,6 +210,12 @@ class SessionStatus(BaseModel):
         0,
         description="frames fused since the cells' statistics (lambda, confidence, normals) were last refreshed: "
         "while frames keep coming they are refreshed every 0.5 s or as often as fusion allows, else at once",
+    )
+    tracking: TrackingState | None = Field(
+        None,
+        description="frames without poses: 'tracking' (fused against the model), 'lost' (the last frame failed "
+        "tracking's checks and was not fused; each frame is relocalised), 'relocalizing' (a frame was relocalised; "
+        "tracking resumes when the next one confirms it); null while no frame without a pose has come",
     )
     queue_depth: int
     journal_damage: JournalDamage | None = Field(

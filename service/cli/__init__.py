@@ -19,6 +19,7 @@ from service.cli import (
     resample,
     serve,
 )
+from service.runtime import limit_blas_threads
 
 # one module per command, each with add_parser(commands) and the run(args) -> exit code it sets as `func`
 COMMANDS = (figures, devices, serve, replay, merge, batch, inspect, resample, reconstruct, record, convert, export)
@@ -31,6 +32,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for command in COMMANDS:
         command.add_parser(commands)
     args = parser.parse_args(argv)
+    limit_blas_threads()
     code: int = args.func(args)
     return code
 

@@ -61,19 +61,21 @@ class Progress:
         self.label = label
         self.total = total
         self.rejected = 0
+        self.tracking: str | None = None
         self.start = time.perf_counter()
         self.tty = sys.stderr.isatty()
         self._bar: _Bar | None = None
         self._stage: str | None = None
 
-    def step(self, *, accepted: bool) -> None:
-        """One more frame."""
+    def step(self, *, accepted: bool, tracking: str | None = None) -> None:
+        """One more frame; ``tracking``: the tracking state after it, for frames without poses."""
         if self._bar is None:
             counts = f"{{n}}/{self.total}" if self.total else "{n}"
             bar = f"{_BAR} " if self.total else ""
-            line = f"{{desc}} {bar}{counts} frames, {{rejected}} rejected, {{rate_noinv_fmt}}"
+            line = f"{{desc}} {bar}{counts} frames, {{rejected}} rejected{{tracking}}, {{rate_noinv_fmt}}"
             self._open(line, total=self.total, every=10, unit=" frames")
         self.rejected += 0 if accepted else 1
+        self.tracking = tracking
         self._advance(self._count + 1)
 
     def stage(self, name: str, done: int, total: int) -> None:
@@ -140,4 +142,9 @@ class Progress:
         )
 
     def _fields(self) -> dict[str, Any]:
-        return {"rejected": self.rejected, "stage": self._stage or "", "seconds": time.perf_counter() - self.start}
+        return {
+            "rejected": self.rejected,
+            "tracking": f", {self.tracking}" if self.tracking else "",
+            "stage": self._stage or "",
+            "seconds": time.perf_counter() - self.start,
+        }

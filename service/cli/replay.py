@@ -16,7 +16,8 @@ from service.cli.common import Commands, fail
 if TYPE_CHECKING:
     from fusion import CloudSnapshot
     from fusion.regions import Region
-    from service.pipeline import SessionSummary
+    from ingest import Frame
+    from service.pipeline import ScanSession, SessionSummary
 
 NAME = "scanfuse replay"
 
@@ -30,12 +31,18 @@ def add_parser(commands: Commands) -> None:
     parser.add_argument("--voxel", type=float, default=None, help="cell size in metres (default 0.01)")
     parser.add_argument("--no-fidelity", action="store_true", help="weight every observation equally")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    parser.add_argument(
+        "--no-poses",
+        action="store_true",
+        help="drop the recorded poses: track the camera against the fused model (the tracking state is in the "
+        "progress line; summary.json compares the poses found with the recorded ones)",
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from fusion.regions import low_confidence_regions
-    from ingest import Frame, IngestError, open_source
+    from ingest import IngestError, open_source
     from ingest.sample_data import DEFAULT_RECORDING, sample_path
     from service.applications import frame_source_kind
     from service.cli.progress import Progress
@@ -56,22 +63,33 @@ def run(args: argparse.Namespace) -> int:
         if args.frames is not None:
             frames = itertools.islice(frames, args.frames)
             total = min(total, args.frames) if total else args.frames
+        recorded: dict[int, Any] = {}
+        if args.no_poses:
+            frames = _without_poses(frames, recorded)
         fidelity = settings.fusion.fidelity and not args.no_fidelity
         session = ScanSession(
             voxel_size=voxel,
             fidelity=fidelity,
             points_options=points_options(settings),
             kernel_sigma_cells=settings.fusion.kernel_sigma_cells,
+            tracking_options=settings.tracking.model_dump(),
         )
         sys.stdout.write(f"{NAME}: {kind} {source} -> {out}/ ({voxel * 100:g} cm cells)\n")
         with Progress(NAME, total=total) as progress:
-            summary = replay(frames, session, progress=lambda outcome: progress.step(accepted=outcome.accepted))
+            summary = replay(
+                frames,
+                session,
+                progress=lambda outcome: progress.step(accepted=outcome.accepted, tracking=outcome.tracking),
+            )
     except (IngestError, ValueError) as exc:
         return fail(NAME, str(exc))
+    tracked = _tracking_summary(session, recorded) if args.no_poses else None
     snapshot = session.snapshot()
     regions = low_confidence_regions(snapshot, **settings.regions.model_dump())
     try:
-        result = write_outputs(out, source=source, summary=summary, snapshot=snapshot, regions=regions, start=start)
+        result = write_outputs(
+            out, source=source, summary=summary, snapshot=snapshot, regions=regions, start=start, tracking=tracked
+        )
     except OSError as exc:
         return fail(NAME, f"cannot write into {out}: {exc}")
     deciles = result["confidence_deciles"] or []
@@ -81,11 +99,63 @@ def run(args: argparse.Namespace) -> int:
         f"mean confidence {result['mean_confidence']}{spread}, {len(regions)} low-confidence regions, "
         f"{result['seconds']:.1f} s -> {out.resolve()}\n"
     )
+    if tracked is not None:
+        error = tracked["error_vs_recorded_m"]
+        versus = (
+            f"; vs the recorded poses: rms {error['rms'] * 100:.1f} cm, max {error['max'] * 100:.1f} cm"
+            if error
+            else ""
+        )
+        sys.stdout.write(
+            f"tracking: {tracked['state']}, {tracked['fused']} of {tracked['frames']} frames fused{versus}\n"
+        )
     return 0
 
 
+def _without_poses(frames: Iterable[Frame], recorded: dict[int, Any]) -> Iterable[Frame]:
+    """The frames with their poses dropped; ``recorded`` collects the poses by seq (to compare at the end)."""
+    import dataclasses
+
+    for frame in frames:
+        if frame.pose is not None:
+            recorded[frame.seq] = frame.pose
+        yield dataclasses.replace(frame, pose=None)
+
+
+def _tracking_summary(session: ScanSession, recorded: dict[int, Any]) -> dict[str, Any]:
+    """The tracking state at the end, frames fused, and the fused poses' distance from the recorded ones (in the
+    first fused frame's world, which the session's world is)."""
+    import numpy as np
+
+    poses = session.tracked_poses
+    first = next(iter(poses), None)
+    errors = []
+    if first is not None and first in recorded:
+        origin = np.linalg.inv(recorded[first])
+        errors = [
+            float(np.linalg.norm(pose[:3, 3] - (origin @ recorded[seq])[:3, 3]))
+            for seq, pose in poses.items()
+            if seq in recorded
+        ]
+    return {
+        "state": session.tracking,
+        "frames": session.summary.frames,
+        "fused": session.summary.frames_integrated,
+        "error_vs_recorded_m": {"rms": float(np.sqrt(np.mean(np.square(errors)))), "max": max(errors)}
+        if errors
+        else None,
+    }
+
+
 def write_outputs(
-    out: Path, *, source: Path, summary: SessionSummary, snapshot: CloudSnapshot, regions: list[Region], start: float
+    out: Path,
+    *,
+    source: Path,
+    summary: SessionSummary,
+    snapshot: CloudSnapshot,
+    regions: list[Region],
+    start: float,
+    tracking: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """cloud.ply, regions.json and summary.json into ``out``; returns the summary written."""
     from ingest.ply import write_snapshot_ply
@@ -104,5 +174,7 @@ def write_outputs(
         "regions": len(regions),
         "seconds": round(time.perf_counter() - start, 3),
     }
+    if tracking is not None:
+        result["tracking"] = tracking
     (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
     return result

@@ -10,6 +10,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector
 
 from service.live.hub import LiveHubs
+from service.pipeline import TRACKING_STATES
 from service.sessions import Session, SessionManager
 
 SESSION_STATES = ("running", "reconnecting", "stopping", "stopped", "failed")
@@ -92,6 +93,14 @@ class _StationCollector(Collector):
         for state in SESSION_STATES:
             states.add_metric([self.station, state], float(sum(s.state == state for s in sessions)))
         yield states
+        tracking = GaugeMetricFamily(
+            "scanfuse_tracking", "1 for a session's tracking state (frames without poses)", labels=[*labels, "state"]
+        )
+        for session in sessions:
+            if session.scan.tracking is not None:
+                for name in TRACKING_STATES:
+                    tracking.add_metric([self.station, session.id, name], float(session.scan.tracking == name))
+        yield tracking
         for metric in self.metrics.latency.collect():
             metric.samples = [s for s in metric.samples if s.labels.get("station") == self.station]
             yield metric

@@ -39,6 +39,7 @@ async def stream(websocket: WebSocket, session: Session, hubs: LiveHubs, options
             "frames_rejected": summary.frames_rejected,
             "points": summary.points,
             "queue_depth": session.queue_depth,
+            "tracking": session.scan.tracking,
             "ack": options.ack,
             "regions_limit": options.regions_limit,
         }

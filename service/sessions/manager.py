@@ -39,9 +39,11 @@ class SessionManager(StationRegistry[Session]):
         data_dir: Path | None = None,
         limits: SessionLimits | None = None,
         kernel_sigma_cells: float | None = None,
+        tracking_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(SessionNotFound)
         self.kernel_sigma_cells = kernel_sigma_cells
+        self.tracking_options = dict(tracking_options or {})
         self.queue_size = queue_size
         self.limits = limits or SessionLimits()
         self.load = StationLoad(self.limits.station_queued_frame_bytes)
@@ -90,6 +92,7 @@ class SessionManager(StationRegistry[Session]):
                 fidelity=fidelity,
                 points_options=self.points_options,
                 kernel_sigma_cells=self.kernel_sigma_cells,
+                tracking_options=self.tracking_options,
             ),
             queue_size=self.queue_size,
             region_options=self.region_options,

@@ -314,9 +314,11 @@ class Session:
 
     def _fuse(self, frame: Frame, received: float) -> None:
         accepted, reason = True, ""
+        pose_sigma: tuple[float | None, float | None] = (None, None)
         try:
             outcome = self.scan.add_frame(frame)
             accepted, reason = outcome.accepted, outcome.reason
+            pose_sigma = (outcome.pose_sigma_m, outcome.pose_sigma_deg)
             self.scan.refresh_if_due(more_coming=self._more_coming())
         except ValueError as exc:  # a frame that cannot be fused is rejected; the session goes on
             self.scan.summary.frames += 1
@@ -334,6 +336,9 @@ class Session:
             "frames_rejected": summary.frames_rejected,
             "points": summary.points,
             "queue_depth": self.queue_depth,
+            "tracking": self.scan.tracking,
+            "pose_sigma_m": pose_sigma[0],
+            "pose_sigma_deg": pose_sigma[1],
         }
         for listener in list(self.listeners):
             try:
@@ -384,6 +389,7 @@ class Session:
             "mean_confidence": cloud.mean_confidence if cloud.cells else None,
             "kernel_sigma_m": cloud.kernel_sigma_m,
             "stale_frames": cloud.stale_frames,
+            "tracking": self.scan.tracking,
             "queue_depth": self.queue_depth,
             "journal_damage": self.journal_damage,
             "passes": self.passes if loops(self.source) else None,

@@ -104,7 +104,7 @@ def test_one_frame_message_per_fused_frame_regions_metrics_and_end(server: str, 
         assert [m["seq"] for m in frame_messages] == [f.seq for f in frames[:5]]
         assert [m["frames_integrated"] for m in frame_messages] == [1, 2, 3, 4, 5]
         assert all(m["accepted"] and m["frames_rejected"] == 0 and m["latency_s"] > 0 for m in frame_messages)
-        assert all(m["points"] > 0 and m["queue_depth"] >= 0 for m in frame_messages)
+        assert all(m["points"] > 0 and m["queue_depth"] >= 0 and m["tracking"] is None for m in frame_messages)
         stats = [m for m in messages if m["type"] == "stats"]
         assert stats[-1]["frames_integrated"] == 5 and 0 < stats[-1]["mean_confidence"] < 1
         assert 0 <= stats[-1]["coverage"] <= 1 and stats[-1]["cells"] > 10_000
@@ -280,3 +280,39 @@ def test_browsers_send_the_token_in_a_subprotocol_not_the_url(server: str) -> No
     bad = [Subprotocol("scanfuse"), Subprotocol("scanfuse.token.%%%")]
     with connect(url, subprotocols=bad, proxy=None, open_timeout=10) as ws:
         assert close_code(ws)[0] == 1008
+
+
+def test_frames_without_poses_report_their_tracking_state_in_messages_status_and_metrics(
+    server: str, frames: list[Any]
+) -> None:
+    session = new_session(server)
+    far = next(f for f in open_source("recording", path=sample_path(DEFAULT_RECORDING)) if f.seq == 400)
+    with live(server, session) as ws:
+        hello = receive(ws)
+        assert hello["type"] == "hello" and hello["tracking"] is None  # nothing without a pose yet
+        for i, frame in enumerate([*frames[:4], far]):
+            query = "&".join(p for p in frame_query(frame).split("&") if not p.startswith("pose="))
+            url = f"{server}/sessions/{session}/frames?{query}"
+            status, answer = call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")
+            assert status == 202, answer
+            wait_fused(server, session, i + 1)
+        told = []
+        while len(told) < 5:
+            message = receive(ws)
+            if message["type"] == "frame":
+                told.append((message["seq"], message["accepted"], message["tracking"]))
+                tracked = message["seq"] in (1, 2, 3)  # frame 0 defines the world; 400 is not fused
+                assert (message["pose_sigma_m"] is not None) == tracked, message
+                assert not tracked or (0 < message["pose_sigma_m"] < 0.005 and 0 < message["pose_sigma_deg"] < 0.5)
+    # seq 400 looks at what frames 0-3 barely saw: not fused, and the session says it is lost
+    assert told == [(seq, True, "tracking") for seq in range(4)] + [(400, False, "lost")]
+    info = call("GET", f"{server}/sessions/{session}", token=ALPHA)[1]
+    assert info["tracking"] == "lost" and info["frames_integrated"] == 4 and info["frames_rejected"] == 1
+    text = call("GET", f"{server}/metrics", token=ALPHA)[1].decode()
+    states = {
+        s.labels["state"]: s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+        if s.name == "scanfuse_tracking" and s.labels.get("session") == session
+    }
+    assert states == {"tracking": 0.0, "lost": 1.0, "relocalizing": 0.0}

@@ -1,4 +1,4 @@
-"""ScanSession: frames without poses are registered by ICP against the fused cloud; failures are rejected."""
+"""ScanSession: frames without poses are tracked against the fused cloud; failures are rejected."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def test_frames_without_poses_are_tracked_and_a_frame_that_cannot_register_is_re
     cells, observations = session.cloud.cells, int(session.snapshot().count.sum())
 
     far = session.add_frame(dataclasses.replace(frames[4], pose=None))  # seq 400 barely overlaps seq 0-6
-    assert not far.accepted and "fitness" in far.reason
+    assert not far.accepted and far.reason.startswith("tracking lost: inlier ratio") and far.tracking == "lost"
     assert session.summary.frames == 5 and session.summary.frames_rejected == 1
     assert session.summary.rejected[0].seq == 400
     assert int(session.snapshot().count.sum()) == observations and session.cloud.cells == cells  # never fused

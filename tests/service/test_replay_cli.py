@@ -53,6 +53,18 @@ def test_replay_writes_the_cloud_the_regions_and_a_summary(tmp_path: Path) -> No
     assert [r["gain"] for r in regions] == sorted((r["gain"] for r in regions), reverse=True)
 
 
+def test_replay_without_poses_tracks_the_camera_and_shows_the_tracking_state(tmp_path: Path) -> None:
+    result = scanfuse("replay", "--no-poses", "--frames", "12", "--out", str(tmp_path / "out"))
+    assert result.returncode == 0, result.stderr
+    assert "12/12 frames, 0 rejected, tracking" in result.stderr  # the progress line
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    tracking = summary["tracking"]
+    assert tracking["state"] == "tracking" and tracking["fused"] == 12 == tracking["frames"]
+    # the poses found against the recorded ones, dropped before fusing: frames 0-11 move 1.5 cm in all
+    assert tracking["error_vs_recorded_m"]["max"] < 0.01
+    assert "tracking: tracking, 12 of 12 frames fused; vs the recorded poses: rms" in result.stdout
+
+
 def test_replay_names_a_missing_source(tmp_path: Path) -> None:
     result = scanfuse("replay", str(tmp_path / "nothing"), "--out", str(tmp_path / "out"))
     assert result.returncode == 1 and "nothing" in result.stderr

@@ -47,3 +47,25 @@ def test_the_kernel_setting_reaches_the_sessions_cells(monkeypatch: pytest.Monke
     monkeypatch.setenv("SCANFUSE_FUSION__KERNEL_SIGMA_CELLS", "9")
     with pytest.raises(ValueError, match="kernel_sigma_cells"):
         Settings()
+
+
+def test_tracking_settings_are_the_tracking_bounds_and_reach_a_session(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every field of SCANFUSE_TRACKING__* is a bound of fusion.tracking.TrackingBounds with its default, and a
+    session created by the server tracks with the value set."""
+    import dataclasses
+
+    from fusion.tracking import TrackingBounds
+    from service.api.app import create_app
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrackingBounds)}
+    assert Settings().tracking.model_dump().items() <= defaults.items()
+    monkeypatch.setenv("SCANFUSE_TRACKING__MIN_INLIER_RATIO", "0.55")
+    app = create_app(Settings(data_dir=None, tokens=""))
+    session = app.state.api.manager.create(station="local", source={"kind": "push"}, voxel_size=0.02, fidelity=True)
+    try:
+        assert session.scan.tracking_bounds.min_inlier_ratio == 0.55
+    finally:
+        session.stop()
+    monkeypatch.setenv("SCANFUSE_TRACKING__MIN_INLIER_RATIO", "1.5")
+    with pytest.raises(ValueError, match="min_inlier_ratio"):
+        Settings()

@@ -67,6 +67,7 @@ const state = {
   token: takeToken(),
   sessionId: null,
   sessionState: null,
+  tracking: null, // frames without poses: 'tracking', 'lost' or 'relocalizing'; null otherwise
   counters: { frames: 0, rejected: 0, points: 0, cells: 0, meanConfidence: null },
   fpsSamples: [],
   regions: new Map(),
@@ -520,6 +521,9 @@ function writeCounters(now) {
   $('count-confidence').textContent = c.meanConfidence == null ? '–' : c.meanConfidence.toFixed(3);
   $('count-regions').textContent = String(state.regions.size);
   $('count-rejected').textContent = c.rejected.toLocaleString();
+  const tracking = $('count-tracking');
+  tracking.textContent = state.tracking || '–';
+  tracking.className = state.tracking ? `tracking ${state.tracking}` : '';
   const label = $('session-state');
   label.textContent = state.sessionState || 'no session';
   label.className = `state ${state.sessionState || ''}`;
@@ -556,6 +560,7 @@ function onMessage(message) {
   switch (message.type) {
     case 'hello':
       state.sessionState = message.state;
+      state.tracking = message.tracking ?? null;
       c.frames = message.frames_integrated;
       c.rejected = message.frames_rejected;
       c.points = message.points;
@@ -563,6 +568,7 @@ function onMessage(message) {
       break;
     case 'frame':
       debug.frameMessages += 1;
+      state.tracking = message.tracking ?? null;
       c.frames = message.frames_integrated;
       c.rejected = message.frames_rejected;
       c.points = message.points;
@@ -638,6 +644,7 @@ function selectSession(id, status) {
   if (state.sessionId === id) return;
   state.sessionId = id;
   state.sessionState = status ? status.state : null;
+  state.tracking = status ? status.tracking ?? null : null;
   state.counters = {
     frames: status ? status.frames_integrated : 0,
     rejected: status ? status.frames_rejected : 0,
