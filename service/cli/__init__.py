@@ -18,11 +18,14 @@ from service.cli import (
     replay,
     resample,
     serve,
+    stream,
 )
 from service.runtime import limit_blas_threads
 
 # one module per command, each with add_parser(commands) and the run(args) -> exit code it sets as `func`
-COMMANDS = (figures, devices, serve, replay, merge, batch, inspect, resample, reconstruct, record, convert, export)
+COMMANDS = (
+    figures, devices, serve, stream, replay, merge, batch, inspect, resample, reconstruct, record, convert, export,
+)  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
