@@ -35,8 +35,9 @@ def as_points(points: ArrayLike, *, name: str = "points", min_count: int = 1, di
         raise ValueError(f"{name} must have dimension d >= 2, got shape {arr.shape}")
     if arr.shape[0] < min_count:
         raise ValueError(f"{name} needs at least {min_count} rows, got {arr.shape[0]}")
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
+    finite = np.isfinite(arr)
+    if not finite.all():  # the flat check first: the per-row one is ten times slower
+        bad = ~finite.all(axis=1)
         first = int(np.flatnonzero(bad)[0])
         raise ValueError(f"{name} contains NaN or inf in {int(bad.sum())} row(s), first at row {first}")
     return np.ascontiguousarray(arr)

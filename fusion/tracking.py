@@ -1,7 +1,7 @@
 """Tracking a depth camera without poses: projective point-to-plane ICP of a depth image against the fused model.
 
-The model (the fused cells' positions, world frame) is rendered from the predicted pose (a constant-velocity
-prior: the last motion repeated) into a vertex map, with normals from its central differences, as
+The model (the fused cells' positions, world frame) is rendered from the predicted pose (``predict_pose``: the
+last motion repeated, or a gyroscope's rotation) into a vertex map, with normals from its central differences, as
 KinectFusion (Newcombe et al. 2011) renders its TSDF. Each pixel of the depth image is associated with the
 model pixel it projects onto (no search, no KD-tree), coarse to fine on an image pyramid (strides 8, 4, 2
 by default), and the pose is found by Gauss-Newton on the point-to-plane residuals r = n . (T v - q), each
@@ -12,11 +12,13 @@ A frame is accepted only when every check holds, so that a frame the model canno
 the share of its pixels that found the model (``min_inlier_ratio``), its residuals against the expected sensor
 noise (``max_normalised_rmse``: the rms of r / sigma), the conditioning of the normal equations
 (``min_condition``: a plane or a corridor leaves some motion unconstrained), agreement with the motion prior
-(``max_prior_deviation_*``) and a bound on speed (``max_speed_*``).
+(``max_prior_deviation_*``), a bound on speed (``max_speed_*``) and, when asked (relocalising), the converse:
+how much of the model's view from the pose the frame explains (``min_model_coverage``).
 
 The pose's 6x6 covariance (rotation first, then translation, of a left perturbation in the world frame) is
 the inverse of the information matrix H of the final step, scaled by the residuals' chi^2 per degree of freedom
-when that exceeds 1; ``fusion.poses.pose_point_covariances`` turns it into each point's J Sigma_pose J^T.
+when that exceeds 1 and by ``PIXEL_CORRELATION`` (pixels are not independent; calibrated on synthetic truth);
+``fusion.poses.pose_point_covariances`` turns it into each point's J Sigma_pose J^T.
 """
 
 from __future__ import annotations
@@ -42,6 +44,11 @@ MIN_NORMAL_COSINE = 0.6  # about 53 degrees between the frame's and the model's 
 HUBER_SIGMAS = 2.0
 SIGMA_FLOOR_M = 0.001  # the model's own error: its cells are means of many observations
 MIN_DEPTH_M = 0.05
+# H^-1 treats every pixel as an independent measurement; neighbouring pixels share model cells and sensor
+# errors. Measured on synthetic frames with exact poses (tests/fusion/test_tracking.py's box, against a model at
+# the true poses): the median squared Mahalanobis distance of the translation error was 26 for 3 degrees of
+# freedom (2.4 expected), so the variances are scaled by 11.
+PIXEL_CORRELATION = 11.0
 MIN_LEVEL_INLIERS = 30  # fewer pairs than this at a level: no step there
 MAX_STEP_RAD = math.radians(10.0)
 RENDER_BAND_VOXELS = 3.0  # a noisy surface spans a few cells along a ray: the rendering averages them
@@ -137,12 +144,33 @@ def render_model(
     intrinsics K (3, 3): each pixel the mean of the points projected onto it (weighted by ``weights`` (M,),
     default equal) no more than ``band_m`` behind the nearest of them (z = 0: none). ``fill_holes`` gives an
     empty pixel the nearest of its 8 neighbours, which closes the gaps a grid of cells leaves between pixels."""
-    points = as_points(positions, name="positions", min_count=0, dim=3)
-    cell_weights = np.ones(len(points)) if weights is None else np.asarray(weights, dtype=np.float64)
+    points, cell_weights = _model_arrays(positions, weights)
+    return _render(points, cell_weights, pose=check_rigid(pose, "pose"), K=np.asarray(K, dtype=np.float64),
+                   shape=shape, band_m=band_m, fill_holes=fill_holes)  # fmt: skip
+
+
+def _model_arrays(positions: ArrayLike, weights: ArrayLike | None) -> tuple[FloatArray, FloatArray]:
+    """(positions (M, 3), weights (M,)) as contiguous float64, checked (weights finite, > 0; default 1)."""
+    points = as_points(positions, name="model positions", min_count=0, dim=3)
+    cell_weights = np.ones(len(points)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
     if cell_weights.shape != (len(points),) or not (np.isfinite(cell_weights).all() and (cell_weights > 0).all()):
-        raise ValueError(f"weights must be ({len(points)},) finite and > 0")
-    camera = rigid_inverse(check_rigid(pose, "pose"))
-    matrix = np.asarray(K, dtype=np.float64)
+        raise ValueError(f"model weights must be ({len(points)},), finite and > 0")
+    return points, cell_weights
+
+
+def _render(
+    points: FloatArray,
+    cell_weights: FloatArray,
+    *,
+    pose: FloatArray,
+    K: FloatArray,
+    shape: tuple[int, int],
+    band_m: float,
+    fill_holes: bool,
+) -> FloatArray:
+    """``render_model`` of checked arrays."""
+    camera = rigid_inverse(pose)
+    matrix = K
     height, width = shape
     vertices = _tracking.render_points(
         np.ascontiguousarray(points),
@@ -206,8 +234,7 @@ def track_depth(
     dt = as_positive_float(dt_s, name="dt_s")
     predicted = check_rigid(predicted_pose, "predicted_pose")
     previous = check_rigid(previous_pose, "previous_pose")
-    model = np.ascontiguousarray(as_points(model_positions, name="model_positions", min_count=0, dim=3))
-    model_w = np.ones(len(model)) if model_weights is None else np.asarray(model_weights, dtype=np.float64)
+    model, model_w = _model_arrays(model_positions, model_weights)
 
     if any(not (isinstance(s, int) and s >= 1) for s in strides):
         raise ValueError(f"strides must be integers >= 1, got {strides}")
@@ -229,6 +256,11 @@ def track_depth(
     clean = np.where(valid, grid_depth, 0.0).astype(np.float32)
 
     relative = np.eye(4)  # T_reference_camera: the reference camera is the prediction's
+    # the model is rendered once, at the finest reference stride; coarser levels take every r-th pixel of it
+    finest = max(min(strides), cell_stride)
+    shape = (-(-depth.shape[0] // finest), -(-depth.shape[1] // finest))
+    rendered = _render(model, model_w, pose=predicted, K=_scaled(matrix, finest), shape=shape,
+                       band_m=RENDER_BAND_VOXELS * voxel, fill_holes=True)  # fmt: skip
     renders: dict[int, tuple[FloatArray, FloatArray, FloatArray]] = {}
     information = np.zeros((6, 6))
     inliers = pixels = 0
@@ -239,13 +271,12 @@ def track_depth(
         source = _tracking.vertex_map(np.ascontiguousarray(clean[::step, ::step]), *_focal(source_k))
         source_normals = _tracking.normal_map(source, 1, 0.05 * median_depth * stride)
         source_sigma = np.ascontiguousarray(safe_sigma[::step, ::step])
-        ref_stride = max(stride, cell_stride)
+        subsample = max(1, max(stride, cell_stride) // finest)
+        ref_stride = finest * subsample
         if ref_stride not in renders:
-            ref_k = _scaled(matrix, ref_stride)
-            shape = (-(-depth.shape[0] // ref_stride), -(-depth.shape[1] // ref_stride))
-            band = RENDER_BAND_VOXELS * voxel
-            ref = render_model(model, weights=model_w, pose=predicted, K=ref_k, shape=shape, band_m=band)
-            renders[ref_stride] = (ref, _tracking.normal_map(ref, 1, 0.05 * median_depth * ref_stride), ref_k)
+            ref = np.ascontiguousarray(rendered[::subsample, ::subsample])
+            normals = _tracking.normal_map(ref, 1, 0.05 * median_depth * ref_stride)
+            renders[ref_stride] = (ref, normals, _scaled(matrix, ref_stride))
         reference, reference_normals, ref_k = renders[ref_stride]
         last = level == len(strides) - 1
         for step in range(steps + (1 if last else 0)):
@@ -282,7 +313,8 @@ def track_depth(
     pose = orthonormalised(predicted @ relative)
     dof = max(inliers - 6, 1)
     chi2_per_dof = sum_z2 / dof
-    rel_covariance = np.linalg.pinv(information) * max(1.0, chi2_per_dof) if inliers >= 6 else np.full((6, 6), np.inf)
+    inflation = PIXEL_CORRELATION * max(1.0, chi2_per_dof)
+    rel_covariance = np.linalg.pinv(information) * inflation if inliers >= 6 else np.full((6, 6), np.inf)
     adjoint = _adjoint(predicted)
     covariance = adjoint @ rel_covariance @ adjoint.T if inliers >= 6 else rel_covariance
 
@@ -385,8 +417,8 @@ def _model_coverage(
     """The share of the model's pixels (rendered from ``pose`` every ``stride`` pixels, holes left) where the
     depth (H, W; 0 = none) is within ``distance_m`` of the model or nearer (an occluder)."""
     shape = (-(-depth.shape[0] // stride), -(-depth.shape[1] // stride))
-    rendered = render_model(model, weights=weights, pose=pose, K=_scaled(K, stride), shape=shape, band_m=band_m,
-                            fill_holes=False)[:, :, 2]  # fmt: skip
+    rendered = _render(model, weights, pose=pose, K=_scaled(K, stride), shape=shape, band_m=band_m,
+                       fill_holes=False)[:, :, 2]  # fmt: skip
     measured = depth[::stride, ::stride][: shape[0], : shape[1]]
     seen = rendered > 0
     if not seen.any():

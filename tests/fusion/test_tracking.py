@@ -197,3 +197,21 @@ def test_a_frame_fused_with_its_pose_uncertainty_weighs_less_where_the_pose_move
     added = b.covariances - a.covariances
     in_plane = added[:, 0, 0] + added[:, 1, 1]
     assert np.all(in_plane > 0) and np.abs(added[:, 2, 2]).max() < 1e-3 * in_plane.max()  # float32 rounding
+
+
+def test_the_pose_covariance_matches_the_errors_on_frames_with_exact_poses() -> None:
+    """Frames of the box tracked against a model fused at the true poses: the squared Mahalanobis distances of the
+    translation errors under the reported covariance have the chi^2(3) median (2.37) within a factor of 4 (measured
+    5.6; without ``PIXEL_CORRELATION`` it would be 11 times larger). That scale was measured on frames 86-118 of
+    seed 1: these are another noise draw, seen from another side of the box."""
+    box = open_source("synthetic", scene="box", frames=ORBIT, width=640, height=480, focal_px=520.0, seed=7)
+    assert isinstance(box, SyntheticSource)
+    distances = []
+    for seq in range(200, 248, 4):
+        cloud = model_of([box.frame(s) for s in (seq - 6, seq - 4, seq - 2)])
+        frame = box.frame(seq)
+        result = track(frame, cloud, predicted=box.poses[seq - 2], previous=box.poses[seq - 2])
+        assert result.accepted, result.reason
+        error = result.pose[:3, 3] - box.poses[seq][:3, 3]
+        distances.append(float(error @ np.linalg.solve(result.covariance[3:, 3:], error)))
+    assert 2.37 / 4 < np.median(distances) < 2.37 * 4, distances
