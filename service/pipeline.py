@@ -119,7 +119,7 @@ class ScanSession:
     its timestamp. ``tracking`` is None until a depth frame without a pose comes, then one of
     ``TRACKING_STATES``. With ``fidelity``, ``points_options`` default ``fit_radius_px`` to ``FIT_RADIUS_PX``, and
     the points' confidence scales their fidelity weights; without, no fit is computed. ``tracking_options``:
-    fields of ``fusion.tracking.TrackingBounds``.
+    fields of ``fusion.tracking.TrackingBounds``. ``record_poses``: keep each tracked pose in ``tracked_poses``.
     """
 
     def __init__(
@@ -131,6 +131,7 @@ class ScanSession:
         registration_options: dict[str, Any] | None = None,
         tracking_options: dict[str, Any] | None = None,
         kernel_sigma_cells: float | None = None,
+        record_poses: bool = True,
     ) -> None:
         sigma = None if kernel_sigma_cells is None else kernel_sigma_cells * voxel_size  # None: FusedCloud's default
         self.cloud = FusedCloud(voxel_size, kernel_sigma_m=sigma, fidelity=fidelity)
@@ -152,7 +153,9 @@ class ScanSession:
         self._global_at = -math.inf  # frame time of the last global registration
         self._gyro = GyroSamples.empty()  # recent gyroscope samples, camera frame (frames' ``gyro``)
         self._candidate: tuple[NDArray[np.float64], float] | None = None  # relocalised (pose, time), unconfirmed
-        self.tracked_poses: dict[int, NDArray[np.float64]] = {}  # seq -> pose of each frame fused without one
+        # seq -> pose of each frame fused without one (``record_poses``; a server's endless sessions keep none)
+        self.tracked_poses: dict[int, NDArray[np.float64]] = {}
+        self.record_poses = record_poses
         self._refreshed_at = -math.inf
         self.last_refresh_s = 0.0
 
@@ -215,7 +218,7 @@ class ScanSession:
         if self.cloud.cells == 0:
             self._pose, self._pose_before, self._pose_time = np.eye(4), None, points.timestamp
             self.tracking = TRACKING if isinstance(frame, DepthFrame) else None
-            self.tracked_poses[points.seq] = self._pose
+            self._record_pose(points.seq, self._pose)
             self.cloud.integrate(points.points, points.covariances, pose=self._pose, confidence=confidence)
             return _Placement(accepted=True)
         if isinstance(frame, DepthFrame):
@@ -224,7 +227,7 @@ class ScanSession:
         result = register_frame(self.cloud.snapshot(), points.points, initial_pose=initial, **self.registration_options)
         if result.accepted:
             self._pose = result.pose
-            self.tracked_poses[points.seq] = np.array(result.pose)
+            self._record_pose(points.seq, np.array(result.pose))
             self.cloud.integrate(points.points, points.covariances, pose=result.pose, confidence=confidence)
         return _Placement(result.accepted, result.reason, result.fitness, result.rmse)
 
@@ -264,7 +267,7 @@ class ScanSession:
         seconds = time.perf_counter() - start
         self.tracking, self._candidate = TRACKING, None
         self._pose, self._pose_time = np.array(result.pose), frame.timestamp
-        self.tracked_poses[frame.seq] = self._pose
+        self._record_pose(frame.seq, self._pose)
         self.cloud.integrate(
             points.points,
             points.covariances,
@@ -273,6 +276,10 @@ class ScanSession:
             pose_covariance=result.covariance,
         )
         return _Placement(True, "", result.inlier_ratio, result.rmse_m, np.array(result.covariance), seconds, result)
+
+    def _record_pose(self, seq: int, pose: NDArray[np.float64]) -> None:
+        if self.record_poses:
+            self.tracked_poses[seq] = pose
 
     def _gyro_rotation(self, until: float) -> NDArray[np.float64] | None:
         """R_last_now (3, 3) from the gyroscope samples between the last fused pose and ``until``, or None when

@@ -93,6 +93,7 @@ class SessionManager(StationRegistry[Session]):
                 points_options=self.points_options,
                 kernel_sigma_cells=self.kernel_sigma_cells,
                 tracking_options=self.tracking_options,
+                record_poses=False,
             ),
             queue_size=self.queue_size,
             region_options=self.region_options,

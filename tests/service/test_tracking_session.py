@@ -180,3 +180,16 @@ def test_a_camera_back_beyond_reach_of_the_last_pose_is_found_by_global_registra
     errors = relative_error(session, truth)  # type: ignore[arg-type]
     assert sorted(errors) == [*range(len(before)), len(before) + 1, len(before) + 2, len(before) + 3]
     assert max(errors.values()) < 0.005, errors
+
+
+def test_a_session_that_does_not_record_poses_keeps_none_and_tracks_the_same() -> None:
+    box = synthetic("box")
+    frames = stream([box.frame(seq) for seq in range(84, 90)])
+    kept, unkept = (
+        ScanSession(points_options={"stride": 2}),
+        ScanSession(points_options={"stride": 2}, record_poses=False),
+    )
+    for frame in frames:
+        assert kept.add_frame(frame).accepted and unkept.add_frame(frame).accepted
+    assert len(kept.tracked_poses) == len(frames) and unkept.tracked_poses == {}
+    np.testing.assert_array_equal(kept._pose, unkept._pose)  # type: ignore[arg-type]
