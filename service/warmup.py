@@ -40,13 +40,13 @@ def _warm_tracking() -> None:
     """Tracking's kernels, as a session without poses runs them (its frames tracked, fused with their pose's
     covariance)."""
     import dataclasses
+    from typing import cast
 
     from ingest import open_source
     from ingest.sources.synthetic import SyntheticSource
     from service.pipeline import ScanSession
 
-    box = open_source("synthetic", scene="box", frames=8, width=160, height=120, focal_px=130.0)
-    assert isinstance(box, SyntheticSource)  # for mypy: the synthetic source is one
+    box = cast(SyntheticSource, open_source("synthetic", scene="box", frames=8, width=160, height=120, focal_px=130.0))
     session = ScanSession(voxel_size=0.02)
     first = dataclasses.replace(box.frame(1), pose=None)  # 45 degrees round: three faces of the box
     for k in range(2):  # the same view twice: the second is tracked, then fused with its pose's covariance
