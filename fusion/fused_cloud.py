@@ -271,7 +271,7 @@ class FusedCloud:
             cov = np.ascontiguousarray(np.einsum("ij,njk,lk->nil", rotation, cov, rotation, optimize=True))
             origin = translation
         if pose_covariance is not None:
-            cov = np.ascontiguousarray(cov + pose_point_covariances(pts, _as_pose_covariance(pose_covariance)))
+            cov = np.ascontiguousarray(cov + pose_point_covariances(pts, pose_covariance, name="pose_covariance"))
         if viewpoint is not None:
             origin = np.asarray(viewpoint, dtype=np.float64).reshape(3)
             if not np.isfinite(origin).all():
@@ -430,7 +430,11 @@ class FusedCloud:
         with self._lock:
             n = self._n
             keys, w, s1 = self._keys[:n].copy(), self._w[:n].copy(), self._s1[:n].copy()
-        return np.asarray((_cells.unpack(keys) + 0.5) * self.voxel_size + s1 / w[:, None]), w
+        return self._positions(keys, s1, w), w
+
+    def _positions(self, keys: NDArray[np.int64], s1: FloatArray, w: FloatArray) -> FloatArray:
+        """(N, 3) the cells' mean positions: cell centre plus the mean offset of their observations."""
+        return np.asarray((_cells.unpack(keys) + 0.5) * self.voxel_size + s1 / w[:, None])
 
     def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.
@@ -458,7 +462,7 @@ class FusedCloud:
             last = self._last_frame[:n].copy()
             frames = self._frames
             stale = self._frames - self._epoch_frame
-        positions = (_cells.unpack(snap_keys) + 0.5) * self.voxel_size + s1 / w[:, None]
+        positions = self._positions(snap_keys, s1, w)
         effective = (w2 / (w * w)).astype(np.float32)
         covariance6 = ((omega / w[:, None]) * effective[:, None]).astype(np.float32)
         arrays: list[NDArray[Any]] = [positions, normals, local, covariance6, w, variation, count, last, snap_keys]
@@ -542,14 +546,3 @@ def _as_array(values: ArrayLike, name: str, shape: tuple[int, ...]) -> FloatArra
     if array.shape != expected:
         raise ValueError(f"{name} must have shape {expected}, got {array.shape}")
     return array
-
-
-def _as_pose_covariance(values: ArrayLike) -> FloatArray:
-    """A (6, 6) symmetric positive semi-definite float64 matrix, or ValueError naming what is wrong."""
-    sigma = np.asarray(values, dtype=np.float64)
-    if sigma.shape != (6, 6) or not np.isfinite(sigma).all():
-        raise ValueError(f"pose_covariance must be a finite (6, 6) matrix, got shape {sigma.shape}")
-    scale = float(np.abs(sigma).max()) or 1.0
-    if np.abs(sigma - sigma.T).max() > 1e-9 * scale or np.linalg.eigvalsh(sigma)[0] < -1e-9 * scale:
-        raise ValueError("pose_covariance must be symmetric positive semi-definite")
-    return sigma

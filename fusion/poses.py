@@ -104,16 +104,20 @@ def quaternion_from_rotation(rotation: ArrayLike) -> FloatArray:
     return np.asarray(Rotation.from_matrix(nearest_rotation(rotation)).as_quat())
 
 
-def pose_point_covariances(points_world: ArrayLike, covariance: ArrayLike) -> FloatArray:
+def pose_point_covariances(points_world: ArrayLike, covariance: ArrayLike, *, name: str = "covariance") -> FloatArray:
     """(N, 3, 3) covariance J Sigma_pose J^T that a pose's uncertainty adds to points (N, 3) in the world frame.
 
     covariance: (6, 6) of a left perturbation (omega, t) in the world frame; a point p moves by
-    omega x p + t = J (omega, t) with J = [-[p]_x, I].
+    omega x p + t = J (omega, t) with J = [-[p]_x, I]. ValueError, naming it ``name``, unless it is finite,
+    symmetric and positive semi-definite.
     """
     points = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
     sigma = np.asarray(covariance, dtype=np.float64)
     if sigma.shape != (6, 6) or not np.isfinite(sigma).all():
-        raise ValueError(f"covariance must be a finite (6, 6) matrix, got shape {sigma.shape}")
+        raise ValueError(f"{name} must be a finite (6, 6) matrix, got shape {sigma.shape}")
+    scale = float(np.abs(sigma).max()) or 1.0
+    if np.abs(sigma - sigma.T).max() > 1e-9 * scale or np.linalg.eigvalsh(sigma)[0] < -1e-9 * scale:
+        raise ValueError(f"{name} must be symmetric positive semi-definite")
     from fusion._tracking import point_covariances_of_pose  # compiled: numpy's 3x6 batched products are slow
 
     return np.asarray(point_covariances_of_pose(np.ascontiguousarray(points), np.ascontiguousarray(sigma)))

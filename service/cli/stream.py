@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import argparse
 import http.client
+import itertools
 import json
 import os
 import sys
 import time
 import urllib.parse
-from collections.abc import Iterable, Iterator, Sized
+from collections.abc import Iterable, Sized
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -161,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.flush()
         start = time.perf_counter()
         with Progress(NAME, total=total) as progress:
-            sent = _push_all(station, session, base, _limited(frames, args.frames), no_poses=args.no_poses,
+            sent = _push_all(station, session, base, itertools.islice(frames, args.frames), no_poses=args.no_poses,
                              progress=progress)  # fmt: skip
     except (IngestError, StreamError, ValueError) as exc:
         return fail(NAME, str(exc))
@@ -227,13 +228,6 @@ def _push_all(
         done = index + 1
         progress.step(accepted=True)
     return done
-
-
-def _limited(frames: Iterable[DepthFrame], count: int | None) -> Iterator[DepthFrame]:
-    for index, frame in enumerate(frames):
-        if count is not None and index >= count:
-            return
-        yield frame
 
 
 def _query(frame: DepthFrame, *, no_poses: bool) -> str:
