@@ -34,7 +34,7 @@ def pack(ix: np.int64, iy: np.int64, iz: np.int64) -> np.int64:
     return ((ix + _OFFSET) << 42) | ((iy + _OFFSET) << 21) | (iz + _OFFSET)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def unpack(keys: NDArray[np.int64]) -> NDArray[np.int64]:
     """(N,) packed keys -> (N, 3) voxel coordinates."""
     out = np.empty((keys.shape[0], 3), np.int64)
@@ -82,7 +82,7 @@ def find_block(table_keys: NDArray[np.int64], table_blocks: NDArray[np.int32], b
         b = (b + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lookup(
     table_keys: NDArray[np.int64], table_blocks: NDArray[np.int32], block_cells: NDArray[np.int32], key: np.int64
 ) -> int:
@@ -94,7 +94,7 @@ def lookup(
     return int(block_cells[index, local])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rebuild_table(
     block_keys: NDArray[np.int64], n_blocks: int, capacity: int
 ) -> tuple[NDArray[np.int64], NDArray[np.int32]]:
@@ -111,7 +111,7 @@ def rebuild_table(
     return table_keys, table_blocks
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def accumulate(
     points: NDArray[np.float64],
     covariances: NDArray[np.float64],
@@ -136,7 +136,7 @@ def accumulate(
     n_touched: int,
     normals: NDArray[np.float32],
     viewpoint: NDArray[np.float64],
-    epoch_frame: int,
+    queued: NDArray[np.int8],
     pending: NDArray[np.int32],
     n_pending: int,
     record: bool,
@@ -150,9 +150,9 @@ def accumulate(
     first moment about the cell's centre c, sum w (p - c) (``s1``: its digits kept far from the origin), and
     their scatter about their mean, sum w (p - mu)(p - mu)^T (``m2``, same order; updated as in West 1979, so
     that float32 keeps it without cancellation). last_frame marks the cells seen in this frame (n_touched counts
-    them); when ``record``, a cell first touched since frame ``epoch_frame`` (the last refresh) is appended to
-    ``pending``, and its sums as they were then go to the same row of ``old`` (W, s1, m2, noise sum: what
-    ``refresh_cells`` takes back out of its neighbours). A new cell's
+    them); when ``record``, a cell not queued yet (``queued`` 0: not touched since the last refresh that took it
+    in) is appended to ``pending`` and marked, and its sums as they were then go to the same row of ``old`` (W,
+    s1, m2, noise sum: what ``refresh_cells`` takes back out of its neighbours). A new cell's
     normal starts as the direction to the viewpoint, which gives the refreshed normal its side.
     """
     table_mask = np.int64(table_keys.shape[0] - 1)
@@ -201,11 +201,12 @@ def accumulate(
             seen = last_frame[slot]
             last_frame[slot] = frame
             n_touched += 1
-            if record and seen < epoch_frame:  # first touched since the last refresh
+            if record and queued[slot] == 0:  # first touched since the last refresh that took it in
                 if n_pending >= pending.shape[0]:
                     last_frame[slot] = seen  # not counted yet: counted again when called again
                     n_touched -= 1
                     return i, n_blocks, n_cells, n_touched, n_pending
+                queued[slot] = 1
                 pending[n_pending] = slot
                 was = old[n_pending]
                 was[0] = w_sum[slot]
@@ -306,7 +307,7 @@ _ROW = 3 + SUMS  # a sender's terms: its mean (3), then its weighted sums (SUMS)
 _PHI_STEPS = 4096  # samples of exp(-t) on [0, cutoff^2]: linear interpolation errs by < 1e-6 of phi(0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def phi_table(cutoff: float) -> NDArray[np.float64]:
     """exp(-t) at ``_PHI_STEPS + 1`` even steps of t = d^2 / sigma^2 over [0, cutoff^2] (Eq. 11), plus a guard."""
     top = cutoff * cutoff
@@ -379,7 +380,27 @@ def _cell_terms(
     _terms(out, w, vx, vy, vz, m2[slot], omega[slot], ex, ey, ez, with_noise, inv_s2)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _old_terms(
+    slot: int,
+    was: NDArray[np.float32],
+    anchor: NDArray[np.int64],
+    cell_keys: NDArray[np.int64],
+    voxel: float,
+    with_noise: bool,
+    inv_s2: float,
+    out: NDArray[np.float64],
+) -> None:
+    """The terms of the cell ``slot`` as they were when it was queued (``was``: its row of ``old``)."""
+    ix, iy, iz = _cell_coordinates(cell_keys[slot])
+    ex, ey, ez = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
+    w0 = np.float64(was[0])
+    inv_w = 1.0 / w0 if w0 > 0 else 0.0
+    vx, vy, vz = was[1] * inv_w, was[2] * inv_w, was[3] * inv_w
+    _terms(out, w0, vx, vy, vz, was[4:10], was[10:16], ex, ey, ez, with_noise, inv_s2)
+
+
+@njit(cache=True, nogil=True)
 def _pending_terms(
     pending: NDArray[np.int32],
     old: NDArray[np.float32],
@@ -400,17 +421,11 @@ def _pending_terms(
     for r in range(n):  # cheap: a parallel loop here would cost its own compile time at every cold start
         slot = pending[r]
         _cell_terms(slot, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, now[r])
-        ix, iy, iz = _cell_coordinates(cell_keys[slot])
-        ex, ey, ez = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
-        was = old[r]
-        w0 = np.float64(was[0])
-        inv_w = 1.0 / w0 if w0 > 0 else 0.0
-        vx, vy, vz = was[1] * inv_w, was[2] * inv_w, was[3] * inv_w
-        _terms(before[r], w0, vx, vy, vz, was[4:10], was[10:16], ex, ey, ez, with_noise, inv_s2)
+        _old_terms(slot, old[r], anchor, cell_keys, voxel, with_noise, inv_s2, before[r])
     return now, before
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _group_pending(
     pending: NDArray[np.int32],
     cell_keys: NDArray[np.int64],
@@ -435,7 +450,7 @@ def _group_pending(
     return starts, rows
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _dirty_blocks(
     pending_starts: NDArray[np.int64],
     block_keys: NDArray[np.int64],
@@ -494,12 +509,14 @@ def _add(row: NDArray[np.float64], sign: float, qx: float, qy: float, qz: float,
         total[j] += phi * row[3 + j]
 
 
-@njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
+@njit(cache=True, nogil=True, parallel=True, fastmath=True, error_model="numpy")
 def refresh_cells(
     new_from: int,
     rebuild: bool,
     pending: NDArray[np.int32],
     old: NDArray[np.float32],
+    deferred_row: NDArray[np.int32],
+    deferred_old: NDArray[np.float32],
     table_keys: NDArray[np.int64],
     table_blocks: NDArray[np.int32],
     block_keys: NDArray[np.int64],
@@ -530,6 +547,11 @@ def refresh_cells(
     cloud when ``rebuild``) sums every sender afresh. C_i about the cell's mean mu_i follows exactly
     (``_statistics``). A cell is refreshed when a block holding a pending sender lies within the kernel's cutoff
     of its centre; blocks run in parallel, and each visits the blocks around it once for all of its cells.
+
+    Deferred senders (queued but left for a later refresh: ``deferred_row[slot]`` is their row of
+    ``deferred_old``, -1 for every other cell) are in no cell's sums with their changes yet: a cell summing
+    afresh takes their terms as they were when queued, so that the refresh that takes them in adds their change
+    exactly once.
     """
     # a cell's centre lies 0.5..3.5 cells into its block: the blocks s away start >= 4 s - 3.5 cells from it
     span = int((cutoff * sigma / voxel + 3.5) // 4)
@@ -592,7 +614,11 @@ def refresh_cells(
                     gz = _span_gap(oz + (j & 3))
                     if gx * gx + gy * gy + gz * gz > limit_cells:
                         continue
-                    _cell_terms(sender, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows[m])
+                    row = deferred_row[sender]
+                    if row >= 0:
+                        _old_terms(sender, deferred_old[row], anchor, cell_keys, voxel, with_noise, inv_s2, rows[m])
+                    else:
+                        _cell_terms(sender, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows[m])
                     m += 1
                 segment[k + 1] = m
         for local in range(64):
@@ -701,7 +727,7 @@ def _statistics(
     variation[slot] = min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def local_covariances(
     n: int,
     sums: NDArray[np.float32],
@@ -721,7 +747,7 @@ def local_covariances(
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def prepare_frame(
     points: NDArray[np.float64],
     cov: NDArray[np.float64],

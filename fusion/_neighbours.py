@@ -208,7 +208,7 @@ def _grid_levels(
     return level, {int(v) - shift: base * 2.0 ** int(v) for v in kept}
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cell_keys(pts: FloatArray, origin: FloatArray, h: float, axis_order: IntArray, shape: IntArray) -> IntArray:
     """Linear cell key (i_slow * n_mid + i_mid) * n_fast + i_fast of every point, (N,)."""
     n, d = pts.shape

@@ -15,7 +15,7 @@ _H_ENTRIES = 21
 SUM_COLUMNS = _H_ENTRIES + 6 + 3
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def vertex_map(depth: NDArray[np.float32], fx: float, fy: float, cx: float, cy: float) -> FloatArray:
     """(H, W, 3) camera-frame points of a depth image (z = 0 where the depth is not finite and > 0)."""
     height, width = depth.shape
@@ -30,7 +30,7 @@ def vertex_map(depth: NDArray[np.float32], fx: float, fy: float, cx: float, cy: 
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def normal_map(vertices: FloatArray, step: int, max_jump_m: float) -> FloatArray:
     """(H, W, 3) unit normals of a vertex map by central differences ``step`` pixels apart, facing the camera;
     zero where a neighbour is missing or farther than ``max_jump_m`` (a depth discontinuity)."""
@@ -63,7 +63,7 @@ def normal_map(vertices: FloatArray, step: int, max_jump_m: float) -> FloatArray
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def render_points(
     points: FloatArray,
     weights: FloatArray,
@@ -122,7 +122,7 @@ def render_points(
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def normal_equations(
     source_vertices: FloatArray,
     source_normals: FloatArray,
@@ -206,7 +206,7 @@ def normal_equations(
     return sums
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def point_covariances_of_pose(points: FloatArray, sigma: FloatArray) -> FloatArray:
     """(N, 3, 3) J Sigma J^T with J = [-[p]_x, I] for each point p (N, 3) and a pose covariance Sigma (6, 6)."""
     out = np.empty((points.shape[0], 3, 3))

@@ -186,6 +186,8 @@ class FusedCloud:
         self._sums = np.zeros((capacity, _cells.SUMS), np.float32)
         self._normals = np.zeros((capacity, 3), np.float32)
         self._variation = np.full(capacity, 1.0 / 3.0, np.float32)
+        self._queued = np.zeros(capacity, np.int8)  # 1: in the pending list (since it was touched)
+        self._deferred_row = np.full(capacity, -1, np.int32)  # during a refresh: the row of a deferred sender
         blocks = max(capacity // 8, 16)
         self._block_keys = np.zeros(blocks, np.int64)
         self._block_cells = np.full((blocks, 64), -1, np.int32)
@@ -200,7 +202,7 @@ class FusedCloud:
             setattr(self, name, new)
 
     def _grow_pending(self) -> None:
-        if self._n_pending >= min(_PENDING_MOST, max(_PENDING_FLOOR, int(_PENDING_SHARE * self._n))):
+        if self._n_pending >= self._pending_limit():
             self._rebuild = True
             self._n_pending = 0
             self._pending, self._old = self._pending[:4096].copy(), self._old[:4096].copy()
@@ -210,6 +212,10 @@ class FusedCloud:
         pending[: self._n_pending] = self._pending[: self._n_pending]
         old[: self._n_pending] = self._old[: self._n_pending]
         self._pending, self._old = pending, old
+
+    def _pending_limit(self) -> int:
+        """Cells that may be queued before the next refresh sums every cell afresh instead."""
+        return min(_PENDING_MOST, max(_PENDING_FLOOR, int(_PENDING_SHARE * self._n)))
 
     def _grow_blocks(self) -> None:
         if self._n_blocks >= len(self._block_keys):
@@ -318,7 +324,7 @@ class FusedCloud:
                 pts, cov, weights, done, 1.0 / self.voxel_size, frame, self._table_keys, self._table_blocks,
                 self._block_keys, self._block_cells, self._n_blocks, self._keys, self._n, self._count,
                 self._last_frame, self._w, self._w2, self._s1, self._m2, self._omega, n_touched,
-                self._normals, origin, self._epoch_frame, self._pending, self._n_pending,
+                self._normals, origin, self._queued, self._pending, self._n_pending,
                 not self._rebuild, self._old,
             )  # fmt: skip
             if done == len(pts):
@@ -391,28 +397,80 @@ class FusedCloud:
             cloud._frames = int(table.last_frame.max()) + 1
         return cloud
 
-    def refresh(self) -> int:
+    def refresh(self, *, min_change: float = 0.0) -> int:
         """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of the cells
-        within the kernel's reach of them; returns how many cells were recomputed."""
-        with self._lock:
-            return self._refresh_locked()
+        within the kernel's reach of them; returns how many cells were recomputed.
 
-    def _refresh_locked(self) -> int:
+        min_change: defer the touched cells whose moments changed by less than this since they were queued
+        (``moment_change``: relative weight, mean shift and spread in kernel sigmas): their change reaches no
+        cell's statistics yet and they stay queued, so a later refresh takes in all of it. 0 (the default)
+        takes in every change: the statistics are then exactly those of the cells' moments. A live view uses a
+        small value (``service.pipeline.LIVE_MIN_CHANGE``): a cell seen in many frames changes little with each.
+        """
+        if not min_change >= 0:
+            raise ValueError(f"min_change must be >= 0, got {min_change}")
+        with self._lock:
+            return self._refresh_locked(min_change=float(min_change))
+
+    def _refresh_locked(self, *, min_change: float = 0.0) -> int:
         if self._n == 0 or (self._n_pending == 0 and not self._rebuild):
             return 0
-        pending = self._pending[: 0 if self._rebuild else self._n_pending]
-        done = _cells.refresh_cells(
-            self._new_from, self._rebuild, pending, self._old, self._table_keys, self._table_blocks,
-            self._block_keys, self._block_cells, self._n_blocks, self._keys, self._w, self._s1, self._m2,
-            self._omega, self.voxel_size, self.kernel_sigma_m, self.cutoff, self.noise_aware, self._sums,
-            self._normals, self._variation,
-        )  # fmt: skip
+        if self._rebuild:
+            self._queued[: self._n] = 0
+            pending, old = self._pending[:0], self._old[:0]
+            kept, kept_old = pending, old
+        else:
+            pending, old = self._pending[: self._n_pending], self._old[: self._n_pending]
+            if min_change > 0:
+                change = self._moment_change(pending, old)
+                material = change >= min_change
+                room = self._pending_limit() // 2  # deferred cells never fill the queue towards a rebuild
+                if len(pending) - int(material.sum()) > room:  # keep deferred only the least changed
+                    material[np.argsort(change, kind="stable")[room:]] = True
+                kept, kept_old = pending[~material].copy(), old[~material].copy()
+                pending, old = pending[material], np.ascontiguousarray(old[material])
+            else:
+                kept, kept_old = pending[:0], old[:0]
+        self._deferred_row[kept] = np.arange(len(kept), dtype=np.int32)
+        try:
+            done = _cells.refresh_cells(
+                self._new_from, self._rebuild, pending, old, self._deferred_row, kept_old, self._table_keys,
+                self._table_blocks, self._block_keys, self._block_cells, self._n_blocks, self._keys, self._w,
+                self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m, self.cutoff,
+                self.noise_aware, self._sums, self._normals, self._variation,
+            )  # fmt: skip
+        finally:
+            self._deferred_row[kept] = -1
+        self._queued[pending] = 0
+        self._pending[: len(kept)], self._old[: len(kept)] = kept, kept_old
+        self._n_pending = len(kept)
         self._epoch_frame = self._frames
-        self._n_pending = 0
         self._new_from = self._n
         self._rebuild = False
         self._mean_confidence = float(np.mean(1.0 - 3.0 * self._variation[: self._n]))
         return int(done)
+
+    def _moment_change(self, slots: NDArray[np.int32], old: NDArray[np.float32]) -> FloatArray:
+        """(P,) how much each queued cell's moments moved since it was queued (``old``: W, sum w (p - c), M2, noise
+        sum): the largest of its weight's relative growth, its mean's shift over the kernel sigma, and the change
+        of its spread (tr M2 / W) and of its mean noise (tr Omega / W) over sigma^2. A cell new since: 1."""
+        w_now, w_then = self._w[slots], old[:, 0].astype(np.float64)
+        growth = np.divide(w_now - w_then, w_now, out=np.ones_like(w_now), where=w_now > 0)
+        seen = w_then > 0
+        w_then = np.where(seen, w_then, 1.0)
+        w_safe = np.where(w_now > 0, w_now, 1.0)
+        shift = np.linalg.norm(self._s1[slots] / w_safe[:, None] - old[:, 1:4] / w_then[:, None], axis=1)
+        s2 = self.kernel_sigma_m**2
+        trace = (0, 3, 5)
+        spread = np.abs(self._m2[slots][:, trace].sum(1) / w_safe - old[:, [4 + k for k in trace]].sum(1) / w_then)
+        noise = np.abs(self._omega[slots][:, trace].sum(1) / w_safe - old[:, [10 + k for k in trace]].sum(1) / w_then)
+        change = np.maximum.reduce([growth, shift / self.kernel_sigma_m, spread / s2, noise / s2])
+        return np.where(seen, change, 1.0)
+
+    @property
+    def deferred_cells(self) -> int:
+        """Cells whose latest changes the statistics do not hold yet (left by a refresh with ``min_change``)."""
+        return 0 if self._rebuild else self._n_pending
 
     @property
     def mean_confidence(self) -> float | None:
@@ -487,13 +545,14 @@ class FusedCloud:
 
 
 _CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_m2", "_omega")
-_CELL_ARRAYS += ("_normals", "_variation", "_sums")
+_CELL_ARRAYS += ("_normals", "_variation", "_sums", "_queued", "_deferred_row")
 _PENDING_FLOOR = 1 << 16
-_PENDING_MOST = 1 << 18  # 18 MB of old sums at most; beyond, a refresh sums everything afresh
-# beyond this share of the cells queued, the next refresh sums every cell afresh: 0.25 and 0.75 cost the same on
-# a live replay at 1 cm (benchmarks/bench_refresh_policy.py, docs/BENCHMARKS.md), so the smaller buffer is kept
-_PENDING_SHARE = 0.25
-_FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0}
+_PENDING_MOST = 1 << 19  # 32 MB of old sums at most; beyond, a refresh sums everything afresh
+# beyond this share of the cells queued, the next refresh sums every cell afresh. Without deferring, 0.25 and 0.75
+# cost the same on a live replay at 1 cm (benchmarks/bench_refresh_policy.py, docs/BENCHMARKS.md); a refresh that
+# defers (min_change) needs the deferred cells' old sums kept, and a rebuild would take in every change
+_PENDING_SHARE = 1.0
+_FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0, "_deferred_row": -1}
 
 
 def statistics_reach(kernel_sigma_m: float, *, voxel_size: float, cutoff: float) -> int:

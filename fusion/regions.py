@@ -211,7 +211,7 @@ def _split_into_tiles(labels: NDArray[np.int32], positions: FloatArray, tile: fl
     return out, len(first)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tile_keys(labels: NDArray[np.int32], positions: FloatArray, tile: float) -> NDArray[np.int64]:
     """(K,) label << 30 | cube x, y, z (10 bits each, from the component's lower corner); -1 for non-members."""
     n_labels = 0
@@ -338,7 +338,7 @@ def _matches(new: list[Region], old: list[Region], overlap: float) -> list[tuple
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _shared_keys(
     old_keys: NDArray[np.int64],
     old_label: NDArray[np.int32],
@@ -442,7 +442,7 @@ def _spread3(v: np.int64) -> np.uint64:
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _find(table: NDArray[np.int64], key: np.int64) -> int:
     """Value stored for ``key`` in an open-addressing table (capacity, 2) of (key, value) rows, or -1."""
     mask = np.int64(table.shape[0] - 1)
@@ -468,7 +468,7 @@ def _local(key: np.int64) -> np.int64:
     return ((_coordinate(key, 0) & 3) << 4) | ((_coordinate(key, 1) & 3) << 2) | (_coordinate(key, 2) & 3)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _insert_blocks(
     keys: NDArray[np.int64],
     start: int,
@@ -505,7 +505,7 @@ def _insert_blocks(
     return keys.shape[0], n_blocks
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _radix_argsort(values: NDArray[np.uint64]) -> NDArray[np.int64]:
     """Stable argsort of (N,) unsigned keys, 8 bits a pass, skipping the high bytes that are zero everywhere."""
     n = values.shape[0]
@@ -530,7 +530,7 @@ def _radix_argsort(values: NDArray[np.uint64]) -> NDArray[np.int64]:
     return order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _layout(
     keys: NDArray[np.int64],
 ) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.uint64], NDArray[np.int64], NDArray[np.int32]]:
@@ -589,7 +589,7 @@ def _layout(
     return block_of, rank_of, masks, base, _near_blocks(ranked, block_keys, masks, table)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _near_blocks(
     ranked: NDArray[np.int64],
     block_keys: NDArray[np.int64],
@@ -618,7 +618,7 @@ def _near_blocks(
     return near
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _scatter(
     keys: NDArray[np.int64],
     block_of: NDArray[np.int32],
@@ -753,7 +753,7 @@ def _section(
     return area, ca, cb, ck
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _sparse_flags(
     masks: NDArray[np.uint64],
     base: NDArray[np.int64],
@@ -839,7 +839,7 @@ def _root(parent: NDArray[np.int32], i: int | np.integer[Any]) -> int:
     return int(i)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _components(
     candidates: NDArray[np.int64],
     flags: NDArray[np.uint8],
@@ -880,7 +880,7 @@ def _components(
     return parent
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _labels(
     candidates: NDArray[np.int64], flags: NDArray[np.uint8], parent: NDArray[np.int32], bit: int
 ) -> tuple[NDArray[np.int32], int]:
@@ -900,7 +900,7 @@ def _labels(
     return labels, n_labels
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _component_stats(
     labels: NDArray[np.int32],
     n_labels: int,

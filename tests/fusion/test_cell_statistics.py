@@ -207,3 +207,35 @@ def test_refreshing_after_every_frame_equals_one_refresh_and_the_literal_eq_8(rn
     rows = np.flatnonzero(inner)[:: max(1, int(inner.sum()) // 300)]
     error = np.abs(a.variation[rows] - literal_variation(a, points, covariances, rows))
     assert np.median(error) <= 0.05, np.median(error)
+
+
+def test_deferred_cells_are_taken_in_exactly_once(rng: np.random.Generator) -> None:
+    """A live refresh defers the cells that changed little (FusedCloud.refresh's min_change) while new cells beside
+    them sum every sender afresh: the deferred ones must enter those sums as they were, so that the refresh that
+    takes them in adds their change once. The same plane seen again and again (old cells gaining a few percent a
+    frame) while each frame also reaches 2 cm further along x (new cells next to deferred ones); after a full
+    refresh the cloud equals one that took in every change each time, and meanwhile it stays close to it."""
+    deferring, exact = FusedCloud(0.01), FusedCloud(0.01)
+    deferred = []
+    for k in range(12):
+        points, covariances = plane(rng, 20_000, 0.003)
+        points[:, 0] = np.where(points[:, 0] > 0.15, points[:, 0] + 0.02 * k, points[:, 0])
+        for cloud in (deferring, exact):
+            cloud.integrate(points, covariances, viewpoint=[0, 0, 1])
+        deferring.refresh(min_change=0.3)
+        exact.refresh()
+        deferred.append(deferring.deferred_cells)
+        a, b = deferring.snapshot(refresh=False), exact.snapshot(refresh=False)
+        assert np.array_equal(a.keys, b.keys)
+        assert np.percentile(np.abs(a.variation - b.variation), 99) <= 0.01
+    assert deferred[-1] > 0.3 * deferring.cells  # most of the plane changes by less than 30% a frame by then
+    final, truth = deferring.snapshot(), exact.snapshot()
+    assert deferring.deferred_cells == 0
+    np.testing.assert_allclose(final.variation, truth.variation, rtol=0, atol=1e-5)
+    trace = truth.local_covariance6[:, [0, 3, 5]].sum(axis=1, keepdims=True)
+    assert np.all(np.abs(final.local_covariance6 - truth.local_covariance6) <= 1e-4 * trace)
+
+
+def test_min_change_must_not_be_negative() -> None:
+    with pytest.raises(ValueError, match="min_change"):
+        FusedCloud(0.01).refresh(min_change=-0.1)
