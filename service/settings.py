@@ -131,6 +131,13 @@ class ServerSettings(BaseModel):
     reconnect_timeout_s: float = Field(
         300.0, gt=0, description="a camera session whose device stays away this long fails (status: reconnect)"
     )
+    max_shed_stride: int = Field(
+        4,
+        ge=1,
+        description="when fusion falls behind (a quarter of queue_size frames waiting), pushed frames are fused at "
+        "twice, then (half the queue) four times the session's pixel stride, up to this one, before any is refused "
+        "(1: never); each frame's stride is journaled",
+    )
     min_voxel_size_m: float = Field(
         0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"
     )

@@ -58,6 +58,7 @@ def session_limits(settings: Settings) -> SessionLimits:
         station_disk_bytes=server.station_disk_bytes,
         max_source_passes=server.max_source_passes,
         reconnect_timeout_s=server.reconnect_timeout_s,
+        max_shed_stride=server.max_shed_stride,
     )
 
 

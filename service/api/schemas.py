@@ -218,6 +218,12 @@ class SessionStatus(BaseModel):
         "tracking resumes when the next one confirms it); null while no frame without a pose has come",
     )
     queue_depth: int
+    stride: int | None = Field(
+        None,
+        description="pixel stride of the last frame fused (coarser than the session's while fusion falls behind: "
+        "SCANFUSE_SERVER__MAX_SHED_STRIDE); null before any",
+    )
+    strides: dict[str, int] = Field(default_factory=dict, description="frames fused at each pixel stride")
     journal_damage: JournalDamage | None = Field(
         None, description="what a restart found damaged in the session's journal (null: nothing)"
     )
@@ -233,6 +239,7 @@ class FrameAccepted(BaseModel):
     accepted: Literal[True]
     seq: int
     queue_depth: int
+    stride: int = Field(1, description="the pixel stride the frame will be fused at (coarser while fusion is behind)")
 
 
 # --- cloud, regions, maps -------------------------------------------------------------------------------------

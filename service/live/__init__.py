@@ -7,10 +7,12 @@ still accepted). The server sends JSON text messages:
 - ``{"type": "hello", "session", "state", "frames_integrated", "frames_rejected", "points", "queue_depth",
   "tracking", "ack", "regions_limit"}`` once, when subscribed: frames fused from then on are reported.
 - ``{"type": "frame", "seq", "accepted", "reason", "latency_s", "frames_integrated", "frames_rejected",
-  "points", "queue_depth", "tracking", "pose_sigma_m", "pose_sigma_deg", "mean_confidence", "coverage",
-  "cells"}`` after a frame is fused (or rejected). tracking: for frames without poses, "tracking", "lost" or
-  "relocalizing" after this frame (the session status's ``tracking``), else null; pose_sigma_m / _deg: the
-  largest translation (m) and rotation (degrees) sigma of a tracked frame's pose covariance, else null.
+  "points", "queue_depth", "stride", "tracking", "pose_sigma_m", "pose_sigma_deg", "mean_confidence", "coverage",
+  "cells"}`` after a frame is fused (or rejected). stride: the pixel stride it was fused at (coarser than the
+  session's while fusion falls behind: shedding resolution before refusing frames). tracking: for frames
+  without poses, "tracking", "lost" or "relocalizing" after this frame (the session status's ``tracking``),
+  else null; pose_sigma_m / _deg: the largest translation (m) and rotation (degrees) sigma of a tracked
+  frame's pose covariance, else null.
   The last three are the latest statistics, computed from a snapshot at most every ``stats_interval_s``
   (they may lag the frame by that much; null before the first computation).
 - ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated", "stale_frames"}`` when fresh

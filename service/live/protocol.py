@@ -118,6 +118,7 @@ def frame_message(event: Mapping[str, Any], stats: Mapping[str, Any] | None) -> 
         "frames_rejected": event["frames_rejected"],
         "points": event["points"],
         "queue_depth": event["queue_depth"],
+        "stride": event.get("stride"),
         "tracking": event.get("tracking"),
         "pose_sigma_m": event.get("pose_sigma_m"),
         "pose_sigma_deg": event.get("pose_sigma_deg"),

@@ -31,13 +31,23 @@ class SessionLimits:
     station_disk_bytes: int = 20 * 2**30
     max_source_passes: int = 100
     reconnect_timeout_s: float = 300.0
+    max_shed_stride: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes"):
+        names = ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes")
+        for name in (*names, "max_shed_stride"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if not self.reconnect_timeout_s > 0:
             raise ValueError(f"reconnect_timeout_s must be positive, got {self.reconnect_timeout_s}")
+
+
+def shed_stride(waiting: int, queue_size: int, *, base: int, most: int) -> int:
+    """The pixel stride a pushed frame is fused at while ``waiting`` frames (of at most ``queue_size``) wait for
+    fusion: the session's ``base`` stride while fusion keeps up, twice it from a quarter of the queue on, four
+    times from half of it on (a 4x stride is ~1/16 of the work), never more than ``most`` (nor less than base)."""
+    factor = 1 if 4 * waiting < queue_size else 2 if 2 * waiting < queue_size else 4
+    return max(base, min(base * factor, most))
 
 
 def frame_bytes(frame: DepthFrame) -> int:

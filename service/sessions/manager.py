@@ -16,7 +16,7 @@ from service.sessions.limits import SessionLimits, StationLoad
 from service.sessions.session import Session, SessionNotFound
 from service.sessions.sources import SourcePasses
 from service.storage.journal import JournalError, SessionJournal
-from service.storage.journal_scan import JournalScan, journal_frames, scan_journal
+from service.storage.journal_scan import JournalScan, journal_entries, scan_journal
 from service.storage.records import discard_folder, empty_trash, load_sessions
 
 REPLAYABLE = ("recording", "dataset", "synthetic")  # sources that give the same frames when opened again
@@ -110,7 +110,7 @@ class SessionManager(StationRegistry[Session]):
         if stopped:  # before the first save, so that no crash ever finds "running" on disk
             session.stop()
         # read from disk as they are fused; the files are opened now, before a repair replaces them
-        restored_frames = journal_frames(restored) if restored is not None else None
+        restored_frames = journal_entries(restored) if restored is not None else None
         if persist and self.root is not None:
             session.folder = self.root / session.id
             session.save()

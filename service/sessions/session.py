@@ -19,7 +19,14 @@ from typing import Any
 from fusion import CloudSnapshot, Region, low_confidence_regions
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.pipeline import ScanSession
-from service.sessions.limits import QuotaExceeded, SessionLimits, StationLoad, folder_bytes, frame_bytes
+from service.sessions.limits import (
+    QuotaExceeded,
+    SessionLimits,
+    StationLoad,
+    folder_bytes,
+    frame_bytes,
+    shed_stride,
+)
 from service.sessions.sources import loops, source_options
 from service.storage.journal import JournalError, SessionJournal
 from service.storage.records import save_session
@@ -47,7 +54,12 @@ class Session:
 
     ``listeners`` are called from the worker thread after every frame with an event dict: session, seq,
     accepted, reason, latency_s (push or read -> fused), frames_integrated, frames_rejected, points,
-    queue_depth. They must be quick (hand off to another thread or loop).
+    queue_depth, stride (the frame's pixel stride), tracking, pose_sigma_m/_deg. They must be quick (hand off to
+    another thread or loop).
+
+    A push session sheds load before it refuses frames: while frames wait for fusion, each new one is fused at
+    a coarser pixel stride (``shed_stride``, up to ``limits.max_shed_stride``), journaled with it, so that a
+    restart fuses every frame as it was fused. ``strides`` counts the frames fused at each stride.
     """
 
     id: str
@@ -84,19 +96,25 @@ class Session:
     _stored_bytes: int | None = field(default=None, init=False)
     _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+    strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames fused at it
+    last_stride: int | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
 
-    def start(self, frames: Iterable[Frame] | None, *, restored: Iterable[DepthFrame] | None = None) -> None:
-        """Run the worker: a source's frames, or pushed frames (after ``restored`` ones from the journal)."""
+    def start(
+        self, frames: Iterable[Frame] | None, *, restored: Iterable[tuple[DepthFrame, int | None]] | None = None
+    ) -> None:
+        """Run the worker: a source's frames, or pushed frames (after ``restored`` (frame, stride) entries of the
+        journal: ``service.storage.journal_scan.journal_entries``)."""
         target = self._run_push if frames is None else self._run_source
         args = (restored or [],) if frames is None else (frames,)
         self._worker = threading.Thread(target=target, args=args, name=f"session-{self.id}", daemon=True)
         self._worker.start()
 
-    def push(self, frame: DepthFrame) -> None:
-        """Journal a station's frame durably, then queue it for fusion; SessionBusy / StationBusy (retry) /
+    def push(self, frame: DepthFrame) -> int:
+        """Journal a station's frame durably, then queue it for fusion; returns the pixel stride it will be
+        fused at (``shed_stride``). SessionBusy / StationBusy (retry) /
         QuotaExceeded (a full session or disk share) / SessionClosed / ValueError (a frame from another
         sensor) / JournalFull (no room on the data disk) / JournalError leave nothing written and nothing
         counted."""
@@ -108,12 +126,13 @@ class Session:
             if self._queue.full():
                 raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
             self._check_quotas()
+            stride = self._stride_for_push()
             nbytes = frame_bytes(frame)
             if self.load is not None:
                 self.load.reserve(self.station, nbytes)
             try:
                 if self.journal is not None:
-                    self.journal.append(frame)
+                    self.journal.append(frame, stride=None if stride == self.base_stride else stride)
             except JournalError as exc:
                 self.error = str(exc)
                 self._release(nbytes)
@@ -121,8 +140,19 @@ class Session:
             except BaseException:
                 self._release(nbytes)
                 raise
-            self._queue.put_nowait((frame, time.monotonic(), nbytes))
+            self._queue.put_nowait((frame, time.monotonic(), nbytes, stride))
             self.frames_received += 1
+            return stride
+
+    @property
+    def base_stride(self) -> int:
+        """The session's own pixel stride (SCANFUSE_INGEST__STRIDE), which shedding multiplies."""
+        return int(self.scan.points_options.get("stride") or 1)
+
+    def _stride_for_push(self) -> int:
+        return shed_stride(
+            self._queue.qsize(), self.queue_size, base=self.base_stride, most=self.limits.max_shed_stride
+        )
 
     def _check_quotas(self) -> None:
         """QuotaExceeded when the session's cloud or the station's disk share is full. Checked before each frame,
@@ -213,18 +243,18 @@ class Session:
     def queue_depth(self) -> int:
         return self._queue.qsize()
 
-    def _run_push(self, restored: Iterable[DepthFrame]) -> None:
-        for frame in restored:
+    def _run_push(self, restored: Iterable[tuple[DepthFrame, int | None]]) -> None:
+        for frame, stride in restored:
             self.frames_received += 1
-            self._fuse(frame, time.monotonic())
+            self._fuse(frame, time.monotonic(), stride)
         while True:
             item = self._queue.get()
             if item is _STOP or self.state not in ("running", "stopping"):
                 self._release(0 if item is _STOP else item[2])
                 break
-            frame, received, nbytes = item
+            frame, received, nbytes, stride = item
             try:
-                self._fuse(frame, received)
+                self._fuse(frame, received, stride)
             finally:
                 self._release(nbytes)
             if self.state == "stopping" and self._queue.empty():
@@ -312,11 +342,14 @@ class Session:
         self.reconnect_attempts += 1
         return self.state == "reconnecting"  # else stopped or deleted while waiting
 
-    def _fuse(self, frame: Frame, received: float) -> None:
+    def _fuse(self, frame: Frame, received: float, stride: int | None = None) -> None:
         accepted, reason = True, ""
         pose_sigma: tuple[float | None, float | None] = (None, None)
+        stride = stride or self.base_stride
+        self.last_stride = stride
+        self.strides[stride] = self.strides.get(stride, 0) + 1
         try:
-            outcome = self.scan.add_frame(frame)
+            outcome = self.scan.add_frame(frame, stride=stride)
             accepted, reason = outcome.accepted, outcome.reason
             pose_sigma = (outcome.pose_sigma_m, outcome.pose_sigma_deg)
             self.scan.refresh_if_due(more_coming=self._more_coming())
@@ -336,6 +369,7 @@ class Session:
             "frames_rejected": summary.frames_rejected,
             "points": summary.points,
             "queue_depth": self.queue_depth,
+            "stride": stride,
             "tracking": self.scan.tracking,
             "pose_sigma_m": pose_sigma[0],
             "pose_sigma_deg": pose_sigma[1],
@@ -391,6 +425,8 @@ class Session:
             "stale_frames": cloud.stale_frames,
             "tracking": self.scan.tracking,
             "queue_depth": self.queue_depth,
+            "stride": self.last_stride,
+            "strides": {str(k): v for k, v in sorted(dict(self.strides).items())},
             "journal_damage": self.journal_damage,
             "passes": self.passes if loops(self.source) else None,
             "max_passes": self.limits.max_source_passes if loops(self.source) else None,

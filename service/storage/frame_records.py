@@ -1,6 +1,8 @@
 """The journal's ``frames.jsonl``: one sealed JSON line per frame, saying what its MCAP message does not.
 
 A record holds the frame's sequence number, timestamp and pose (16 numbers, row-major camera to world, or null),
+the pixel stride it is fused at when the server chose a coarser one than the session's (load shedding: a restore
+fuses it the same way, so that the cloud comes back as it was),
 the CRC-32 of what its MCAP message holds (depth codes, intrinsics, sequence number) and the CRC-32 of its own
 JSON, so that damage to either file is seen instead of restoring a wrong frame.
 """
@@ -24,11 +26,13 @@ logger = logging.getLogger("scanfuse.journal")
 FRAMES_FILE = "frames.jsonl"
 
 
-def frame_record_line(frame: DepthFrame, raw: NDArray[np.uint16], *, mcap_offset: int, mcap_length: int) -> bytes:
+def frame_record_line(
+    frame: DepthFrame, raw: NDArray[np.uint16], *, mcap_offset: int, mcap_length: int, stride: int | None = None
+) -> bytes:
     """The frames.jsonl line of ``frame``, whose depth codes in the MCAP are ``raw`` (height, width) and whose
     MCAP chunk and message index (or, in journals written before chunks, bare Message record) are the
     ``mcap_length`` bytes at ``mcap_offset`` of depth.mcap (so that each frame is read on its own, past damage to
-    others)."""
+    others). ``stride``: the pixel stride the frame is fused at, when not the session's own."""
     pose = None if frame.pose is None else frame.pose.ravel().tolist()
     record = {
         "seq": int(frame.seq),
@@ -38,6 +42,8 @@ def frame_record_line(frame: DepthFrame, raw: NDArray[np.uint16], *, mcap_offset
         "mcap_offset": int(mcap_offset),
         "mcap_length": int(mcap_length),
     }
+    if stride is not None:
+        record["stride"] = int(stride)
     body = json.dumps(record, sort_keys=True)
     return (json.dumps({**record, "crc32": zlib.crc32(body.encode())}, sort_keys=True) + "\n").encode()
 

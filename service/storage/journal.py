@@ -49,7 +49,7 @@ from service.storage.journal_mcap import (
     journal_preamble,
     journal_summary,
 )
-from service.storage.journal_scan import JournalScan, journal_frames, scan_journal
+from service.storage.journal_scan import JournalScan, journal_entries, journal_frames, scan_journal
 
 logger = logging.getLogger("scanfuse.journal")
 
@@ -101,17 +101,18 @@ class SessionJournal:
         """The journal on disk still waits to be taken over (no room to repair it so far)."""
         return self._existing is not None
 
-    def append(self, frame: DepthFrame) -> None:
+    def append(self, frame: DepthFrame, *, stride: int | None = None) -> None:
         """Write one frame durably (fsync). The first frame fixes the session's sensor: a later frame with
         another noise model or image size is refused with ValueError before anything is written, as is a
-        timestamp or sequence number the MCAP cannot store (see :func:`check_stamps`).
+        timestamp or sequence number the MCAP cannot store (see :func:`check_stamps`). ``stride``: the pixel
+        stride the frame will be fused at, when the server chose it (kept in its record).
         JournalFull when the disk has no room (nothing written), JournalError for other write failures."""
         check_stamps(frame)
         if self._broken:
             raise JournalError(self._broken)
         if self._existing is not None:
             self.take_over()
-        self._append(frame)
+        self._append(frame, stride)
 
     def take_over(self) -> None:
         """Continue the journal found on disk: a damaged one is rewritten first (its intact frames, one at a
@@ -142,8 +143,8 @@ class SessionJournal:
         shutil.rmtree(staging, ignore_errors=True)
         rewrite = SessionJournal(staging)
         try:
-            for frame in journal_frames(scan):
-                rewrite.append(frame)
+            for frame, stride in journal_entries(scan):
+                rewrite.append(frame, stride=stride)
         except JournalError:
             rewrite._close_files()
             shutil.rmtree(staging, ignore_errors=True)
@@ -193,7 +194,7 @@ class SessionJournal:
         self.count = len(records)
         self._writing = True
 
-    def _append(self, frame: DepthFrame) -> None:
+    def _append(self, frame: DepthFrame, stride: int | None = None) -> None:
         if self._manifest is None:
             self._open(frame)
         elif self._manifest.noise != frame.noise.to_dict():
@@ -208,7 +209,7 @@ class SessionJournal:
         head = journal_preamble() if self._sizes[DEPTH_STREAM] == 0 else b""  # magic, header, schema, channel
         offset = self._sizes[DEPTH_STREAM] + len(head)
         chunk, index = frame_chunk(data, log_time=stamp, sequence=frame.seq, offset=offset)
-        record = frame_record_line(frame, raw, mcap_offset=offset, mcap_length=len(chunk))
+        record = frame_record_line(frame, raw, mcap_offset=offset, mcap_length=len(chunk), stride=stride)
         poses = b""
         if self._sizes[POSES] == 0:
             poses += b"# timestamp tx ty tz qx qy qz qw  (camera to world, written by scanfuse serve)\n"

@@ -95,10 +95,16 @@ def scan_journal(folder: Path) -> JournalScan:
 def journal_frames(scan: JournalScan) -> Iterator[DepthFrame]:
     """The intact frames of a scanned journal, read from disk one at a time (the files opened now, so that a
     later rewrite that replaces them does not move the bytes under this reader)."""
+    return (frame for frame, _stride in journal_entries(scan))
+
+
+def journal_entries(scan: JournalScan) -> Iterator[tuple[DepthFrame, int | None]]:
+    """(frame, stride) of the intact frames of a scanned journal (``journal_frames``); stride is the pixel
+    stride the server fused the frame at when it shed load (None: the session's own)."""
     if not scan.records:
         return iter(())
     if not scan.indexed:
-        return _frames_in_file_order(scan.folder, len(scan.records))
+        return ((frame, None) for frame in _frames_in_file_order(scan.folder, len(scan.records)))
     try:
         reader = _FrameReader(scan.folder)
     except (IngestError, OSError) as exc:  # changed on disk since the scan: what cannot be read is not restored
@@ -107,12 +113,13 @@ def journal_frames(scan: JournalScan) -> Iterator[DepthFrame]:
     return _frames_by_record(reader, list(scan.records))
 
 
-def _frames_by_record(reader: _FrameReader, records: list[dict[str, Any]]) -> Iterator[DepthFrame]:
+def _frames_by_record(reader: _FrameReader, records: list[dict[str, Any]]) -> Iterator[tuple[DepthFrame, int | None]]:
     with reader:
         for record in records:
             frame = reader.frame(record)
             if frame is not None:
-                yield frame
+                stride = record.get("stride")
+                yield frame, stride if isinstance(stride, int) and stride >= 1 else None
 
 
 class _FrameReader:

@@ -17,7 +17,7 @@ import pytest
 from ingest import DepthFrame, StructuredLightNoise, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
-from service.sessions import SessionClosed
+from service.sessions import SessionClosed, SessionLimits
 from tests.utils.server import (
     ALPHA,
     BETA,
@@ -30,6 +30,7 @@ from tests.utils.server import (
 )
 
 pytestmark = pytest.mark.timeout(300)
+FULL_STRIDE = SessionLimits(max_shed_stride=1)  # compared with frames fused at full resolution: no shedding
 
 
 def test_kill_9_then_restart_restores_every_acknowledged_frame(tmp_path: Path) -> None:
@@ -184,7 +185,7 @@ def _pushed_session(data: Path, frames: list[DepthFrame]) -> str:
     """A push session holding ``frames``, left as kill -9 leaves it (no clean shutdown, the journal open)."""
     from service.sessions import SessionManager
 
-    manager = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data)
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data, limits=FULL_STRIDE)
     session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
     for frame in frames:
         session.push(frame)
@@ -197,7 +198,9 @@ def _pushed_session(data: Path, frames: list[DepthFrame]) -> str:
 def _restored(data: Path, frames: int) -> Any:
     from service.sessions import SessionManager
 
-    [session] = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data).restore()
+    [session] = SessionManager(
+        queue_size=8, region_options={}, points_options={}, data_dir=data, limits=FULL_STRIDE
+    ).restore()
     deadline = time.monotonic() + 120
     while session.status()["frames_integrated"] < frames and time.monotonic() < deadline:
         time.sleep(0.05)

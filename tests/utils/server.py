@@ -122,6 +122,9 @@ def launch_server(data_dir: Path, port: int, log: Any, *, env: dict[str, str] | 
         "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
         "SCANFUSE_DATA_DIR": str(data_dir),
         "SCANFUSE_SERVER__QUEUE_SIZE": "64",
+        # these servers' tests compare clouds with frames fused at the session's stride; shedding (a coarser one
+        # under load) has its own tests (test_load_shedding, test_stream_ingest)
+        "SCANFUSE_SERVER__MAX_SHED_STRIDE": "1",
         **(env or {}),
     }
     return subprocess.Popen(
