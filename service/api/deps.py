@@ -19,7 +19,7 @@ from fastapi import Depends, HTTPException, Request, WebSocket
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.jobs import JobManager
-from service.live import LiveHubs, ServerMetrics
+from service.live import CLOSE_NOT_FOUND, CLOSE_POLICY, LiveHubs, ServerMetrics, close_reason
 from service.sessions import Session, SessionManager, SessionNotFound
 from service.settings import Settings
 
@@ -177,6 +177,25 @@ def websocket_station(websocket: WebSocket) -> str | None:
             return token_station(tokens, raw)
     token = websocket.query_params.get("token", "")  # percent-decoded as UTF-8
     return token_station(tokens, token.encode("utf-8", errors="replace")) if token else None
+
+
+async def websocket_session(websocket: WebSocket, session_id: str) -> Session | None:
+    """Accept a WebSocket on one of the caller's sessions: the session, or None once the socket is closed with
+    the live stream's codes (1008: no known token; 4404: no such session of the caller's)."""
+    offered = websocket.scope.get("subprotocols", [])
+    # accepted before the checks: browsers see a close code and reason, not a refusal; a browser that offered
+    # subprotocols fails the connection unless one is chosen
+    await websocket.accept(subprotocol=TOKEN_SUBPROTOCOL if TOKEN_SUBPROTOCOL in offered else None)
+    who = websocket_station(websocket)
+    if who is None:
+        await websocket.close(CLOSE_POLICY, "missing or unknown token")
+        return None
+    state: ApiState = websocket.app.state.api
+    try:
+        return state.manager.get(session_id, station=who)
+    except SessionNotFound:
+        await websocket.close(CLOSE_NOT_FOUND, close_reason(f"no session {session_id!r}"))
+        return None
 
 
 Station = Annotated[str, Depends(current_station)]

@@ -16,7 +16,15 @@ from service.api.deps import Admitted, ApiState, SessionDep, State
 from service.api.errors import BODY_ERRORS, error_responses
 from service.api.params import MATRIX4, parse_pose, pattern_query
 from service.api.schemas import BINARY, FrameAccepted
-from service.sessions import JournalError, JournalFull, QuotaExceeded, SessionBusy, SessionClosed, StationBusy
+from service.sessions import (
+    JournalError,
+    JournalFull,
+    QuotaExceeded,
+    Session,
+    SessionBusy,
+    SessionClosed,
+    StationBusy,
+)
 
 PROTOBUF = "application/x-protobuf"
 Pose = NDArray[np.float64] | None
@@ -84,37 +92,78 @@ async def push_frame(
     or the station's frames waiting for fusion are full; 403 once the session's cloud or the station's disk
     share is full (the answer names the setting)."""
     content_type = request.headers.get("content-type", "").split(";")[0].strip()
-    if content_type not in ("image/png", PROTOBUF):
-        raise HTTPException(415, f"frames must be sent as image/png or {PROTOBUF}, not {content_type!r}")
     body = await request.body()
+    params = FrameParams(
+        content_type=content_type,
+        png=PngIntrinsics(fx, fy, cx, cy, depth_scale),
+        pose=parse_pose(pose),
+        timestamp=timestamp,
+        seq=seq,
+        noise=sensor_noise_model(sensor, baseline_m=baseline_m, sigma_disparity_px=sigma_disparity_px, sigma_m=sigma_m),
+        sensor=sensor,
+    )
+    try:
+        frame, stride = await accept_frame(state, session, body, params)
+    except PushRefused as exc:
+        raise HTTPException(exc.status, exc.detail, headers=exc.headers) from None
+    return FrameAccepted(accepted=True, seq=frame.seq, queue_depth=session.queue_depth, stride=stride)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameParams:
+    """What comes with a pushed frame's bytes (the POST's query, a stream message's header)."""
+
+    content_type: str
+    png: PngIntrinsics
+    pose: Pose
+    timestamp: float | None
+    seq: int | None
+    noise: NoiseModel
+    sensor: str
+
+
+class PushRefused(Exception):
+    """A pushed frame not accepted: the HTTP status, its detail and headers (Retry-After for 429)."""
+
+    def __init__(self, status: int, detail: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(detail)
+        self.status, self.detail, self.headers = status, detail, headers
+
+
+async def accept_frame(state: ApiState, session: Session, body: bytes, params: FrameParams) -> tuple[DepthFrame, int]:
+    """Decode a pushed frame and journal it durably into ``session`` (off the event loop): (the frame, the pixel
+    stride it will be fused at); PushRefused says why not (nothing of it is then stored). Shared by the POST
+    route and the stream (``WS /sessions/{id}/ingest``)."""
+    if params.content_type not in ("image/png", PROTOBUF):
+        raise PushRefused(415, f"frames must be sent as image/png or {PROTOBUF}, not {params.content_type!r}")
     limit = state.settings.server.max_frame_bytes
     if len(body) > limit:
-        raise HTTPException(413, f"frame of {len(body)} bytes exceeds {limit}")
-    pose_matrix = parse_pose(pose)
-    noise = sensor_noise_model(sensor, baseline_m=baseline_m, sigma_disparity_px=sigma_disparity_px, sigma_m=sigma_m)
-    sensor_id = f"{session.station}-{sensor}"
+        raise PushRefused(413, f"frame of {len(body)} bytes exceeds {limit}")
+    sensor_id = f"{session.station}-{params.sensor}"
     try:
-        if content_type == PROTOBUF:
-            frame = await _decode_img_frame(state, body, sensor_id, noise, depth_scale, pose_matrix, timestamp, seq)
+        if params.content_type == PROTOBUF:
+            frame = await _decode_img_frame(
+                state, body, sensor_id, params.noise, params.png.depth_scale, params.pose, params.timestamp, params.seq
+            )
         else:
-            png = PngIntrinsics(fx, fy, cx, cy, depth_scale)
-            seq = session.frames_received if seq is None else seq
-            stamp = state.clock.stamp(session.id) if timestamp is None else timestamp  # unstamped: received at
-            frame = await _decode_png(state, body, sensor_id, noise, png, pose_matrix, stamp, seq)
-        await state.in_frame_pool(lambda: session.push(frame))  # journal + fsync: off the event loop
+            seq = session.frames_received if params.seq is None else params.seq
+            # unstamped: received at
+            stamp = state.clock.stamp(session.id) if params.timestamp is None else params.timestamp
+            frame = await _decode_png(state, body, sensor_id, params.noise, params.png, params.pose, stamp, seq)
+        stride = await state.in_frame_pool(lambda: session.push(frame))  # journal + fsync: off the event loop
     except (IngestError, ValueError) as exc:
-        raise HTTPException(422, str(exc)) from None
+        raise PushRefused(422, str(exc)) from None
     except (SessionBusy, StationBusy) as exc:
-        raise HTTPException(429, str(exc), headers={"Retry-After": "1"}) from None
+        raise PushRefused(429, str(exc), headers={"Retry-After": "1"}) from None
     except QuotaExceeded as exc:  # only the station can free it: retrying the same frame cannot help
-        raise HTTPException(403, str(exc)) from None
+        raise PushRefused(403, str(exc)) from None
     except SessionClosed as exc:
-        raise HTTPException(409, str(exc)) from None
+        raise PushRefused(409, str(exc)) from None
     except JournalFull as exc:  # the data disk is full: nothing stored, send it again later
-        raise HTTPException(507, str(exc)) from None
+        raise PushRefused(507, str(exc)) from None
     except JournalError as exc:
-        raise HTTPException(500, str(exc)) from None
-    return FrameAccepted(accepted=True, seq=frame.seq, queue_depth=session.queue_depth)
+        raise PushRefused(500, str(exc)) from None
+    return frame, stride
 
 
 async def _decode_img_frame(
@@ -152,7 +201,7 @@ async def _decode_png(
 ) -> DepthFrame:
     """A 16-bit PNG's depth frame with the query's intrinsics; 422 when any of fx, fy, cx, cy is missing."""
     if png.fx is None or png.fy is None or png.cx is None or png.cy is None:
-        raise HTTPException(422, "PNG frames need the intrinsics fx, fy, cx and cy (pixels)")
+        raise ValueError("PNG frames need the intrinsics fx, fy, cx and cy (pixels)")
     intrinsics = {"fx": png.fx, "fy": png.fy, "cx": png.cx, "cy": png.cy, "depth_scale": png.depth_scale}
     return await state.in_frame_pool(
         lambda: decode_png_frame(
