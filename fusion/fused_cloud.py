@@ -31,10 +31,11 @@ w = c * (1e-6 m^2) / (tr Omega / 3), so a noisy observation cannot drag a well-o
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -134,6 +135,50 @@ class CloudSnapshot:
         return np.asarray(_cells.unpack(self.keys))
 
 
+T = TypeVar("T", bound=np.generic)
+
+
+@dataclass(frozen=True, eq=False)
+class _RefreshJob:
+    """One refresh's work: the kernel's inputs and outputs (copies, or the cloud's own arrays in place)."""
+
+    n: int
+    frames: int
+    new_from: int
+    rebuild: bool
+    pending: NDArray[np.int32]
+    old: NDArray[np.float32]
+    deferred_row: NDArray[np.int32]
+    deferred_old: NDArray[np.float32]
+    table_keys: NDArray[np.int64]
+    table_blocks: NDArray[np.int32]
+    block_keys: NDArray[np.int64]
+    block_cells: NDArray[np.int32]
+    keys: NDArray[np.int64]
+    w: FloatArray
+    s1: FloatArray
+    m2: NDArray[np.float32]
+    omega: NDArray[np.float32]
+    sums: NDArray[np.float32]
+    normals: NDArray[np.float32]
+    variation: NDArray[np.float32]
+    copied: bool
+    voxel_size: float
+    kernel_sigma_m: float
+    cutoff: float
+    noise_aware: bool
+
+    def run(self) -> int:
+        """The refresh kernel (``_cells.refresh_cells``, compiled, without the GIL); how many cells it recomputed."""
+        done = _cells.refresh_cells(
+            self.new_from, self.rebuild, self.pending, self.old, self.deferred_row, self.deferred_old,
+            self.table_keys, self.table_blocks, self.block_keys, self.block_cells, len(self.block_keys),
+            self.keys, self.w, self.s1, self.m2, self.omega, self.voxel_size, self.kernel_sigma_m, self.cutoff,
+            self.noise_aware, self.sums, self.normals, self.variation,
+        )  # fmt: skip
+        return int(done)
+
+
 class FusedCloud:
     """Incremental confidence-weighted merged cloud on a sparse voxel hash.
 
@@ -162,6 +207,7 @@ class FusedCloud:
         self.noise_aware = bool(noise_aware)
         self.fidelity = bool(fidelity)
         self._lock = threading.Lock()
+        self._refresh_lock = threading.Lock()  # one refresh at a time; taken before _lock
         self._n = 0
         self._n_blocks = 0
         self._frames = 0
@@ -187,7 +233,6 @@ class FusedCloud:
         self._normals = np.zeros((capacity, 3), np.float32)
         self._variation = np.full(capacity, 1.0 / 3.0, np.float32)
         self._queued = np.zeros(capacity, np.int8)  # 1: in the pending list (since it was touched)
-        self._deferred_row = np.full(capacity, -1, np.int32)  # during a refresh: the row of a deferred sender
         blocks = max(capacity // 8, 16)
         self._block_keys = np.zeros(blocks, np.int64)
         self._block_cells = np.full((blocks, 64), -1, np.int32)
@@ -401,54 +446,89 @@ class FusedCloud:
         """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of the cells
         within the kernel's reach of them; returns how many cells were recomputed.
 
+        Integration goes on meanwhile: the refresh works on a copy of the cells' moments taken when it starts and
+        puts the statistics back when done (frames fused meanwhile are queued for the next one); readers see the
+        statistics of the last finished refresh. One refresh runs at a time.
+
         min_change: defer the touched cells whose moments changed by less than this since they were queued
-        (``moment_change``: relative weight, mean shift and spread in kernel sigmas): their change reaches no
+        (``_moment_change``: relative weight, mean shift and spread in kernel sigmas): their change reaches no
         cell's statistics yet and they stay queued, so a later refresh takes in all of it. 0 (the default)
         takes in every change: the statistics are then exactly those of the cells' moments. A live view uses a
         small value (``service.pipeline.LIVE_MIN_CHANGE``): a cell seen in many frames changes little with each.
         """
         if not min_change >= 0:
             raise ValueError(f"min_change must be >= 0, got {min_change}")
-        with self._lock:
-            return self._refresh_locked(min_change=float(min_change))
+        with self._refresh_lock:
+            with self._lock:
+                job = self._begin_refresh(min_change=float(min_change), copy=True)
+            if job is None:
+                return 0
+            done = job.run()
+            with self._lock:
+                self._finish_refresh(job)
+            return done
 
-    def _refresh_locked(self, *, min_change: float = 0.0) -> int:
-        if self._n == 0 or (self._n_pending == 0 and not self._rebuild):
+    def _refresh_locked(self) -> int:
+        """Refresh in place while holding both locks (a refreshed snapshot): every change taken in."""
+        job = self._begin_refresh(min_change=0.0, copy=False)
+        if job is None:
             return 0
-        if self._rebuild:
-            self._queued[: self._n] = 0
+        done = job.run()
+        self._finish_refresh(job)
+        return done
+
+    def _begin_refresh(self, *, min_change: float, copy: bool) -> _RefreshJob | None:
+        """Take the queued cells for a refresh (those deferred stay queued) and, with ``copy``, a copy of what the
+        kernel reads and writes: from here on, a cell touched again is queued afresh with its sums as they are in
+        that copy. Under the cloud's lock."""
+        if self._n == 0 or (self._n_pending == 0 and not self._rebuild):
+            return None
+        n, rebuild = self._n, self._rebuild
+        if rebuild:
+            self._queued[:n] = 0
             pending, old = self._pending[:0], self._old[:0]
             kept, kept_old = pending, old
         else:
             pending, old = self._pending[: self._n_pending], self._old[: self._n_pending]
+            material = np.ones(len(pending), bool)
             if min_change > 0:
                 change = self._moment_change(pending, old)
                 material = change >= min_change
                 room = self._pending_limit() // 2  # deferred cells never fill the queue towards a rebuild
                 if len(pending) - int(material.sum()) > room:  # keep deferred only the least changed
                     material[np.argsort(change, kind="stable")[room:]] = True
-                kept, kept_old = pending[~material].copy(), old[~material].copy()
-                pending, old = pending[material], np.ascontiguousarray(old[material])
-            else:
-                kept, kept_old = pending[:0], old[:0]
-        self._deferred_row[kept] = np.arange(len(kept), dtype=np.int32)
-        try:
-            done = _cells.refresh_cells(
-                self._new_from, self._rebuild, pending, old, self._deferred_row, kept_old, self._table_keys,
-                self._table_blocks, self._block_keys, self._block_cells, self._n_blocks, self._keys, self._w,
-                self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m, self.cutoff,
-                self.noise_aware, self._sums, self._normals, self._variation,
-            )  # fmt: skip
-        finally:
-            self._deferred_row[kept] = -1
+            kept, kept_old = pending[~material].copy(), old[~material].copy()
+            pending, old = pending[material].copy(), np.ascontiguousarray(old[material])
+        deferred_row = np.full(n, -1, np.int32)
+        deferred_row[kept] = np.arange(len(kept), dtype=np.int32)
         self._queued[pending] = 0
         self._pending[: len(kept)], self._old[: len(kept)] = kept, kept_old
         self._n_pending = len(kept)
-        self._epoch_frame = self._frames
-        self._new_from = self._n
         self._rebuild = False
-        self._mean_confidence = float(np.mean(1.0 - 3.0 * self._variation[: self._n]))
-        return int(done)
+        blocks = self._n_blocks
+
+        def take(array: NDArray[T]) -> NDArray[T]:
+            return array.copy() if copy else array
+
+        return _RefreshJob(
+            n=n, frames=self._frames, new_from=self._new_from, rebuild=rebuild, pending=pending, old=old,
+            deferred_row=deferred_row, deferred_old=kept_old, table_keys=take(self._table_keys),
+            table_blocks=take(self._table_blocks), block_keys=take(self._block_keys[:blocks]),
+            block_cells=take(self._block_cells[:blocks]), keys=take(self._keys[:n]), w=take(self._w[:n]),
+            s1=take(self._s1[:n]), m2=take(self._m2[:n]), omega=take(self._omega[:n]), sums=take(self._sums[:n]),
+            normals=take(self._normals[:n]), variation=take(self._variation[:n]), copied=copy,
+            voxel_size=self.voxel_size, kernel_sigma_m=self.kernel_sigma_m, cutoff=self.cutoff,
+            noise_aware=self.noise_aware,
+        )  # fmt: skip
+
+    def _finish_refresh(self, job: _RefreshJob) -> None:
+        """Put a refresh's statistics in place (under the cloud's lock): the cells that existed when it began."""
+        if job.copied:  # the arrays may have grown meanwhile: the same slots of the current ones
+            n = job.n
+            self._sums[:n], self._normals[:n], self._variation[:n] = job.sums, job.normals, job.variation
+        self._epoch_frame = job.frames
+        self._new_from = job.n
+        self._mean_confidence = float(np.mean(1.0 - 3.0 * self._variation[: job.n]))
 
     def _moment_change(self, slots: NDArray[np.int32], old: NDArray[np.float32]) -> FloatArray:
         """(P,) how much each queued cell's moments moved since it was queued (``old``: W, sum w (p - c), M2, noise
@@ -477,6 +557,18 @@ class FusedCloud:
         """The cells' mean confidence (1 - 3 lambda) at the last refresh; None before any."""
         return self._mean_confidence
 
+    def confidence_summary(self, threshold: float) -> tuple[float | None, float | None, int, int]:
+        """(mean confidence, share of cells at or above ``threshold``, cells counted, stale frames) over the cells
+        that have statistics, as of the last refresh (``stale_frames`` ago): one pass over one array, no copy of
+        the cloud (what a live view polls). Mean and share are None before any refresh."""
+        with self._lock:
+            confidence = 1.0 - 3.0 * self._variation[: self._new_from]
+            stale = self._frames - self._epoch_frame
+            if len(confidence) == 0:
+                return None, None, 0, stale
+            share = float(np.count_nonzero(confidence >= threshold)) / len(confidence)
+            return float(confidence.mean()), share, len(confidence), stale
+
     @property
     def stale_frames(self) -> int:
         """Frames fused since the statistics (C_i, normals, lambda_i) were last refreshed."""
@@ -502,7 +594,7 @@ class FusedCloud:
         refresh, ``stale_frames`` frames ago, and the snapshot holds only the cells that existed then (with their
         current positions, weights and counts): cells created since have no statistics yet.
         """
-        with self._lock:
+        with self._refresh_lock if refresh else contextlib.nullcontext(), self._lock:
             if refresh:
                 self._refresh_locked()
             n = self._n if refresh else self._new_from
@@ -512,14 +604,14 @@ class FusedCloud:
             w2 = self._w2[:n].copy()
             snap_keys = self._keys[:n].copy()
             normals = self._normals[:n].copy()
-            local = _cells.local_covariances(
-                n, self._sums, self._w, self._s1, self._omega, self.kernel_sigma_m, self.noise_aware
-            )
+            sums = self._sums[:n].copy()
             variation = self._variation[:n].copy()
             count = self._count[:n].copy()
             last = self._last_frame[:n].copy()
             frames = self._frames
             stale = self._frames - self._epoch_frame
+        # outside the lock (integration goes on): from the copies, the cells' moments and sums as they were
+        local = _cells.local_covariances(n, sums, w, s1, omega, self.kernel_sigma_m, self.noise_aware)
         positions = self._positions(snap_keys, s1, w)
         effective = (w2 / (w * w)).astype(np.float32)
         covariance6 = ((omega / w[:, None]) * effective[:, None]).astype(np.float32)
@@ -545,14 +637,14 @@ class FusedCloud:
 
 
 _CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_m2", "_omega")
-_CELL_ARRAYS += ("_normals", "_variation", "_sums", "_queued", "_deferred_row")
+_CELL_ARRAYS += ("_normals", "_variation", "_sums", "_queued")
 _PENDING_FLOOR = 1 << 16
 _PENDING_MOST = 1 << 19  # 32 MB of old sums at most; beyond, a refresh sums everything afresh
 # beyond this share of the cells queued, the next refresh sums every cell afresh. Without deferring, 0.25 and 0.75
 # cost the same on a live replay at 1 cm (benchmarks/bench_refresh_policy.py, docs/BENCHMARKS.md); a refresh that
 # defers (min_change) needs the deferred cells' old sums kept, and a rebuild would take in every change
 _PENDING_SHARE = 1.0
-_FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0, "_deferred_row": -1}
+_FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0}
 
 
 def statistics_reach(kernel_sigma_m: float, *, voxel_size: float, cutoff: float) -> int:

@@ -10,6 +10,8 @@ surface again raised its confidence.
 from __future__ import annotations
 
 import itertools
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -239,3 +241,37 @@ def test_deferred_cells_are_taken_in_exactly_once(rng: np.random.Generator) -> N
 def test_min_change_must_not_be_negative() -> None:
     with pytest.raises(ValueError, match="min_change"):
         FusedCloud(0.01).refresh(min_change=-0.1)
+
+
+def test_refreshes_running_while_frames_are_integrated_leave_the_exact_statistics(rng: np.random.Generator) -> None:
+    """A live session refreshes on its own thread while fusion goes on: each refresh works on a copy of the moments
+    taken when it starts, and cells touched meanwhile are queued for the next one. After a last refresh the cloud
+    equals one fed the same frames with no refresh in between."""
+    frames = []
+    for k in range(16):
+        points, covariances = plane(rng, 20_000, 0.002 + 0.0002 * k)
+        frames.append((points + np.array([0.015 * k, 0.0, 0.0]), covariances))
+    live, once = FusedCloud(0.01), FusedCloud(0.01)
+    done = threading.Event()
+    refreshes = []
+
+    def refresher() -> None:
+        while not done.is_set():
+            refreshes.append(live.refresh(min_change=0.2))
+
+    thread = threading.Thread(target=refresher)
+    thread.start()
+    try:
+        for points, covariances in frames:
+            live.integrate(points, covariances, viewpoint=[0, 0, 1])
+            once.integrate(points, covariances, viewpoint=[0, 0, 1])
+            time.sleep(0.01)
+    finally:
+        done.set()
+        thread.join()
+    assert sum(1 for r in refreshes if r > 0) >= 3  # refreshes did run between frames
+    a, b = live.snapshot(), once.snapshot()
+    assert np.array_equal(a.keys, b.keys) and a.stale_frames == 0
+    np.testing.assert_allclose(a.variation, b.variation, rtol=0, atol=1e-5)
+    trace = b.local_covariance6[:, [0, 3, 5]].sum(axis=1, keepdims=True)
+    assert np.all(np.abs(a.local_covariance6 - b.local_covariance6) <= 1e-4 * trace)

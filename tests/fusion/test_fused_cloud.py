@@ -224,3 +224,20 @@ def test_maps_of_the_fused_cloud_peak_on_the_surface_and_use_only_nearby_cells(r
     grid = fusion.cloud_maps_on_grid(snap, lower=[-0.05, -0.05, -0.01], upper=[0.05, 0.05, 0.02], resolution=(4, 4, 31))
     column = grid.points[1, 2, :, 2]
     assert abs(column[np.argmax(grid.likelihood[1, 2])] - PLANE_Z) <= 0.001
+
+
+def test_the_confidence_summary_read_in_place_matches_a_snapshot(kitchen_frames: list) -> None:
+    """What a live view polls without copying the cloud: the mean confidence and the share above a threshold of the
+    cells refreshed last, and how many frames behind they are; against a snapshot's own arrays."""
+    cloud = FusedCloud(0.01)
+    assert cloud.confidence_summary(0.7) == (None, None, 0, 0)
+    first, second = kitchen_frames[0], kitchen_frames[1]
+    cloud.integrate(first.points, first.covariances, viewpoint=first.viewpoint)
+    cloud.refresh()
+    cloud.integrate(second.points, second.covariances, viewpoint=second.viewpoint)  # not refreshed yet
+    live = cloud.snapshot(refresh=False)
+    mean, share, counted, stale = cloud.confidence_summary(0.7)
+    assert counted == len(live) < cloud.cells and stale == live.stale_frames == 1
+    assert mean == pytest.approx(float(np.mean(live.confidence)), abs=1e-6)
+    assert share == pytest.approx(float(np.mean(live.confidence >= 0.7)), abs=1e-12)
+    assert 0.0 < share < 1.0
