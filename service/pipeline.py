@@ -19,7 +19,10 @@ local fit over a 5x5 pixel window, times the sensor's confidence map when it has
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import os
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -48,6 +51,10 @@ RANSAC_ITERATIONS = 20_000  # about 0.3 s (a guess only: tracking verifies it)
 GLOBAL_INTERVAL_S = 1.0  # while lost, a global registration at most this often (other frames: from the last pose)
 # a relocalised frame must explain this share of the model's view from its pose (fusion.tracking.TrackingBounds)
 RELOCALISED_MODEL_COVERAGE = 0.85
+logger = logging.getLogger("scanfuse.pipeline")
+# live refreshes running at once in this process, over all sessions: each uses the cores it can and copies the cells'
+# moments (~150 bytes a cell), so more at once would take the cores fusion needs and add their copies' memory
+LIVE_REFRESH_SLOTS = threading.BoundedSemaphore(max(1, (os.cpu_count() or 2) // 2))
 GYRO_MAX_GAP_S = 0.05  # gyroscope samples further apart (or from the frames) are not trusted as the prior
 GYRO_KEEP_S = 1.0
 MAX_PRIOR_FRACTION = 3.0  # the motion prior extrapolates at most 3 intervals (a gap beyond: slower, not farther)
@@ -161,11 +168,46 @@ class ScanSession:
         self.record_poses = record_poses
         self._refreshed_at = -math.inf
         self.last_refresh_s = 0.0
+        self._refresh_started_at = -math.inf
+        self._refresher: threading.Thread | None = None
+        self._refresher_lock = threading.Lock()
+
+    def start_refresh_if_due(self, *, more_coming: bool, interval_s: float = LIVE_REFRESH_S) -> bool:
+        """Refresh the statistics on a thread of its own, at most one at a time and at most once per
+        ``interval_s`` (from start to start), and only while fewer than ``LIVE_REFRESH_SLOTS`` sessions' run; while
+        frames keep coming, deferring the cells that changed by less
+        than ``LIVE_MIN_CHANGE``. Fusion goes on meanwhile (the refresh works on a copy of the moments and its
+        kernel releases the GIL); readers see the last finished refresh, or refresh themselves once frames stop.
+        True when one was started."""
+        with self._refresher_lock:
+            if self._refresher is not None and self._refresher.is_alive():
+                return False
+            stale = self.cloud.stale_frames > 0 or (not more_coming and self.cloud.deferred_cells > 0)
+            if not stale or time.monotonic() - self._refresh_started_at < interval_s:
+                return False
+            if not LIVE_REFRESH_SLOTS.acquire(blocking=False):  # another session's is running: at a later frame
+                return False
+            self._refresh_started_at = time.monotonic()
+            change = LIVE_MIN_CHANGE if more_coming else 0.0
+            self._refresher = threading.Thread(target=self._refresh_live, args=(change,), name="stats", daemon=True)
+            self._refresher.start()
+            return True
+
+    def _refresh_live(self, min_change: float) -> None:
+        start = time.perf_counter()
+        try:
+            self.cloud.refresh(min_change=min_change)
+        except Exception:  # a failed refresh leaves the last statistics; the next one (or the final) tries again
+            logger.exception("a live refresh of the statistics failed")
+        finally:
+            LIVE_REFRESH_SLOTS.release()
+        self.last_refresh_s = time.perf_counter() - start
+        self._refreshed_at = time.monotonic()
 
     def refresh_if_due(self, *, more_coming: bool, interval_s: float = LIVE_REFRESH_S) -> bool:
         """Bring the cloud's statistics up to date when nothing more is waiting, else when ``interval_s`` has
         passed since the last refresh and at least as long as that refresh took (so that fusing frames keeps at
-        least half of the time while they keep coming). True when it refreshed."""
+        least half of the time while they keep coming), on the caller's thread. True when it refreshed."""
         if self.cloud.stale_frames == 0 and (more_coming or self.cloud.deferred_cells == 0):
             return False
         since = time.monotonic() - self._refreshed_at

@@ -209,7 +209,7 @@ class SessionStatus(BaseModel):
     stale_frames: int = Field(
         0,
         description="frames fused since the cells' statistics (lambda, confidence, normals) were last refreshed: "
-        "while frames keep coming they are refreshed every 0.5 s or as often as fusion allows, else at once",
+        "while frames keep coming they are refreshed beside fusion at most every 0.5 s, else at once",
     )
     tracking: TrackingState | None = Field(
         None,

@@ -19,12 +19,13 @@ still accepted). The server sends JSON text messages:
   statistics were computed after the last frame message (so the final values arrive too). coverage: the share
   of cells at or above the regions' confidence threshold. cells: all of the cloud's; mean_confidence and
   coverage are over the cells whose statistics were refreshed, ``stale_frames`` frames before (0 once no
-  frame waits: the session's worker refreshes them every 0.5 s or as often as it can while frames keep coming).
+  frame waits; while frames keep coming they are refreshed on a thread of their own at most every 0.5 s).
 - ``{"type": "regions", "new": [region...], "changed": [region...], "resolved": [id...], "frames_integrated"}``
   when the best ``regions`` (default 50) low-confidence regions changed; computed at most every
-  ``regions_interval_s``. Regions are diffed by their stable ids against what this client was last told:
-  new = ids it has not been told of, changed = same id with another cell count or mean confidence,
-  resolved = ids gone from the list (resolved, merged, or outranked beyond ``regions``).
+  ``regions_interval_s`` (1 s) and at least three times the query's own time apart. Regions are diffed by
+  their stable ids against what this client was last told: new = ids it has not been told of, changed = same
+  id with another cell count or mean confidence, resolved = ids gone from the list (resolved, merged, or
+  outranked beyond ``regions``).
 - ``{"type": "end", "state", "error"}`` when the session has stopped, failed or been deleted and everything
   was reported; the server then closes with 1000.
 

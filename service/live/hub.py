@@ -9,8 +9,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from fusion import Region
 from service.live.protocol import ENDED_STATES, HubState, LiveOptions, LiveView
 from service.sessions import Session
@@ -35,7 +33,8 @@ class Subscriber:
 
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
-    recomputed on a thread of its own, each at most once per interval and only after new frames."""
+    recomputed on a thread of its own, each at most once per interval and only after new frames (the regions at
+    least three times their own query time apart)."""
 
     def __init__(
         self,
@@ -145,7 +144,10 @@ class LiveHub:
             now = time.monotonic()
             if regions_due and now >= next_regions:
                 self._compute_regions()
-                next_regions = time.monotonic() + self.regions_interval_s
+                # at least 3x the query's own time apart: on a large cloud (or with many sessions live) the regions
+                # take at most a quarter of a core each, never the time fusion needs
+                spent = time.monotonic() - now
+                next_regions = time.monotonic() + max(self.regions_interval_s, 3.0 * spent)
             elif regions_due:
                 waits.append(next_regions - now)
             self._check_end()
@@ -157,20 +159,20 @@ class LiveHub:
             self._stats_stale = False  # frames fused from now on make it stale again
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
-        try:
-            snapshot = self.session.snapshot()  # while frames keep coming: as of the last refresh (cheap)
-        except Exception:  # a failing snapshot must not end the live view
+        try:  # from the cells' statistics in place: no snapshot (while frames keep coming: as of the last refresh)
+            mean, coverage, stale = self.session.confidence_summary(self.coverage_threshold)
+        except Exception:  # a failing read must not end the live view
             logger.exception("session %s: live statistics failed", self.session.id)
             return
-        confidence, cells = snapshot.confidence, max(self.session.scan.cloud.cells, len(snapshot))
+        cells = self.session.scan.cloud.cells
         if not cells and self._stats is None:
             return  # nothing fused yet: nothing to tell
         stats = {
-            "mean_confidence": round(float(np.mean(confidence)), 6) if len(confidence) else None,
-            "coverage": round(float(np.mean(confidence >= self.coverage_threshold)), 6) if len(confidence) else None,
+            "mean_confidence": None if mean is None else round(mean, 6),
+            "coverage": None if coverage is None else round(coverage, 6),
             "cells": cells,
             "frames_integrated": frames,
-            "stale_frames": snapshot.stale_frames,
+            "stale_frames": stale,
         }
         with self._lock:
             self._stats = stats

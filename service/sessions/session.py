@@ -352,7 +352,7 @@ class Session:
             outcome = self.scan.add_frame(frame, stride=stride)
             accepted, reason = outcome.accepted, outcome.reason
             pose_sigma = (outcome.pose_sigma_m, outcome.pose_sigma_deg)
-            self.scan.refresh_if_due(more_coming=self._more_coming())
+            self.scan.start_refresh_if_due(more_coming=self._more_coming())  # on its own thread: fusion goes on
         except ValueError as exc:  # a frame that cannot be fused is rejected; the session goes on
             self.scan.summary.frames += 1
             self.scan.summary.frames_rejected += 1
@@ -386,10 +386,20 @@ class Session:
         return running and (self.source.get("kind") != "push" or self.queue_depth > 0)
 
     def snapshot(self) -> CloudSnapshot:
-        """The fused cloud. While frames keep coming, as of the last refresh of its statistics (the fusion
-        worker refreshes them at least every ``LIVE_REFRESH_S`` or as often as it can while keeping half of its
-        time for fusing); once they stop, brought up to date."""
+        """The fused cloud. While frames keep coming, as of the last refresh of its statistics (refreshed on a
+        thread of their own at most every ``LIVE_REFRESH_S``, while fusion goes on: ``ScanSession.
+        start_refresh_if_due``); once they stop, brought up to date."""
         return self.scan.cloud.snapshot(refresh=not self._more_coming())
+
+    def confidence_summary(self, threshold: float) -> tuple[float | None, float | None, int]:
+        """(mean confidence, share of cells at or above ``threshold``, stale frames) of the cloud's statistics,
+        read in place (``FusedCloud.confidence_summary``): as of the last refresh while frames keep coming, else
+        brought up to date first."""
+        cloud = self.scan.cloud
+        if not self._more_coming():
+            cloud.refresh()
+        mean, coverage, _cells, stale = cloud.confidence_summary(threshold)
+        return mean, coverage, stale
 
     def regions(self) -> list[Region]:
         """Current low-confidence regions; ids persist across calls while a region persists."""
