@@ -723,7 +723,8 @@ def test_no_station_reaches_another_stations_sessions_on_any_route(
     server: str, frames: list[Any], report: Report
 ) -> None:
     http, sockets, mounts = app_routes()
-    assert len(http) >= 20 and sockets == ["/sessions/{session_id}/live"] and mounts == ["/static"]
+    assert len(http) >= 20 and mounts == ["/static"]
+    assert sorted(sockets) == ["/sessions/{session_id}/ingest", "/sessions/{session_id}/live"]
     status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
     session = created["id"]
     assert push(server, session, frames[0])[0] == 202
@@ -761,29 +762,35 @@ def test_no_station_reaches_another_stations_sessions_on_any_route(
         status, answer = call(method, f"{server}{url}", token=ALPHA, body=body, content_type=content_type)
         cells += 1
         assert 200 <= status < 300, (method, path, status, answer)
-    # the WebSocket: no token, a wrong one, another station's, the owner's
+    # the WebSockets: no token, a wrong one, another station's, the owner's
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     status, created = call("POST", f"{server}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
-    live = f"{server.replace('http', 'ws')}/sessions/{created['id']}/live"
     utf8_wrong = urllib.parse.quote("gamma-✓-token-9999")
-    for token, code in ((None, 1008), (GAMMA_WRONG, 1008), (utf8_wrong, 1008), (BETA, 4404)):
-        with connect(live + (f"?token={token}" if token else ""), open_timeout=10) as ws:
-            with pytest.raises(ConnectionClosed) as closed:
-                ws.recv(timeout=10)
-        assert closed.value.rcvd is not None and closed.value.rcvd.code == code, (token, closed.value)
+    for route in sockets:
+        url = f"{server.replace('http', 'ws')}{route.replace('{session_id}', created['id'])}"
+        for token, code in ((None, 1008), (GAMMA_WRONG, 1008), (utf8_wrong, 1008), (BETA, 4404)):
+            with connect(url + (f"?token={token}" if token else ""), open_timeout=10) as ws:
+                with pytest.raises(ConnectionClosed) as closed:
+                    ws.recv(timeout=10)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == code, (route, token, closed.value)
+            cells += 1
+        for token in NON_ASCII_WRONG:  # in the Authorization header
+            with connect(url, open_timeout=10, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
+                with pytest.raises(ConnectionClosed) as closed:
+                    ws.recv(timeout=10)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008, (route, token, closed.value)
+            cells += 1
+        with connect(url, open_timeout=10, additional_headers={"Authorization": f"Bearer {ALPHA}"}) as ws:
+            if route.endswith("/live"):
+                hello = json.loads(ws.recv(timeout=10))
+                assert hello["type"] == "hello" and hello["session"] == created["id"]
+            else:  # the owner's stream takes frames: a bad one is answered, not closed
+                ws.send(b"\x00")
+                answer = json.loads(ws.recv(timeout=10))
+                assert answer["type"] == "refused" and answer["status"] == 422
         cells += 1
-    for token in NON_ASCII_WRONG:  # in the Authorization header
-        with connect(live, open_timeout=10, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
-            with pytest.raises(ConnectionClosed) as closed:
-                ws.recv(timeout=10)
-        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008, (token, closed.value)
-        cells += 1
-    with connect(live, open_timeout=10, additional_headers={"Authorization": f"Bearer {ALPHA}"}) as ws:
-        hello = json.loads(ws.recv(timeout=10))
-    assert hello["type"] == "hello" and hello["session"] == created["id"]
-    cells += 1
     for token in (None, GAMMA_WRONG, BETA, ALPHA):  # /static: public files, the same for everyone
         status, body = call("GET", f"{server}/static/app.js", token=token)
         assert status == 200 and len(body) > 100
@@ -791,7 +798,7 @@ def test_no_station_reaches_another_stations_sessions_on_any_route(
     report.add(
         "hostile input",
         "tokens x routes (every route of the app, the WebSocket, /static, /): none, wrong, another station's, own",
-        amount=f"{len(http)} HTTP routes + 1 WebSocket + /static, {cells} requests",
+        amount=f"{len(http)} HTTP routes + {len(sockets)} WebSockets + /static, {cells} requests",
         result="no token / wrong token (ASCII or not): 401 (WebSocket 1008); other station: 404 / close 4404 or "
         f"only its own data; owner: 2xx; {len(PUBLIC & {p for _, p in http})} public routes hold no station data",
     )

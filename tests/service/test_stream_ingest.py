@@ -56,7 +56,10 @@ def wait_for_frames(server: str, session: str, count: int) -> dict[str, Any]:
         time.sleep(0.1)
 
 
-def test_frames_sent_ahead_are_acknowledged_in_order_and_fused_as_sent(server: str) -> None:
+def test_frames_sent_ahead_are_acknowledged_in_order_and_fused_as_sent(shedding_server: str) -> None:
+    """With the default settings: frames may be fused at a coarser stride while fusion is behind, and the
+    acknowledgements say which."""
+    server = shedding_server
     frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:6]
     session = new_session(server)
     with ingest(server, session) as ws:
