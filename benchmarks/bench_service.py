@@ -1,10 +1,13 @@
 """Push benchmark: stations push 640x480 frames at 30 fps over loopback to a real `scanfuse serve`.
 
-    .venv/bin/python benchmarks/bench_service.py [--seconds 60] [--stations 1 2 4]
+    .venv/bin/python benchmarks/bench_service.py [--seconds 60] [--stations 1 4] [--transports post ws]
+        [--encodings png protobuf] [--repeats 3]
 
-Each station has its own push session and a WebSocket client on /sessions/{id}/live. Reported per run:
-frames acknowledged (202) per second, refused (429: fusion behind), push -> live-message latency (p50, p99,
-client clock, accepted frames), and acknowledged frames lost (acknowledged but never integrated; must be 0).
+Each station has its own push session and a WebSocket client on /sessions/{id}/live, and pushes either one POST
+per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged).
+Reported per run: frames acknowledged per second, refused (429: fusion behind), fused per second, the pixel
+strides the server fused at (load shedding), push -> live-message latency (p50, p99, client clock, accepted
+frames), the server's CPU, and acknowledged frames lost (acknowledged but never integrated; must be 0).
 Frames: the shipped 7-Scenes recording as 16-bit PNG with its poses, cycled.
 """
 
@@ -14,6 +17,7 @@ import argparse
 import datetime
 import io
 import json
+import struct
 import threading
 import time
 import urllib.error
@@ -27,6 +31,7 @@ from PIL import Image
 from websockets.sync.client import connect
 
 from ingest import open_source
+from ingest.frame_codecs import encode_img_frame
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 
 
@@ -42,27 +47,50 @@ def request(
             return response.status, json.loads(response.read() or b"null")
     except urllib.error.HTTPError as error:
         return error.code, None
+    except (urllib.error.URLError, OSError):  # e.g. a 429 sent before the body was read: the upload is cut off
+        return 0, None
 
 
-def encoded_frames() -> list[tuple[bytes, str]]:
+Frames = list[tuple[bytes, str, str]]  # (body, POST query, content type)
+PROTOBUF = "application/x-protobuf"
+
+
+def encoded_frames(encoding: str) -> Frames:
+    """The shipped recording's frames as 16-bit PNG (``png``, intrinsics in the query) or DepthAI ImgFrame
+    protobuf (``protobuf``, RAW16: larger, no decompression)."""
     out = []
     for frame in open_source("recording", path=sample_path(DEFAULT_RECORDING)):
+        pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())  # type: ignore[union-attr]
+        if encoding == "protobuf":
+            out.append((encode_img_frame(frame), f"pose={pose}", PROTOBUF))
+            continue
         raw = np.where(np.isfinite(frame.depth), np.round(frame.depth * 1000), 65535).astype(np.uint16)
         buffer = io.BytesIO()
         Image.fromarray(raw).save(buffer, format="PNG")
         K = frame.K
-        pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())  # type: ignore[union-attr]
-        out.append((buffer.getvalue(), f"fx={K[0, 0]}&fy={K[1, 1]}&cx={K[0, 2]}&cy={K[1, 2]}&pose={pose}"))
+        query = f"fx={K[0, 0]}&fy={K[1, 1]}&cx={K[0, 2]}&cy={K[1, 2]}&pose={pose}"
+        out.append((buffer.getvalue(), query, "image/png"))
     return out
 
 
-def station_run(base: str, token: str, frames: list[tuple[bytes, str]], seconds: float, result: dict[str, Any]) -> None:
+def header_of(query: str, content_type: str, seq: int) -> bytes:
+    """The stream header (``service.api.routes.ingest``) of a frame whose POST query is ``query``."""
+    fields: dict[str, Any] = dict(item.split("=", 1) for item in query.split("&"))
+    header: dict[str, Any] = {k: float(fields[k]) for k in ("fx", "fy", "cx", "cy") if k in fields}
+    header.update(content_type=content_type, pose=[float(v) for v in fields["pose"].split(",")], seq=seq,
+                  timestamp=seq / 30)  # fmt: skip
+    encoded = json.dumps(header).encode()
+    return struct.pack(">I", len(encoded)) + encoded
+
+
+def station_run(base: str, token: str, frames: Frames, seconds: float, result: dict[str, Any], transport: str) -> None:
     status, created = request(
         "POST", f"{base}/sessions", token, json.dumps({"source": {"kind": "push"}}).encode(), "application/json"
     )
     session = created["id"]
     sent: dict[int, float] = {}
     latencies: list[float] = []
+    behind: list[int] = []  # stale_frames of each live stats message: frames the statistics lag behind
     done = threading.Event()
 
     def listen() -> None:
@@ -74,6 +102,8 @@ def station_run(base: str, token: str, frames: list[tuple[bytes, str]], seconds:
                     continue
                 if message.get("type") == "frame" and message.get("accepted") and message["seq"] in sent:
                     latencies.append(time.monotonic() - sent[message["seq"]])
+                elif message.get("type") == "stats" and not done.is_set():
+                    behind.append(int(message["stale_frames"]))
 
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
@@ -81,18 +111,20 @@ def station_run(base: str, token: str, frames: list[tuple[bytes, str]], seconds:
     acked = refused = other = 0
     start = time.monotonic()
     seq = 0
-    while time.monotonic() - start < seconds:
+    if transport == "ws":
+        acked, refused, other, seq = stream_frames(base, token, session, frames, seconds, sent)
+    while transport == "post" and time.monotonic() - start < seconds:
         due = start + seq / 30.0
         if due > time.monotonic():
             time.sleep(due - time.monotonic())
-        body, query = frames[seq % len(frames)]
+        body, query, content_type = frames[seq % len(frames)]
         sent[seq] = time.monotonic()
         status, _ = request(
             "POST",
             f"{base}/sessions/{session}/frames?{query}&seq={seq}&timestamp={seq / 30:.6f}",
             token,
             body,
-            "image/png",
+            content_type,
         )
         if status == 202:
             acked += 1
@@ -112,52 +144,151 @@ def station_run(base: str, token: str, frames: list[tuple[bytes, str]], seconds:
     time.sleep(1.0)
     done.set()
     listener.join(5)
+    request("DELETE", f"{base}/sessions/{session}", token)  # its cloud's memory back before the next run
     result.update(
         offered=seq, acked=acked, refused=refused, other=other, elapsed=elapsed, latencies=latencies,
-        integrated=info["frames_integrated"], rejected=info["frames_rejected"],
+        integrated=info["frames_integrated"], rejected=info["frames_rejected"], strides=info["strides"], behind=behind,
     )  # fmt: skip
+
+
+def stream_frames(
+    base: str, token: str, session: str, frames: Frames, seconds: float, sent: dict[int, float]
+) -> tuple[int, int, int, int]:
+    """Offer 30 fps over one ingest WebSocket, at most 8 frames unacknowledged (a frame due while 8 wait is not
+    sent, as a camera drops it: counted in "other"); (acked, refused, other, offered)."""
+    url = f"{base.replace('http', 'ws')}/sessions/{session}/ingest"
+    counts = {"ack": 0, "refused": 0, "other": 0, "sent": 0}
+    window = threading.Semaphore(8)
+    finished = threading.Event()
+    with connect(url, additional_headers={"Authorization": f"Bearer {token}"}, max_size=None) as ws:
+
+        def read() -> None:
+            while not finished.is_set() or counts["ack"] + counts["refused"] + counts["other"] < counts["sent"]:
+                try:
+                    answer = json.loads(ws.recv(timeout=0.5))
+                except TimeoutError:
+                    continue
+                kind = "ack" if answer["type"] == "ack" else "refused" if answer.get("status") == 429 else "other"
+                counts[kind] += 1
+                if kind != "ack":
+                    sent.pop(answer.get("seq"), None)
+                window.release()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        start, seq = time.monotonic(), 0
+        while time.monotonic() - start < seconds:
+            due = start + seq / 30.0
+            if due > time.monotonic():
+                time.sleep(due - time.monotonic())
+            offered = seq
+            seq += 1
+            if not window.acquire(blocking=False):
+                continue
+            body, query, content_type = frames[offered % len(frames)]
+            sent[offered] = time.monotonic()
+            counts["sent"] += 1
+            ws.send(header_of(query, content_type, offered) + body)
+        finished.set()
+        reader.join(120)
+    return counts["ack"], counts["refused"], counts["other"] + seq - counts["sent"], seq
+
+
+def cpu_busy() -> tuple[int, int]:
+    """(busy, total) jiffies of this machine's CPUs so far (/proc/stat)."""
+    values = [int(v) for v in open("/proc/stat").readline().split()[1:]]
+    idle = values[3] + values[4]
+    return sum(values) - idle, sum(values)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--stations", type=int, nargs="+", default=[1, 2, 4])
+    parser.add_argument("--stations", type=int, nargs="+", default=[1, 4])
+    parser.add_argument("--transports", nargs="+", choices=["post", "ws"], default=["post", "ws"])
+    parser.add_argument("--encodings", nargs="+", choices=["png", "protobuf"], default=["png", "protobuf"])
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each case (medians reported)")
     args = parser.parse_args()
-    frames = encoded_frames()
+    frames = {encoding: encoded_frames(encoding) for encoding in args.encodings}
     tokens = {f"station{i}": f"bench-token-{i:04d}" for i in range(max(args.stations))}
     stations = ",".join(f"{k}={v}" for k, v in tokens.items())
+    cases = [(n, t, e) for n in args.stations for t in args.transports for e in args.encodings]
+    runs: dict[tuple[int, str, str], list[dict[str, Any]]] = {case: [] for case in cases}
     with scanfuse_server({"SCANFUSE_TOKENS": stations}, name="bench_service") as base:
-        lines = [
-            f"Machine: {machine()}; {datetime.date.today().isoformat()}; {args.seconds:.0f} s per run, 30 fps offered "
-            "per station, 640x480 16-bit PNG (~90 KB) with poses, server and stations on the same 2 cores.",
-            "",
-            "| stations | offered / s (all) | acknowledged / s (all) | refused 429 | push -> live message p50 | p99 "
-            "| acknowledged but lost |",
-            "|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for count in args.stations:
-            results = [dict() for _ in range(count)]
-            threads = [
-                threading.Thread(
-                    target=station_run, args=(base, list(tokens.values())[i], frames, args.seconds, results[i])
-                )
-                for i in range(count)
-            ]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            offered = sum(r["offered"] for r in results)
-            acked = sum(r["acked"] for r in results)
-            refused = sum(r["refused"] for r in results)
-            lost = sum(max(0, r["acked"] - r["integrated"] - r["rejected"]) for r in results)
-            latencies = np.concatenate([np.asarray(r["latencies"]) for r in results]) if acked else np.zeros(1)
-            elapsed = max(r["elapsed"] for r in results)
-            lines.append(
-                f"| {count} | {offered / elapsed:.1f} | {acked / elapsed:.1f} | {refused / max(offered, 1):.0%} | "
-                f"{np.percentile(latencies, 50) * 1e3:.0f} ms | {np.percentile(latencies, 99) * 1e3:.0f} ms | {lost} |"
-            )
-        print("\n".join(lines))
+        one_run(base, list(tokens.values())[:1], frames[args.encodings[0]], 5.0, "post")  # kernels loaded, untimed
+        for _ in range(args.repeats):  # the cases alternate, so that a noisy minute spreads over all of them
+            for count, transport, encoding in cases:
+                run = one_run(base, list(tokens.values())[:count], frames[encoding], args.seconds, transport)
+                runs[(count, transport, encoding)].append(run)
+                print(count, transport, encoding, {k: v for k, v in run.items() if k != "strides"}, flush=True)
+    lines = [
+        f"Machine: {machine()}; {datetime.date.today().isoformat()}; {args.seconds:.0f} s per run, medians of "
+        f"{args.repeats} runs (the cases alternating); 30 fps offered per station, 640x480 frames of the shipped "
+        "recording with poses (16-bit PNG ~90 KB, ImgFrame RAW16 ~600 KB), 1 cm cells; server and stations on the "
+        "same 2 cores.",
+        "",
+        "| stations | transport | frames | offered / s (all) | acknowledged / s | refused 429 | not sent (ws: 8 "
+        "waiting), other | fused / s | frames per stride (all runs) | push -> live p50 | p99 | statistics "
+        "behind, frames p50 / max | CPU busy | acknowledged but lost (all runs) |",
+        "|---:|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for (count, transport, encoding), results in runs.items():
+
+        def median(key: str, results: list[dict[str, Any]] = results) -> float:
+            return float(np.median([r[key] for r in results]))
+
+        strides: dict[int, int] = {}
+        for r in results:
+            for stride, n in r["strides"].items():
+                strides[int(stride)] = strides.get(int(stride), 0) + n
+        total = max(sum(strides.values()), 1)
+        shares = ", ".join(f"{k}: {n / total:.0%}" for k, n in sorted(strides.items()))
+        lines.append(
+            f"| {count} | {transport} | {encoding} | {median('offered'):.1f} | {median('acked'):.1f} | "
+            f"{median('refused'):.0%} | "
+            f"{median('not_sent'):.0%} | {median('fused'):.1f} | {shares} | {median('p50') * 1e3:.0f} ms | "
+            f"{median('p99') * 1e3:.0f} ms | {median('behind_p50'):.0f} / {median('behind_max'):.0f} | "
+            f"{median('cpu'):.0%} | {sum(r['lost'] for r in results)} |"
+        )
+    print("\n".join(lines))
+
+
+def one_run(base: str, tokens: list[str], frames: Frames, seconds: float, transport: str) -> dict:
+    """One case: every station pushing for ``seconds``; the figures of the table's row (rates per second)."""
+    results: list[dict[str, Any]] = [dict() for _ in tokens]
+    threads = [
+        threading.Thread(target=station_run, args=(base, token, frames, seconds, results[i], transport))
+        for i, token in enumerate(tokens)
+    ]
+    busy0, total0 = cpu_busy()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    busy1, total1 = cpu_busy()
+    offered = sum(r["offered"] for r in results)
+    acked = sum(r["acked"] for r in results)
+    latencies = np.concatenate([np.asarray(r["latencies"]) for r in results]) if acked else np.zeros(1)
+    elapsed = max(r["elapsed"] for r in results)
+    strides: dict[str, int] = {}
+    for r in results:
+        for stride, n in r["strides"].items():
+            strides[stride] = strides.get(stride, 0) + n
+    behind = [b for r in results for b in r["behind"]] or [0]
+    return {
+        "offered": offered / elapsed,
+        "acked": acked / elapsed,
+        "refused": sum(r["refused"] for r in results) / max(offered, 1),
+        "not_sent": sum(r["other"] for r in results) / max(offered, 1),
+        "fused": sum(r["integrated"] for r in results) / elapsed,
+        "strides": strides,
+        "p50": float(np.percentile(latencies, 50)),
+        "p99": float(np.percentile(latencies, 99)),
+        "behind_p50": float(np.median(behind)),
+        "behind_max": float(max(behind)),
+        "cpu": (busy1 - busy0) / max(total1 - total0, 1),
+        "lost": sum(max(0, r["acked"] - r["integrated"] - r["rejected"]) for r in results),
+    }
 
 
 if __name__ == "__main__":
