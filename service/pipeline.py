@@ -41,7 +41,8 @@ from ingest.noise import depth_sigmas
 FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
 LIVE_REFRESH_S = 0.5  # while frames keep coming, the statistics are refreshed at most this often
 # while frames keep coming, a refresh defers the cells whose moments changed by less than this (FusedCloud.refresh):
-# on a sweep over the shipped recording, lambda within 0.006 (p99) of the exact one, refreshes ~25% cheaper
+# on a sweep over the shipped recording, lambda within 0.0064 (p99) of the exact one, refreshes ~20% cheaper
+# (benchmarks/bench_live_refresh.py)
 LIVE_MIN_CHANGE = 0.25
 DEFAULT_FRAME_INTERVAL_S = 1 / 30  # for the speed bound when a frame's timestamp does not advance
 TRACKING, LOST, RELOCALIZING = "tracking", "lost", "relocalizing"
@@ -166,17 +167,16 @@ class ScanSession:
         # seq -> pose of each frame fused without one (``record_poses``; a server's endless sessions keep none)
         self.tracked_poses: dict[int, NDArray[np.float64]] = {}
         self.record_poses = record_poses
-        self._refreshed_at = -math.inf
-        self.last_refresh_s = 0.0
+        self.last_refresh_s = 0.0  # how long the last live refresh took
         self._refresh_started_at = -math.inf
         self._refresher: threading.Thread | None = None
         self._refresher_lock = threading.Lock()
 
     def start_refresh_if_due(self, *, more_coming: bool, interval_s: float = LIVE_REFRESH_S) -> bool:
-        """Refresh the statistics on a thread of its own, at most one at a time and at most once per
-        ``interval_s`` (from start to start), and only while fewer than ``LIVE_REFRESH_SLOTS`` sessions' run; while
-        frames keep coming, deferring the cells that changed by less
-        than ``LIVE_MIN_CHANGE``. Fusion goes on meanwhile (the refresh works on a copy of the moments and its
+        """Refresh the statistics on a thread of its own: one at a time per session, at most once per
+        ``interval_s`` (from start to start), and only when one of the process's ``LIVE_REFRESH_SLOTS`` is free.
+        While frames keep coming it defers the cells that changed by less than ``LIVE_MIN_CHANGE``; once they stop
+        it takes in every change. Fusion goes on meanwhile (the refresh works on a copy of the moments and its
         kernel releases the GIL); readers see the last finished refresh, or refresh themselves once frames stop.
         True when one was started."""
         with self._refresher_lock:
@@ -202,22 +202,6 @@ class ScanSession:
         finally:
             LIVE_REFRESH_SLOTS.release()
         self.last_refresh_s = time.perf_counter() - start
-        self._refreshed_at = time.monotonic()
-
-    def refresh_if_due(self, *, more_coming: bool, interval_s: float = LIVE_REFRESH_S) -> bool:
-        """Bring the cloud's statistics up to date when nothing more is waiting, else when ``interval_s`` has
-        passed since the last refresh and at least as long as that refresh took (so that fusing frames keeps at
-        least half of the time while they keep coming), on the caller's thread. True when it refreshed."""
-        if self.cloud.stale_frames == 0 and (more_coming or self.cloud.deferred_cells == 0):
-            return False
-        since = time.monotonic() - self._refreshed_at
-        if more_coming and since < max(interval_s, self.last_refresh_s):
-            return False
-        start = time.perf_counter()
-        self.cloud.refresh(min_change=LIVE_MIN_CHANGE if more_coming else 0.0)
-        self.last_refresh_s = time.perf_counter() - start
-        self._refreshed_at = time.monotonic()
-        return True
 
     def add_frame(self, frame: Frame, *, stride: int | None = None) -> FrameOutcome:
         """Fuse one frame (registering it first when it has no pose); the outcome says whether it was fused.
