@@ -66,9 +66,14 @@ class LiveHub:
         self._regions_stale = True
         self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
 
-    def start(self) -> None:
+    def start(self, first: Subscriber) -> int:
+        """Listen to the session's frames, register the first subscriber, then start computing (in this order:
+        a hub that computed before it had a subscriber would see no one asking for regions, and could end the
+        stream of a stopped session without them); returns the frame version the subscriber starts after."""
         self.session.listeners.append(self._on_frame)
+        version = self.add(first)
         self._thread.start()
+        return version
 
     def close(self) -> None:
         """Stop listening and computing (does not wait for a computation in progress)."""
@@ -230,8 +235,9 @@ class LiveHubs:
                     coverage_threshold=self.coverage_threshold,
                 )
                 self._hubs[session.id] = hub
-                hub.start()
-            version = hub.add(subscriber)
+                version = hub.start(subscriber)
+            else:
+                version = hub.add(subscriber)
         return hub, LiveView(frame_version=version, regions_limit=subscriber.options.regions_limit)
 
     def unsubscribe(self, hub: LiveHub, subscriber: Subscriber) -> None:
