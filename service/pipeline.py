@@ -41,7 +41,7 @@ from ingest.noise import depth_sigmas
 FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
 LIVE_REFRESH_S = 0.5  # while frames keep coming, the statistics are refreshed at most this often
 # while frames keep coming, a refresh defers the cells whose moments changed by less than this (FusedCloud.refresh):
-# on a sweep over the shipped recording, lambda within 0.0064 (p99) of the exact one, refreshes ~20% cheaper
+# on a sweep over the shipped recording, lambda within 0.0064 (p99) of the exact one, refreshes 0.74 -> 0.46 s
 # (benchmarks/bench_live_refresh.py)
 LIVE_MIN_CHANGE = 0.25
 DEFAULT_FRAME_INTERVAL_S = 1 / 30  # for the speed bound when a frame's timestamp does not advance
