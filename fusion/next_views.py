@@ -1,0 +1,583 @@
+"""Where to scan next: candidate views ranked by the information a new frame from them is expected to bring.
+
+The fused cloud and its seen-empty layer (``fusion.seen_space``) are put on one coarse voxel grid over the
+volume of interest (the surface seen so far, a few voxels around it): each voxel holds surface (fused cells),
+was seen empty, or was never observed. Candidate views lie in the station's workspace (a sphere or hemisphere
+around the object, a turntable ring, or free space around it) and look at the object; each is scored by casting
+a grid of its rays through the voxels (exact traversal) up to the sensor's range:
+
+- a ray that reaches surface first observes it, at range r and incidence theta, where the sensor measures (range
+  and incidence within its limits); each cell it covers gets m = (v f / r)^2 cos(theta) new samples of variance
+  sigma_n^2(r, theta) along the normal (the sensor's noise model, Omega of Sec. 2 projected on the normal), so its
+  positional variance sigma_c^2 (n^T Sigma n of the fused position, ``CloudSnapshot.covariance6``) becomes
+  sigma_c^2 / (1 + q), q = m sigma_c^2 / sigma_n^2. A cell's uncertainty is u = sigma_c^2 / (sigma_c^2 + v^2 / 12),
+  its variance against that of a point uniform in the cell (1 for a cell never measured, near 0 once it is known
+  much better than the cell size): its drop, summed over the cells, is the *uncertainty* gain, in cells;
+- a ray that enters never-observed space first reveals the patch it meets there (surface or empty): the
+  *frontier* gain, the patch's area in cells; beyond it the ray goes on with visibility halved per unobserved
+  voxel (unobserved space is occupied with probability 1/2), so surface behind counts less;
+- a view far from the current one costs travel: the sum is multiplied by exp(-travel_per_m * distance).
+
+The best ``k`` views are chosen greedily by their joint gain (lazily: a gain only shrinks as views are chosen,
+so a view is rescored only when it reaches the top): after each choice the voxels it reveals count as observed
+and the cells it sees as measured once more; a ray of a later view stops at a voxel a chosen view reveals
+(what lies there, surface or empty, is that view's gain). ``objective="unobserved"`` scores instead by the
+unobserved voxels
+a view sees (each weighted by its visibility, as above): the volumetric information gain of Isler et al. 2016,
+"An information gain formulation for active volumetric 3D reconstruction" (ICRA), and Delmerico et al. 2018
+(Autonomous Robots 42), kept as the reference planner of the benchmark.
+
+Everything is a pure function of the arrays it is given.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import ArrayLike, NDArray
+
+from fusion import _cells
+from fusion._validation import as_positive_float, as_positive_int
+from fusion.fused_cloud import CloudSnapshot
+
+FloatArray = NDArray[np.float64]
+
+UNKNOWN, EMPTY, SURFACE, REVEALED = 0, 1, 2, 3  # grid states; REVEALED: first seen by a chosen view
+WORKSPACES = ("sphere", "hemisphere", "ring", "free")
+OBJECTIVES = ("information", "unobserved")
+PAD_VOXELS = 2  # the volume of interest reaches this many voxels beyond the surface seen
+MAX_GRID_VOXELS = 1 << 25  # 32 M voxels (~200 MB of grids): a finer one asks for a coarser seen-empty layer
+UNOBSERVED_VISIBILITY = 0.5  # a ray's visibility is multiplied by it at each unobserved voxel it crosses
+_RANGE_BINS, _ANGLE_BINS = 64, 16
+
+# observation variance along the surface normal, metres^2, of ranges (N,) metres and incidences (N,) radians
+ObservationVariance = Callable[[FloatArray, FloatArray], FloatArray]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """The sensor views are planned for: intrinsics K (3, 3) of a width x height image (OpenCV axes), the range
+    it measures in (metres) and the largest incidence it measures at (degrees from the surface normal)."""
+
+    K: FloatArray
+    width: int
+    height: int
+    min_range_m: float = 0.2
+    max_range_m: float = 4.0
+    max_incidence_deg: float = 75.0
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError("camera K must be a finite (3, 3) matrix with positive focal lengths")
+        as_positive_int(self.width, name="width")
+        as_positive_int(self.height, name="height")
+        if not 0 <= self.min_range_m < self.max_range_m or not math.isfinite(self.max_range_m):
+            raise ValueError(
+                f"camera range must satisfy 0 <= min < max < inf, got {self.min_range_m}..{self.max_range_m}"
+            )
+        if not 0 < self.max_incidence_deg < 90:
+            raise ValueError(f"max_incidence_deg must be in (0, 90), got {self.max_incidence_deg}")
+
+    @property
+    def half_fov_rad(self) -> float:
+        """The smaller half field of view (horizontal or vertical)."""
+        return min(math.atan(self.width / 2 / self.K[0, 0]), math.atan(self.height / 2 / self.K[1, 1]))
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Where the camera may go. shape: sphere (around the object), hemisphere (its half on the +up side), ring (a
+    turntable's: circles at ``ring_elevations_deg`` above the plane normal to up) or free (spheres of several radii
+    in the sensor's range). center: the object's centre (None: the centre of the surface seen). radius_m: distance
+    from the centre (None: the nearest at which the object fits the field of view, within the sensor's range).
+    positions: candidate positions (sphere, hemisphere, free; the ring uses them over its circles).
+    object_radius_m: the object lies within this distance of the centre: only what a view reveals or measures
+    there counts (what lies beyond still occludes); None: all the surface seen so far is the object."""
+
+    shape: Literal["sphere", "hemisphere", "ring", "free"] = "sphere"
+    center: tuple[float, float, float] | None = None
+    radius_m: float | None = None
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    ring_elevations_deg: tuple[float, ...] = (20.0, 50.0)
+    positions: int = 96
+    object_radius_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.shape not in WORKSPACES:
+            raise ValueError(f"unknown workspace {self.shape!r}; known: {', '.join(WORKSPACES)}")
+        if self.radius_m is not None:
+            as_positive_float(self.radius_m, name="radius_m")
+        if self.object_radius_m is not None:
+            as_positive_float(self.object_radius_m, name="object_radius_m")
+        as_positive_int(self.positions, name="positions", at_most=10_000)
+        if not np.linalg.norm(self.up) > 0:
+            raise ValueError("workspace up must be a non-zero vector")
+
+
+@dataclass(frozen=True, eq=False)
+class NextView:
+    """A suggested view: pose (4, 4) camera-to-world (OpenCV axes: z forward, y down), position (3,) and target
+    (3,) in metres; gain: its score (its share of the joint gain of the views before it, travel included);
+    components: uncertainty and frontier (cells), unobserved (voxels), travel_m and travel_factor; visible_cells:
+    fused cells in the surface voxels its rays reach with at most one unobserved voxel before them."""
+
+    pose: FloatArray
+    position: FloatArray
+    target: FloatArray
+    gain: float
+    components: dict[str, float] = field(default_factory=dict)
+    visible_cells: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class _Grid:
+    state: NDArray[np.int8]  # (X, Y, Z)
+    surface: NDArray[np.int32]  # (X, Y, Z) index into the surface arrays, -1
+    variance: FloatArray  # (S,) harmonic mean of the positional variances of the voxel's cells along the normal, m^2
+    normal: FloatArray  # (S, 3) unit
+    cells: NDArray[np.int32]  # (S,)
+    origin: FloatArray  # (3,) world position of voxel (0, 0, 0)'s corner
+    voxel: float
+    center: FloatArray
+    radius: float
+
+
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> FloatArray:
+    """T_world_camera (4, 4) of an OpenCV camera (x right, y down, z forward) at eye (3,) looking at target (3,),
+    its image's up towards ``up`` (another axis when the view is along it)."""
+    eye_v, target_v = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    forward = target_v - eye_v
+    norm = np.linalg.norm(forward)
+    if not norm > 0:
+        raise ValueError("look_at: eye and target coincide")
+    forward /= norm
+    up_v = np.asarray(up, dtype=np.float64)
+    right = np.cross(forward, up_v)
+    if np.linalg.norm(right) < 1e-6 * np.linalg.norm(up_v):
+        right = np.cross(forward, np.roll(up_v, 1) + np.array([0.0, 1e-3, 0.0]))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye_v
+    return pose
+
+
+def fibonacci_directions(count: int) -> FloatArray:
+    """(count, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    azimuth = math.pi * (3.0 - math.sqrt(5.0)) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.column_stack([r * np.cos(azimuth), r * np.sin(azimuth), z])
+
+
+def stereo_observation_variance(*, focal_px: float, baseline_m: float, sigma_disparity_px: float,
+                                sigma_pixel_px: float = 0.5) -> ObservationVariance:  # fmt: skip
+    """sigma_n^2(r, theta) of a stereo camera: depth sigma z^2 sigma_d / (f b) and lateral z sigma_px / f, projected
+    on the normal (cos^2 and sin^2 of the incidence)."""
+
+    def variance(ranges: FloatArray, incidence: FloatArray) -> FloatArray:
+        axial = ranges * ranges * (sigma_disparity_px / (focal_px * baseline_m))
+        lateral = ranges * (sigma_pixel_px / focal_px)
+        return np.asarray(axial**2 * np.cos(incidence) ** 2 + lateral**2 * np.sin(incidence) ** 2)
+
+    return variance
+
+
+def occupancy_grid(
+    snapshot: CloudSnapshot,
+    *,
+    seen_empty_keys: NDArray[np.int64],
+    seen_voxel_m: float,
+    center: ArrayLike | None = None,
+    object_radius_m: float | None = None,
+) -> _Grid:
+    """The surface seen and the space around it on a grid of ``seen_voxel_m`` voxels: surface voxels (the fused
+    cells in them, their positional variance along the mean normal), seen-empty voxels and the unobserved rest;
+    the object's centre (default: the centre of the surface's bounding box) and radius (default: its farthest
+    cell from the centre)."""
+    voxel = as_positive_float(seen_voxel_m, name="seen_voxel_m")
+    if len(snapshot) == 0:
+        raise ValueError("no fused cells yet: a next view needs a first frame")
+    coords = np.floor(snapshot.positions / voxel).astype(np.int64)
+    lo = coords.min(axis=0) - PAD_VOXELS
+    hi = coords.max(axis=0) + PAD_VOXELS
+    shape = tuple(int(s) for s in hi - lo + 1)
+    if math.prod(shape) > MAX_GRID_VOXELS:
+        raise ValueError(
+            f"the volume of interest is {shape} voxels of {voxel} m, more than {MAX_GRID_VOXELS}: plan with "
+            "coarser seen-empty voxels"
+        )
+    state = np.zeros(shape, np.int8)
+    empty = _cells.unpack(np.ascontiguousarray(seen_empty_keys, dtype=np.int64)) - lo
+    inside = np.all((empty >= 0) & (empty < np.array(shape)), axis=1)
+    state[tuple(empty[inside].T)] = EMPTY
+    unique, inverse = np.unique(coords - lo, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    normals = snapshot.normals.astype(np.float64)
+    cov = snapshot.covariance6.astype(np.float64)
+    nx, ny, nz = normals[:, 0], normals[:, 1], normals[:, 2]
+    along = (cov[:, 0] * nx * nx + cov[:, 3] * ny * ny + cov[:, 5] * nz * nz
+             + 2 * (cov[:, 1] * nx * ny + cov[:, 2] * nx * nz + cov[:, 4] * ny * nz))  # fmt: skip
+    cells = np.bincount(inverse, minlength=len(unique))
+    # the harmonic mean: a voxel measured well stays so when noise spills a few fresh cells into it
+    precision = np.bincount(inverse, weights=1.0 / np.maximum(along, 1e-12), minlength=len(unique))
+    variance = np.asarray(cells / precision, dtype=np.float64)
+    normal = np.column_stack([np.bincount(inverse, weights=normals[:, a], minlength=len(unique)) for a in range(3)])
+    length = np.linalg.norm(normal, axis=1)
+    unit_normal = np.asarray(
+        np.where(length[:, None] > 1e-9, normal / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0]), np.float64
+    )
+    state[tuple(unique.T)] = SURFACE
+    surface = np.full(shape, -1, np.int32)
+    surface[tuple(unique.T)] = np.arange(len(unique), dtype=np.int32)
+    positions = snapshot.positions
+    centre = 0.5 * (positions.min(axis=0) + positions.max(axis=0)) if center is None else np.asarray(center, float)
+    radius = float(np.linalg.norm(positions - centre, axis=1).max()) if object_radius_m is None else object_radius_m
+    return _Grid(
+        state,
+        surface,
+        variance,
+        unit_normal,
+        cells.astype(np.int32),
+        lo.astype(np.float64) * voxel,
+        voxel,
+        centre,
+        max(radius, voxel),
+    )
+
+
+def candidate_poses(
+    *, workspace: Workspace, camera: Camera, center: FloatArray, object_radius_m: float, seed: int = 0
+) -> FloatArray:
+    """(N, 4, 4) candidate camera poses of the workspace, each looking at the object's centre or near it."""
+    up = np.asarray(workspace.up, dtype=np.float64)
+    up /= np.linalg.norm(up)
+    radius = workspace.radius_m
+    if radius is None:
+        fit = object_radius_m / math.sin(camera.half_fov_rad)
+        radius = min(max(fit, camera.min_range_m + object_radius_m), camera.max_range_m)
+    if not camera.min_range_m < radius <= camera.max_range_m + object_radius_m:
+        raise ValueError(
+            f"workspace radius {radius:.3g} m is outside the camera's range "
+            f"{camera.min_range_m}..{camera.max_range_m} m"
+        )
+    if workspace.shape == "ring":
+        per_ring = max(1, workspace.positions // len(workspace.ring_elevations_deg))
+        side = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+        side /= np.linalg.norm(side)
+        third = np.cross(up, side)
+        rows = []
+        for elevation in np.radians(workspace.ring_elevations_deg):
+            azimuth = 2 * math.pi * (np.arange(per_ring) + 0.5) / per_ring
+            rows.append(math.cos(elevation) * (np.cos(azimuth)[:, None] * side + np.sin(azimuth)[:, None] * third)
+                        + math.sin(elevation) * up)  # fmt: skip
+        positions = center + radius * np.vstack(rows)
+    elif workspace.shape == "free":
+        radii = np.linspace(max(camera.min_range_m + object_radius_m, 0.6 * radius), radius * 1.5, 3)
+        directions = fibonacci_directions(workspace.positions)
+        positions = np.vstack([center + r * directions for r in radii])
+    else:
+        directions = fibonacci_directions(workspace.positions * (2 if workspace.shape == "hemisphere" else 1))
+        if workspace.shape == "hemisphere":
+            directions = directions[directions @ up >= 0.0]
+        positions = center + radius * directions
+    rng = np.random.default_rng(seed)
+    # each position looks at the centre, and at two points a third of the object's radius off it
+    offsets = np.vstack([np.zeros(3), rng.normal(size=(2, 3))])
+    offsets[1:] *= object_radius_m / 3 / np.linalg.norm(offsets[1:], axis=1, keepdims=True)
+    poses = [look_at(p, center + o, up) for p in positions for o in offsets]
+    return np.asarray(poses)
+
+
+def next_best_views(
+    snapshot: CloudSnapshot,
+    *,
+    seen_empty_keys: NDArray[np.int64],
+    seen_voxel_m: float,
+    camera: Camera,
+    observation_variance: ObservationVariance,
+    workspace: Workspace | None = None,
+    current_pose: ArrayLike | None = None,
+    k: int = 3,
+    objective: Literal["information", "unobserved"] = "information",
+    travel_per_m: float = 0.25,
+    rays: tuple[int, int] = (64, 48),
+    candidates: FloatArray | None = None,
+    seed: int = 0,
+) -> list[NextView]:
+    """The ``k`` best next views, best first (see the module's docstring).
+
+    snapshot: the fused cloud; seen_empty_keys (M,): ``SeenSpace.keys()`` of voxels of ``seen_voxel_m``;
+    observation_variance: sigma_n^2(range, incidence) of the sensor; current_pose (4, 4): where the camera is
+    (travel is measured from it; None: no travel cost); rays: columns x rows of rays cast per view; candidates:
+    (N, 4, 4) poses to rank instead of the workspace's. Raises ValueError on an empty cloud or a bad argument.
+    """
+    k = as_positive_int(k, name="k", at_most=64)
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}; known: {', '.join(OBJECTIVES)}")
+    if not (math.isfinite(travel_per_m) and travel_per_m >= 0):
+        raise ValueError(f"travel_per_m must be finite and >= 0, got {travel_per_m}")
+    workspace = Workspace() if workspace is None else workspace
+    grid = occupancy_grid(snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m,
+                          center=workspace.center, object_radius_m=workspace.object_radius_m)  # fmt: skip
+    if candidates is None:
+        poses = candidate_poses(workspace=workspace, camera=camera, center=grid.center,
+                                object_radius_m=grid.radius, seed=seed)  # fmt: skip
+    else:
+        poses = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
+    if len(poses) == 0:
+        raise ValueError("no candidate views in the workspace")
+    directions, footprint = _camera_rays(camera, *(as_positive_int(r, name="rays", at_most=1024) for r in rays))
+    table = _variance_table(camera, observation_variance)
+    here = None if current_pose is None else np.asarray(current_pose, dtype=np.float64).reshape(4, 4)[:3, 3]
+    state = grid.state.copy()
+    variance = grid.variance.copy()
+    cos_limit = math.cos(math.radians(camera.max_incidence_deg))
+    fine = snapshot.voxel_size
+
+    arguments = (
+        directions, footprint, state, grid.surface, variance, grid.normal, grid.cells, grid.origin, grid.voxel,
+        (grid.center - grid.origin) / grid.voxel, (grid.radius / grid.voxel + 0.5) ** 2, fine, fine * fine / 12.0,
+        float(camera.K[0, 0]), camera.min_range_m, camera.max_range_m, cos_limit, table,
+    )  # fmt: skip
+
+    def value(index: int, parts: NDArray[np.float64]) -> float:
+        gain = parts[0] + parts[1] if objective == "information" else parts[2]
+        travel = 0.0 if here is None else float(np.linalg.norm(poses[index][:3, 3] - here))
+        return float(gain * math.exp(-travel_per_m * travel))
+
+    def score(index: int, commit: bool) -> tuple[float, NDArray[np.float64]]:
+        parts = _cast(poses[index], *arguments, commit)
+        return value(index, parts), parts
+
+    first = _cast_all(np.ascontiguousarray(poses), *arguments)  # every candidate at once, in parallel
+    heap = [(-value(i, first[i]), i, 0) for i in range(len(poses))]
+    heapq.heapify(heap)
+    chosen: list[NextView] = []
+    while heap and len(chosen) < k:
+        _, index, fresh_at = heapq.heappop(heap)
+        if fresh_at != len(chosen):  # scored before the last choice: rescore, and take it if it stays on top
+            heapq.heappush(heap, (-score(index, False)[0], index, len(chosen)))
+            continue
+        gain, parts = score(index, True)
+        travel = 0.0 if here is None else float(np.linalg.norm(poses[index][:3, 3] - here))
+        pose = poses[index].copy()
+        chosen.append(
+            NextView(
+                pose=pose,
+                position=pose[:3, 3].copy(),
+                target=_target_of(pose, grid.center),
+                gain=float(gain),
+                components={
+                    "uncertainty": float(parts[0]),
+                    "frontier": float(parts[1]),
+                    "unobserved": float(parts[2]),
+                    "travel_m": travel,
+                    "travel_factor": math.exp(-travel_per_m * travel),
+                },
+                visible_cells=int(parts[3]),
+            )
+        )
+    return chosen
+
+
+def _target_of(pose: FloatArray, center: FloatArray) -> FloatArray:
+    """The point on the view's axis nearest the object's centre."""
+    forward = pose[:3, 2]
+    return np.asarray(pose[:3, 3] + max(float((center - pose[:3, 3]) @ forward), 0.0) * forward)
+
+
+def _camera_rays(camera: Camera, columns: int, rows: int) -> tuple[FloatArray, FloatArray]:
+    """(R, 3) unit ray directions in the camera frame through a columns x rows grid of pixel blocks, and (R,)
+    each block's area per squared range (steradian-like: a ray at range r covers footprint * r^2 square metres
+    of a surface facing it)."""
+    K = np.asarray(camera.K, dtype=np.float64)
+    u = (np.arange(columns) + 0.5) * camera.width / columns
+    v = (np.arange(rows) + 0.5) * camera.height / rows
+    uu, vv = np.meshgrid(u, v)
+    x, y = (uu.ravel() - K[0, 2]) / K[0, 0], (vv.ravel() - K[1, 2]) / K[1, 1]
+    rays = np.column_stack([x, y, np.ones_like(x)])
+    length = np.linalg.norm(rays, axis=1)
+    block = (camera.width / columns / K[0, 0]) * (camera.height / rows / K[1, 1])  # on the z = 1 plane
+    return rays / length[:, None], block / length**3  # the z = 1 patch seen from the ray's range
+
+
+def _variance_table(camera: Camera, observation_variance: ObservationVariance) -> FloatArray:
+    """sigma_n^2 on a (range, incidence) grid: ``_RANGE_BINS`` ranges over the camera's range, ``_ANGLE_BINS``
+    incidences up to its limit."""
+    ranges = np.linspace(max(camera.min_range_m, 1e-3), camera.max_range_m, _RANGE_BINS)
+    angles = np.linspace(0.0, math.radians(camera.max_incidence_deg), _ANGLE_BINS)
+    rr, aa = np.meshgrid(ranges, angles, indexing="ij")
+    table = np.asarray(observation_variance(rr.ravel(), aa.ravel()), dtype=np.float64).reshape(rr.shape)
+    if not (np.isfinite(table).all() and (table > 0).all()):
+        raise ValueError("observation_variance must be finite and > 0 over the camera's range")
+    return np.ascontiguousarray(table)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _cast_all(
+    poses: NDArray[np.float64],
+    directions: NDArray[np.float64],
+    footprint: NDArray[np.float64],
+    state: NDArray[np.int8],
+    surface: NDArray[np.int32],
+    variance: NDArray[np.float64],
+    normal: NDArray[np.float64],
+    cells: NDArray[np.int32],
+    origin: NDArray[np.float64],
+    voxel: float,
+    interest: NDArray[np.float64],
+    interest_r2: float,
+    fine: float,
+    resolution2: float,
+    focal: float,
+    min_range: float,
+    max_range: float,
+    cos_limit: float,
+    table: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """(N, 4) ``_cast`` of each of the poses (N, 4, 4), without committing any."""
+    out = np.empty((poses.shape[0], 4))
+    for i in prange(poses.shape[0]):
+        out[i] = _cast(poses[i], directions, footprint, state, surface, variance, normal, cells, origin, voxel,
+                       interest, interest_r2, fine, resolution2, focal, min_range, max_range, cos_limit, table,
+                       False)  # fmt: skip
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _cast(
+    pose: NDArray[np.float64],
+    directions: NDArray[np.float64],
+    footprint: NDArray[np.float64],
+    state: NDArray[np.int8],
+    surface: NDArray[np.int32],
+    variance: NDArray[np.float64],
+    normal: NDArray[np.float64],
+    cells: NDArray[np.int32],
+    origin: NDArray[np.float64],
+    voxel: float,
+    interest: NDArray[np.float64],
+    interest_r2: float,
+    fine: float,
+    resolution2: float,
+    focal: float,
+    min_range: float,
+    max_range: float,
+    cos_limit: float,
+    table: NDArray[np.float64],
+    commit: bool,
+) -> NDArray[np.float64]:
+    """[uncertainty gain (cells), frontier gain (cells), unobserved voxels seen, visible cells] of one view,
+    counting only voxels within sqrt(interest_r2) of ``interest`` (grid units); with ``commit`` the view counts as
+    taken: what it reveals is REVEALED and the variance of what it sees drops."""
+    out = np.zeros(4)
+    nx, ny, nz = state.shape[0], state.shape[1], state.shape[2]
+    # the camera in grid units
+    ex, ey, ez = (pose[0, 3] - origin[0]) / voxel, (pose[1, 3] - origin[1]) / voxel, (pose[2, 3] - origin[2]) / voxel
+    n_range, n_angle = table.shape[0], table.shape[1]
+    range_step = (max_range - max(min_range, 1e-3)) / (n_range - 1)
+    angle_step = math.acos(cos_limit) / (n_angle - 1)
+    seen = np.zeros(variance.shape[0], np.bool_)
+    revealed = np.empty((directions.shape[0], 3), np.int64)  # marked once the view is done: its rays meet them
+    n_revealed = 0
+    max_t = max_range / voxel
+    for r in range(directions.shape[0]):
+        cx, cy, cz = directions[r, 0], directions[r, 1], directions[r, 2]
+        dx = pose[0, 0] * cx + pose[0, 1] * cy + pose[0, 2] * cz
+        dy = pose[1, 0] * cx + pose[1, 1] * cy + pose[1, 2] * cz
+        dz = pose[2, 0] * cx + pose[2, 1] * cy + pose[2, 2] * cz
+        # the ray's entry into and exit from the grid's box (slabs), in voxels along the unit ray
+        t0, t1 = 0.0, max_t
+        for o, d, n in ((ex, dx, nx), (ey, dy, ny), (ez, dz, nz)):
+            if abs(d) < 1e-12:
+                if o < 0.0 or o >= n:
+                    t1 = -1.0
+            else:
+                a, b = (0.0 - o) / d, (n - o) / d
+                if a > b:
+                    a, b = b, a
+                t0, t1 = max(t0, a), min(t1, b)
+        if t0 >= t1:
+            continue
+        t0 += 1e-9
+        px, py, pz = ex + t0 * dx, ey + t0 * dy, ez + t0 * dz
+        ix = min(max(math.floor(px), 0), nx - 1)
+        iy = min(max(math.floor(py), 0), ny - 1)
+        iz = min(max(math.floor(pz), 0), nz - 1)
+        sx, sy, sz = 1 if dx > 0 else -1, 1 if dy > 0 else -1, 1 if dz > 0 else -1
+        tx = t0 + ((ix + (sx > 0)) - px) / dx if dx != 0 else np.inf
+        ty = t0 + ((iy + (sy > 0)) - py) / dy if dy != 0 else np.inf
+        tz = t0 + ((iz + (sz > 0)) - pz) / dz if dz != 0 else np.inf
+        ddx = abs(1.0 / dx) if dx != 0 else np.inf
+        ddy = abs(1.0 / dy) if dy != 0 else np.inf
+        ddz = abs(1.0 / dz) if dz != 0 else np.inf
+        visibility = 1.0
+        frontier_done = False
+        t = t0
+        while t < t1:
+            s = state[ix, iy, iz]
+            distance = t * voxel  # metres from the camera to where the ray enters this voxel
+            gx, gy, gz = ix + 0.5 - interest[0], iy + 0.5 - interest[1], iz + 0.5 - interest[2]
+            counts = gx * gx + gy * gy + gz * gz <= interest_r2  # within the object's reach
+            if s == SURFACE:
+                j = surface[ix, iy, iz]
+                cosine = abs(dx * normal[j, 0] + dy * normal[j, 1] + dz * normal[j, 2])
+                if counts and distance >= min_range and cosine >= cos_limit:
+                    rb = min(max(int((distance - min_range) / range_step + 0.5), 0), n_range - 1)
+                    ab = min(int(math.acos(min(cosine, 1.0)) / angle_step + 0.5), n_angle - 1)
+                    samples = (fine * focal / distance) ** 2 * cosine  # pixels per cell
+                    q = visibility * samples * variance[j] / table[rb, ab]
+                    patch = footprint[r] * distance * distance / cosine / (fine * fine)  # cells the ray covers
+                    before = variance[j] / (variance[j] + resolution2)
+                    after = variance[j] / (1.0 + q) / (variance[j] / (1.0 + q) + resolution2)
+                    out[0] += visibility * patch * (before - after)
+                    if not seen[j] and visibility >= 0.5:
+                        seen[j] = True
+                        out[3] += cells[j]
+                    if commit:
+                        variance[j] /= 1.0 + q
+                break
+            if s == REVEALED:  # what a chosen view will see there, surface or not, is taken: no gain beyond it
+                break
+            if s == UNKNOWN:
+                if counts and distance >= min_range:
+                    out[2] += visibility
+                    if not frontier_done:
+                        out[1] += visibility * footprint[r] * distance * distance / (fine * fine)
+                        frontier_done = True
+                        if commit:
+                            revealed[n_revealed, 0], revealed[n_revealed, 1], revealed[n_revealed, 2] = ix, iy, iz
+                            n_revealed += 1
+                visibility *= 0.5
+                if visibility < 1e-3:
+                    break
+            if tx <= ty and tx <= tz:
+                t = tx
+                ix += sx
+                tx += ddx
+                if ix < 0 or ix >= nx:
+                    break
+            elif ty <= tz:
+                t = ty
+                iy += sy
+                ty += ddy
+                if iy < 0 or iy >= ny:
+                    break
+            else:
+                t = tz
+                iz += sz
+                tz += ddz
+                if iz < 0 or iz >= nz:
+                    break
+    for i in range(n_revealed):
+        state[revealed[i, 0], revealed[i, 1], revealed[i, 2]] = REVEALED
+    return out
