@@ -302,3 +302,31 @@ def _point_set_to_points(frame: PointSetFrame) -> PointSet:
         timestamp=frame.timestamp,
         sensor_id=frame.sensor_id,
     )
+
+
+def no_return_rays(
+    frame: DepthFrame,
+    *,
+    pose: NDArray[Any],
+    range_m: float,
+    max_rays: int = 2048,
+    min_depth_m: float = 0.0,
+    max_depth_m: float = math.inf,
+) -> FloatArray:
+    """(N, 3) world points ``range_m`` along the rays of the frame's pixels that measured nothing (0, NaN, inf
+    or outside (min_depth_m, max_depth_m]), at most ``max_rays`` of them, evenly spread over the image.
+
+    pose: T_world_camera (4, 4) the frame was fused at. What these rays crossed was looked at without a return:
+    empty, or too dark, far or shiny for the sensor; either way another look from there would not help."""
+    if not (math.isfinite(range_m) and range_m > 0):
+        raise ValueError(f"range_m must be finite and > 0, got {range_m}")
+    depth = frame.depth
+    missing = ~(np.isfinite(depth) & (depth > min_depth_m) & (depth <= max_depth_m))
+    index = np.flatnonzero(missing)
+    index = index[:: max(1, math.ceil(len(index) / as_positive_int(max_rays, name="max_rays")))]
+    distortion = None if frame.distortion is None else tuple(float(c) for c in frame.distortion)
+    x, y, _ = _ray_grid(depth.shape[0], depth.shape[1], tuple(float(k) for k in frame.K.ravel()), 1, distortion)
+    rays = np.column_stack([x[index], y[index], np.ones(len(index))])
+    rays *= range_m / np.linalg.norm(rays, axis=1, keepdims=True)
+    matrix = np.asarray(pose, dtype=np.float64)
+    return np.asarray(rays @ matrix[:3, :3].T + matrix[:3, 3])
