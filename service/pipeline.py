@@ -35,11 +35,14 @@ from fusion import CloudSnapshot, FusedCloud, register_frame
 from fusion.poses import integrate_gyro
 from fusion.tracking import TrackingBounds, TrackingResult, predict_pose, track_depth
 from ingest import DepthFrame, Frame, PointSet, frame_to_points
+from fusion.seen_space import SeenSpace
+from ingest.backprojection import no_return_rays
 from ingest.imu import GyroSamples
 from ingest.noise import depth_sigmas
 
 FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
 LIVE_REFRESH_S = 0.5  # while frames keep coming, the statistics are refreshed at most this often
+CARVE_INTERVAL_S = 0.25  # a live camera's rays are carved into the seen-empty layers at most this often
 # while frames keep coming, a refresh defers the cells whose moments changed by less than this (FusedCloud.refresh):
 # on a sweep over the shipped recording, lambda within 0.0064 (p99) of the exact one, refreshes 0.74 -> 0.46 s
 # (benchmarks/bench_live_refresh.py)
@@ -109,6 +112,18 @@ class SessionSummary:
             self.rejected.append(outcome)
 
 
+@dataclass(frozen=True, eq=False)
+class CameraView:
+    """The camera of the last depth frame fused: intrinsics K (3, 3) of a width x height image, its noise model and
+    the pose T_world_camera (4, 4) it was fused at (the next views are planned for this camera, from there)."""
+
+    K: NDArray[np.float64]
+    width: int
+    height: int
+    noise: Any
+    pose: NDArray[np.float64]
+
+
 @dataclass(frozen=True)
 class _Placement:
     """Where a frame's points went: fused (``accepted``) or not, and why; ICP's fit when it was registered."""
@@ -131,6 +146,11 @@ class ScanSession:
     ``TRACKING_STATES``. With ``fidelity``, ``points_options`` default ``fit_radius_px`` to ``FIT_RADIUS_PX``, and
     the points' confidence scales their fidelity weights; without, no fit is computed. ``tracking_options``:
     fields of ``fusion.tracking.TrackingBounds``. ``record_poses``: keep each tracked pose in ``tracked_poses``.
+    ``seen_voxel_cells``: record the space frames saw empty on voxels of this many cells (``seen``, a
+    ``fusion.seen_space.SeenSpace``) and what depth frames' rays crossed without a return up to
+    ``no_return_range_m`` (``missed``), from a frame at most every ``carve_interval_s`` of frame time (consecutive
+    frames of a 30 fps camera see nearly the same space); None: neither. ``camera`` is the ``CameraView`` of the
+    last depth frame fused.
     """
 
     def __init__(
@@ -143,9 +163,18 @@ class ScanSession:
         tracking_options: dict[str, Any] | None = None,
         kernel_sigma_cells: float | None = None,
         record_poses: bool = True,
+        seen_voxel_cells: int | None = None,
+        no_return_range_m: float = 1.5,
+        carve_interval_s: float = CARVE_INTERVAL_S,
     ) -> None:
         sigma = None if kernel_sigma_cells is None else kernel_sigma_cells * voxel_size  # None: FusedCloud's default
         self.cloud = FusedCloud(voxel_size, kernel_sigma_m=sigma, fidelity=fidelity)
+        self.seen = None if seen_voxel_cells is None else SeenSpace(seen_voxel_cells * voxel_size)
+        self.missed = None if seen_voxel_cells is None else SeenSpace(seen_voxel_cells * voxel_size)
+        self.no_return_range_m = float(no_return_range_m)
+        self.carve_interval_s = float(carve_interval_s)
+        self._carved_at = -math.inf  # frame time of the last frame whose rays were carved
+        self.camera: CameraView | None = None
         self.points_options = {"fit_radius_px": FIT_RADIUS_PX if fidelity else None, **(points_options or {})}
         self.registration_options = dict(registration_options or {})
         self.tracking_bounds = TrackingBounds(**(tracking_options or {}))  # TypeError names an unknown bound
@@ -210,6 +239,8 @@ class ScanSession:
         options = self.points_options if stride is None else {**self.points_options, "stride": stride}
         points = frame_to_points(frame, **options)
         placement = self._place(frame, points)
+        if placement.accepted and isinstance(frame, DepthFrame):
+            self._saw(frame, points, options)
         sigma_m = sigma_deg = None
         if placement.pose_covariance is not None:
             covariance = placement.pose_covariance
@@ -236,6 +267,29 @@ class ScanSession:
 
     def snapshot(self) -> CloudSnapshot:
         return self.cloud.snapshot()
+
+    def _saw(self, frame: DepthFrame, points: PointSet, options: dict[str, Any]) -> None:
+        """Remember the camera of a fused depth frame; record the space its rays crossed (``carve_interval_s``)."""
+        pose = frame.pose if frame.pose is not None else self._pose
+        if pose is None:
+            return
+        height, width = frame.shape
+        self.camera = CameraView(K=frame.K, width=width, height=height, noise=frame.noise, pose=np.array(pose))
+        since = frame.timestamp - self._carved_at
+        if self.seen is None or self.missed is None or 0 <= since < self.carve_interval_s:
+            return  # a frame whose clock went back is carved: a new recording, or a restart
+        self._carved_at = frame.timestamp
+        world = points.points if points.in_world else points.points @ pose[:3, :3].T + pose[:3, 3]
+        self.seen.carve(pose[:3, 3], world)
+        ends = no_return_rays(
+            frame,
+            pose=pose,
+            range_m=self.no_return_range_m,
+            max_rays=self.missed.max_rays,
+            min_depth_m=float(options.get("min_depth_m", 0.0)),
+            max_depth_m=float(options.get("max_depth_m", math.inf)),
+        )
+        self.missed.carve(pose[:3, 3], ends, margin_voxels=0.0)
 
     def _place(self, frame: Frame, points: PointSet) -> _Placement:
         """Fuse ``points`` where they belong: as they are (already in the world frame), at the world's origin

@@ -90,6 +90,37 @@ class RegionSettings(BaseModel):
     max_extent_m: float = Field(0.5, gt=0, description="larger low-confidence areas are cut into regions this size")
 
 
+class PlannerSettings(BaseModel):
+    """Where to scan next (fusion.next_views): the station's workspace, the sensor's limits and the trade-offs."""
+
+    workspace: Literal["sphere", "hemisphere", "ring", "free"] = Field(
+        "sphere", description="where the camera can go: around the object, its upper half, a turntable ring, or free"
+    )
+    radius_m: float | None = Field(
+        None,
+        gt=0,
+        description="distance of the workspace from the object's centre (none: where the object fits the view)",
+    )
+    center: tuple[float, float, float] | None = Field(
+        None, description="the object's centre, world frame (none: the centre of the surface seen)"
+    )
+    object_radius_m: float | None = Field(
+        None, gt=0, description="the object lies within this of the centre: only that counts (none: all surface seen)"
+    )
+    up: tuple[float, float, float] = Field((0.0, 0.0, 1.0), description="the world's up: hemisphere, ring, image up")
+    min_range_m: float = Field(0.2, ge=0, description="nearest range the sensor measures")
+    max_range_m: float = Field(2.0, gt=0, description="farthest range a view is planned for")
+    max_incidence_deg: float = Field(75.0, gt=0, lt=90, description="steepest incidence the sensor measures at")
+    travel_per_m: float = Field(0.25, ge=0, description="a view's gain is multiplied by exp(-this * metres travelled)")
+    positions: int = Field(96, ge=4, le=10_000, description="candidate camera positions in the workspace")
+    seen_voxel_cells: int = Field(
+        2, ge=1, le=64, description="edge of the voxels of the seen-empty layer (where frames saw no surface), in cells"
+    )
+    no_return_range_m: float = Field(
+        1.5, gt=0, description="rays that measured nothing count as looked at up to this range"
+    )
+
+
 class ServerSettings(BaseModel):
     """The HTTP server (scanfuse serve)."""
 
@@ -206,6 +237,7 @@ class Settings(BaseSettings):
     ingest: IngestSettings = IngestSettings()
     fusion: FusionSettings = FusionSettings()
     regions: RegionSettings = RegionSettings()
+    planner: PlannerSettings = PlannerSettings()
     tracking: TrackingSettings = TrackingSettings()
     server: ServerSettings = ServerSettings()
     batch: BatchSettings = BatchSettings()

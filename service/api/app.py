@@ -78,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         limits=session_limits(settings),
         kernel_sigma_cells=settings.fusion.kernel_sigma_cells,
         tracking_options=settings.tracking.model_dump(),
+        planner_options=settings.planner.model_dump(),
     )
     hubs = LiveHubs(coverage_threshold=settings.regions.confidence_threshold)
     jobs = JobManager(

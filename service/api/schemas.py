@@ -277,6 +277,31 @@ class RegionOut(BaseModel):
     gain: float
 
 
+class GainComponents(BaseModel):
+    uncertainty: float = Field(..., description="expected drop of the seen cells' uncertainty, in cells")
+    frontier: float = Field(..., description="area of never-observed space the view reveals, in cells")
+    unobserved: float = Field(..., description="never-observed voxels it sees, weighted by visibility (Isler 2016)")
+    travel_m: float = Field(..., description="distance from the camera's last pose, metres")
+    travel_factor: float = Field(..., description="exp(-travel_per_m * travel_m), which the gain includes")
+
+
+class NextViewOut(BaseModel):
+    """A suggested camera pose, with what it is expected to bring."""
+
+    pose: list[float] = Field(
+        ..., min_length=16, max_length=16, description="camera-to-world 4x4, row-major, OpenCV camera axes"
+    )
+    position: Vector3
+    target: Vector3 = Field(..., description="the point on the view's axis nearest the object's centre")
+    gain: float = Field(..., description="(uncertainty + frontier) * travel_factor, net of the views before it")
+    gain_components: GainComponents
+    visible_cells: int = Field(..., description="fused cells in the surface its rays reach")
+
+
+class NextViewsOut(BaseModel):
+    views: list[NextViewOut] = Field(..., description="best first; each one's gain counts what those before it bring")
+
+
 class MapSlice(BaseModel):
     kind: MapKind = Field(..., description=MAP_KINDS)
     shape: list[int] = Field(..., min_length=2, max_length=2, description="rows, columns")

@@ -18,13 +18,15 @@ from service.cli import (
     replay,
     resample,
     serve,
+    simulate,
     stream,
 )
 from service.runtime import limit_blas_threads
 
 # one module per command, each with add_parser(commands) and the run(args) -> exit code it sets as `func`
 COMMANDS = (
-    figures, devices, serve, stream, replay, merge, batch, inspect, resample, reconstruct, record, convert, export,
+    figures, devices, serve, stream, simulate, replay, merge, batch, inspect, resample, reconstruct, record, convert,
+    export,
 )  # fmt: skip
 
 

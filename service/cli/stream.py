@@ -74,8 +74,11 @@ class Station:
             raise ValueError(f"--server must be an http(s) URL such as http://127.0.0.1:8000, got {self.server!r}")
         self._url = url
 
-    def request(self, method: str, path: str, body: bytes | None = None, content_type: str | None = None) -> Any:
-        """(status, headers, decoded JSON or None) of one request; OSError / HTTPException when the server is away."""
+    def request(
+        self, method: str, path: str, body: bytes | None = None, content_type: str | None = None, *, raw: bool = False
+    ) -> Any:
+        """(status, headers, decoded JSON or None; with ``raw`` the body's bytes) of one request; OSError /
+        HTTPException when the server is away."""
         if self._connection is None:
             kind = http.client.HTTPSConnection if self._url.scheme == "https" else http.client.HTTPConnection
             self._connection = kind(self._url.hostname or "", self._url.port, timeout=30)
@@ -85,13 +88,15 @@ class Station:
         try:
             self._connection.request(method, self._url.path.rstrip("/") + path, body=body, headers=headers)
             response = self._connection.getresponse()
-            raw = response.read()
+            raw_body = response.read()
         except (OSError, http.client.HTTPException):
             self._connection.close()
             self._connection = None
             raise
+        if raw:
+            return response.status, response.headers, raw_body
         try:
-            data = json.loads(raw) if raw else None
+            data = json.loads(raw_body) if raw_body else None
         except ValueError:
             data = None
         return response.status, response.headers, data

@@ -15,6 +15,7 @@ from service.registry import StationRegistry
 from service.sessions.limits import SessionLimits, StationLoad
 from service.sessions.session import Session, SessionNotFound
 from service.sessions.sources import SourcePasses
+from service.settings import PlannerSettings
 from service.storage.journal import JournalError, SessionJournal
 from service.storage.journal_scan import JournalScan, journal_entries, scan_journal
 from service.storage.records import discard_folder, empty_trash, load_sessions
@@ -40,8 +41,10 @@ class SessionManager(StationRegistry[Session]):
         limits: SessionLimits | None = None,
         kernel_sigma_cells: float | None = None,
         tracking_options: dict[str, Any] | None = None,
+        planner_options: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(SessionNotFound)
+        self.planner_options = {**PlannerSettings().model_dump(), **(planner_options or {})}
         self.kernel_sigma_cells = kernel_sigma_cells
         self.tracking_options = dict(tracking_options or {})
         self.queue_size = queue_size
@@ -94,9 +97,12 @@ class SessionManager(StationRegistry[Session]):
                 kernel_sigma_cells=self.kernel_sigma_cells,
                 tracking_options=self.tracking_options,
                 record_poses=False,
+                seen_voxel_cells=int(self.planner_options["seen_voxel_cells"]),
+                no_return_range_m=float(self.planner_options["no_return_range_m"]),
             ),
             queue_size=self.queue_size,
             region_options=self.region_options,
+            planner_options=self.planner_options,
             parameters={"voxel_size": voxel_size, "fidelity": fidelity},
             replay_frames=replay_frames,
             limits=self.limits,

@@ -17,8 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from fusion import CloudSnapshot, Region, low_confidence_regions
+from fusion.next_views import NextView
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.pipeline import ScanSession
+from service.planning import plan_next_views
 from service.sessions.limits import (
     QuotaExceeded,
     SessionLimits,
@@ -68,6 +70,7 @@ class Session:
     scan: ScanSession
     queue_size: int
     region_options: dict[str, Any]
+    planner_options: dict[str, Any] = field(default_factory=dict)  # PlannerSettings' fields
     state: str = "running"
     error: str = ""
     created: float = field(default_factory=time.time)
@@ -407,6 +410,10 @@ class Session:
         with self._regions_lock:
             self._regions = low_confidence_regions(snapshot, previous=self._regions, **self.region_options)
             return list(self._regions)
+
+    def next_views(self, k: int) -> list[NextView]:
+        """The ``k`` best next views, best first (``service.planning``); NoViewYet before a depth frame was fused."""
+        return plan_next_views(self.scan, self.snapshot(), k=k, options=self.planner_options)
 
     def status(self) -> dict[str, Any]:
         summary = self.scan.summary

@@ -4,8 +4,22 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from service.api.routes import cloud, frames, health, ingest, jobs, live, maps, metrics, page, regions, sessions
+from service.api.routes import (
+    cloud,
+    frames,
+    health,
+    ingest,
+    jobs,
+    live,
+    maps,
+    metrics,
+    next_views,
+    page,
+    regions,
+    sessions,
+)
 
 ROUTERS: tuple[APIRouter, ...] = tuple(
-    module.router for module in (health, sessions, frames, ingest, cloud, regions, maps, jobs, live, metrics, page)
+    module.router
+    for module in (health, sessions, frames, ingest, cloud, regions, next_views, maps, jobs, live, metrics, page)
 )
