@@ -33,9 +33,9 @@ from numpy.typing import NDArray
 
 from fusion import CloudSnapshot, FusedCloud, register_frame
 from fusion.poses import integrate_gyro
+from fusion.seen_space import SeenSpace
 from fusion.tracking import TrackingBounds, TrackingResult, predict_pose, track_depth
 from ingest import DepthFrame, Frame, PointSet, frame_to_points
-from fusion.seen_space import SeenSpace
 from ingest.backprojection import no_return_rays
 from ingest.imu import GyroSamples
 from ingest.noise import depth_sigmas

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from fusion import Region
 from service.live.protocol import ENDED_STATES, HubState, LiveOptions, LiveView
+from service.planning import NoViewYet, view_to_dict
 from service.sessions import Session
 
 logger = logging.getLogger("scanfuse.live")
@@ -31,10 +35,24 @@ class Subscriber:
             pass
 
 
+BEST_VIEW_MOVE_M = 0.05
+BEST_VIEW_TURN_DEG = 10.0
+
+
+def view_changed(before: dict[str, Any] | None, after: dict[str, Any]) -> bool:
+    """Whether a next view (``view_to_dict``) moved or turned enough since ``before`` to tell the clients."""
+    if before is None:
+        return True
+    old, new = np.array(before["pose"]).reshape(4, 4), np.array(after["pose"]).reshape(4, 4)
+    turned = math.degrees(math.acos(min(1.0, max(-1.0, float(old[:3, 2] @ new[:3, 2])))))
+    return bool(np.linalg.norm(old[:3, 3] - new[:3, 3]) > BEST_VIEW_MOVE_M or turned > BEST_VIEW_TURN_DEG)
+
+
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
     recomputed on a thread of its own, each at most once per interval and only after new frames (the regions at
-    least three times their own query time apart)."""
+    least three times their own query time apart). With the regions, the best next view: its version changes
+    only when the view does (moved ``BEST_VIEW_MOVE_M`` or turned ``BEST_VIEW_TURN_DEG``)."""
 
     def __init__(
         self,
@@ -61,6 +79,8 @@ class LiveHub:
         self._regions: tuple[Region, ...] = ()
         self._regions_frames = 0
         self._regions_version = 0
+        self._best_view: dict[str, Any] | None = None
+        self._best_view_version = 0
         self._ended: tuple[str, str] | None = None
         self._stats_stale = True  # compute once for the first subscriber
         self._regions_stale = True
@@ -111,6 +131,7 @@ class LiveHub:
             return HubState(
                 self._frame, self._frame_version, self._stats, self._stats_version,
                 self._regions, self._regions_frames, self._regions_version, self._ended,
+                self._best_view, self._best_view_version,
             )  # fmt: skip
 
     def _on_frame(self, event: dict[str, Any]) -> None:
@@ -194,11 +215,25 @@ class LiveHub:
         except Exception:
             logger.exception("session %s: live regions failed", self.session.id)
             return
+        best = self._best_next_view()
         with self._lock:
             self._regions = regions
             self._regions_frames = frames
             self._regions_version += 1
+            if best is not None and view_changed(self._best_view, best):
+                self._best_view = {**best, "frames_integrated": frames}
+                self._best_view_version += 1
         self._notify()
+
+    def _best_next_view(self) -> dict[str, Any] | None:
+        try:
+            views = self.session.next_views(1)
+        except NoViewYet:
+            return None
+        except Exception:  # a failing plan must not end the live view
+            logger.exception("session %s: live next view failed", self.session.id)
+            return None
+        return view_to_dict(views[0]) if views else None
 
     def _check_end(self) -> None:
         state = self.session.state

@@ -63,6 +63,8 @@ class HubState:
     regions_frames: int
     regions_version: int
     ended: tuple[str, str] | None
+    best_view: dict[str, Any] | None = None  # the best next view (``view_to_dict``, with frames_integrated)
+    best_view_version: int = 0
 
 
 class LiveView:
@@ -72,6 +74,7 @@ class LiveView:
         self.frame_version = frame_version
         self.stats_version = 0
         self.regions_version = 0
+        self.best_view_version = 0
         self.regions_limit = regions_limit
         self.known: dict[int, tuple[int, float]] = {}
         self.ended = False
@@ -89,6 +92,9 @@ class LiveView:
             message = self._regions_diff(state.regions[: self.regions_limit], state.regions_frames)
             if message is not None:
                 return message
+        if self.regions_limit and state.best_view is not None and state.best_view_version > self.best_view_version:
+            self.best_view_version = state.best_view_version
+            return {"type": "next_view", **state.best_view}
         if state.ended is not None and not self.ended:
             self.ended = True
             return {"type": "end", "state": state.ended[0], "error": state.ended[1]}

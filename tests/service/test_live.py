@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
+import math
 import time
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from websockets.exceptions import ConnectionClosed
@@ -16,6 +19,7 @@ from websockets.sync.client import ClientConnection, connect
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.live import LiveHubs, LiveOptions, stream
+from service.live.hub import BEST_VIEW_MOVE_M, BEST_VIEW_TURN_DEG
 from service.sessions import SessionManager
 from tests.utils.server import ALPHA, BETA, call, frame_query, png16, running_server
 
@@ -79,6 +83,11 @@ def close_code(ws: ClientConnection) -> tuple[int, str]:
     return closed.value.rcvd.code, closed.value.rcvd.reason
 
 
+def axis(view: dict[str, Any]) -> np.ndarray:
+    """The viewing direction (camera z) of a next view's row-major pose."""
+    return np.array(view["pose"]).reshape(4, 4)[:3, 2]
+
+
 def refused(server: str, session: str, *, token: str | None = ALPHA, query: str = "") -> tuple[int, str]:
     with live(server, session, token=token, query=query) as ws:
         return close_code(ws)
@@ -118,6 +127,15 @@ def test_one_frame_message_per_fused_frame_regions_metrics_and_end(server: str, 
         assert len(told) <= 50
         current = call("GET", f"{server}/sessions/{session}/regions?limit=50", token=ALPHA)[1]
         assert told == {r["id"] for r in current}
+        # the best next view, told when it changes: the last one told is the server's current best (within the
+        # change it takes to be told again), each told one moved or turned beyond that from the one before
+        views = [m for m in messages if m["type"] == "next_view"]
+        best = call("GET", f"{server}/sessions/{session}/next_views?k=1", token=ALPHA)[1]["views"][0]
+        assert views and len(views[-1]["pose"]) == 16 and views[-1]["gain"] >= 0
+        assert math.dist(views[-1]["position"], best["position"]) <= BEST_VIEW_MOVE_M + 1e-6
+        for before, after in itertools.pairwise(views):
+            turned = math.degrees(math.acos(min(1.0, float(np.dot(axis(before), axis(after))))))
+            assert math.dist(before["position"], after["position"]) > BEST_VIEW_MOVE_M or turned > BEST_VIEW_TURN_DEG
 
         status, text = call("GET", f"{server}/metrics", token=ALPHA)
         assert status == 200
@@ -153,7 +171,9 @@ def test_one_frame_message_per_fused_frame_regions_metrics_and_end(server: str, 
         joined = [receive(late)]
         while joined[-1]["type"] != "end":
             joined.append(receive(late))
-        assert [m["type"] for m in joined] == ["hello", "stats", "regions", "end"]
+        assert [m["type"] for m in joined] == ["hello", "stats", "regions", "next_view", "end"]
+        assert joined[3]["frames_integrated"] == 5  # the current best view, computed afresh for the new client
+        np.testing.assert_allclose(joined[3]["pose"], best["pose"], atol=1e-4)
         assert joined[0]["frames_integrated"] == 5 and joined[1] == stats[-1]
         assert {r["id"] for r in joined[2]["new"]} == told and not joined[2]["changed"] + joined[2]["resolved"]
         assert close_code(late)[0] == 1000
