@@ -163,6 +163,41 @@ def test_regions_are_listed_by_rank_and_a_click_moves_the_camera_to_the_next_vie
     assert log.errors == []
 
 
+def test_next_views_are_drawn_as_frusta_and_a_click_on_one_flies_there(live: tuple[Page, ConsoleLog]) -> None:
+    page, log = live
+    views = wait_for(
+        page,
+        """() => {
+            const s = window.scanfuse;
+            return s.state.nextViews.length > 0 && s.debug.frustaDrawn === s.state.nextViews.length
+                ? s.state.nextViews : null;
+        }""",
+    )
+    assert 1 <= len(views) <= 3
+    gains = [v["gain"] for v in views]
+    assert gains == sorted(gains, reverse=True)
+    # look at the first view's camera from behind it, along its own axis: its ball is then in the middle of the
+    # view; the replay goes on and the views with it, so aim and click again if they changed in between
+    for _ in range(5):
+        first = page.evaluate("() => window.scanfuse.state.nextViews[0]")
+        pose = np.array(first["pose"]).reshape(4, 4)
+        behind = pose[:3, 3] - 0.5 * pose[:3, 2]
+        page.evaluate(f"() => window.scanfuse.lookFrom({behind.tolist()}, {first['target']})")
+        spot = page.evaluate("() => window.scanfuse.viewOnScreen(0)")
+        assert spot is not None and -1 < spot["z"] < 1
+        page.mouse.click(spot["x"], spot["y"])
+        if page.evaluate("() => window.scanfuse.state.lastViewSelection?.index === 0"):
+            break
+    chosen = page.evaluate("() => window.scanfuse.state.lastViewSelection")
+    assert chosen is not None and chosen["index"] == 0
+    wait_for(page, "() => !window.scanfuse.camera().moving")
+    after = page.evaluate("() => window.scanfuse.camera()")
+    np.testing.assert_allclose(after["position"], chosen["position"], atol=1e-3)
+    np.testing.assert_allclose(after["target"], chosen["target"], atol=1e-3)
+    assert np.linalg.norm(np.subtract(chosen["position"], first["position"])) < 0.5  # the view clicked, or its update
+    assert log.errors == []
+
+
 def test_a_slice_image_renders_and_follows_the_controls(live: tuple[Page, ConsoleLog]) -> None:
     page, log = live
     wait_for(page, "() => window.scanfuse.debug.sliceRenders > 0")

@@ -38,7 +38,7 @@ function drawLegend(canvas, reversed) {
 // ---------- state shared by the socket, the fetches and the drawing
 const debug = {
   messages: 0, frameMessages: 0, domUpdates: 0, renders: 0, acks: 0,
-  cloudFetches: 0, cloudPointsDrawn: 0, sliceRenders: 0, lastSliceMax: null,
+  cloudFetches: 0, cloudPointsDrawn: 0, sliceRenders: 0, lastSliceMax: null, frustaDrawn: 0,
 };
 // The station token lives in sessionStorage, never in an address: a `?token=` the page was opened with is moved
 // there and stripped from the address bar (browser history, proxy logs); the WebSocket gets it in a subprotocol.
@@ -71,6 +71,8 @@ const state = {
   counters: { frames: 0, rejected: 0, points: 0, cells: 0, meanConfidence: null },
   fpsSamples: [],
   regions: new Map(),
+  nextViews: [], // the best next views, best first (GET /sessions/{id}/next_views), drawn as camera frusta
+  lastViewSelection: null,
   selectedRegion: null,
   lastSelection: null,
   domDirty: true,
@@ -176,6 +178,12 @@ scene.add(markerGroup);
 const markers = new Map(); // region id -> {box: its bounding box, ball: a clickable marker at its centroid}
 const KIND_COLOURS = { uncertain: 0xff8c1a, sparse: 0xd23cff };
 const SELECTED_COLOUR = 0xffff00;
+
+const viewGroup = new THREE.Group();
+scene.add(viewGroup);
+const viewBalls = []; // one clickable ball at each next view's camera centre
+const VIEW_COLOURS = [0x3ddc84, 0x2fa866, 0x1f7548]; // best first
+const NEXT_VIEWS_SHOWN = 3;
 
 let slicePlane = null;
 let camAnimation = null;
@@ -372,7 +380,59 @@ function selectRegion(id) {
   return true;
 }
 
-// clicking a marker in the view selects its region (a drag is an orbit, not a click)
+// ---------- next views: camera frusta; a click on one flies there
+async function fetchNextViews() {
+  const session = state.sessionId;
+  if (!session) return;
+  try {
+    const answer = await (await api(`/sessions/${session}/next_views?k=${NEXT_VIEWS_SHOWN}`)).json();
+    if (session !== state.sessionId) return;
+    state.nextViews = answer.views;
+  } catch (error) {
+    if (error.status === 409) state.nextViews = []; // no depth frame yet
+    else if (error.status !== 401) showBanner(`Could not plan the next views: ${error.message}`);
+  }
+  drawNextViews();
+}
+
+function drawNextViews() {
+  viewGroup.clear();
+  viewBalls.length = 0;
+  state.nextViews.forEach((view, rank) => {
+    const p = view.pose; // row-major camera-to-world, OpenCV axes (z forward, y down)
+    const apex = new THREE.Vector3(p[3], p[7], p[11]);
+    const depth = Math.max(state.voxel * 10, 0.25 * apex.distanceTo(new THREE.Vector3(...view.target)));
+    const corner = (x, y) => new THREE.Vector3(
+      p[0] * x + p[1] * y + p[2] * depth + p[3],
+      p[4] * x + p[5] * y + p[6] * depth + p[7],
+      p[8] * x + p[9] * y + p[10] * depth + p[11],
+    );
+    const w = depth * 0.5, h = depth * 0.375; // a nominal 4:3 field of view
+    const c = [corner(-w, -h), corner(w, -h), corner(w, h), corner(-w, h)];
+    const lines = [apex, c[0], apex, c[1], apex, c[2], apex, c[3], c[0], c[1], c[1], c[2], c[2], c[3], c[3], c[0]];
+    const colour = VIEW_COLOURS[Math.min(rank, VIEW_COLOURS.length - 1)];
+    viewGroup.add(new THREE.LineSegments(
+      new THREE.BufferGeometry().setFromPoints(lines), new THREE.LineBasicMaterial({ color: colour }),
+    ));
+    const ball = new THREE.Mesh(new THREE.SphereGeometry(depth * 0.12, 12, 8), new THREE.MeshBasicMaterial({ color: colour }));
+    ball.position.copy(apex);
+    ball.userData.viewIndex = rank;
+    viewGroup.add(ball);
+    viewBalls.push(ball);
+  });
+  debug.frustaDrawn = state.nextViews.length;
+  state.needsRender = true;
+}
+
+function selectView(index) {
+  const view = state.nextViews[index];
+  if (!view) return false;
+  state.lastViewSelection = { index, position: [...view.position], target: [...view.target] };
+  moveCamera(new THREE.Vector3(...view.position), new THREE.Vector3(...view.target), 600);
+  return true;
+}
+
+// clicking a next view's camera flies there; clicking a marker selects its region (a drag is an orbit, not a click)
 let pointerDown = null;
 renderer.domElement.addEventListener('pointerdown', (event) => { pointerDown = [event.clientX, event.clientY]; });
 renderer.domElement.addEventListener('pointerup', (event) => {
@@ -384,6 +444,9 @@ renderer.domElement.addEventListener('pointerup', (event) => {
   );
   const raycaster = new THREE.Raycaster();
   raycaster.setFromCamera(ndc, camera);
+  // views may share a camera position (aimed differently): of the balls under the cursor, the best view
+  const views = raycaster.intersectObjects(viewBalls, false).map((h) => h.object.userData.viewIndex);
+  if (views.length) { selectView(Math.min(...views)); return; }
   const balls = [...markers.values()].map((m) => m.ball);
   const hit = raycaster.intersectObjects(balls, false)[0];
   if (hit) selectRegion(hit.object.userData.regionId);
@@ -586,6 +649,9 @@ function onMessage(message) {
       if (state.selectedRegion != null && !state.regions.has(state.selectedRegion)) state.selectedRegion = null;
       state.regionsDirty = true;
       break;
+    case 'next_view':
+      fetchNextViews(); // the best view changed: the top views with it
+      break;
     case 'end':
       state.sessionState = message.state;
       state.cloudDirty = true;
@@ -655,6 +721,8 @@ function selectSession(id, status) {
   if (status && status.voxel_size_m) state.voxel = status.voxel_size_m;
   state.regions.clear();
   state.selectedRegion = null;
+  state.nextViews = [];
+  drawNextViews();
   state.fpsSamples = [];
   state.bounds = null;
   state.fitPending = true;
@@ -758,7 +826,18 @@ window.scanfuse = {
   state,
   camera: () => ({ position: camera.position.toArray(), target: controls.target.toArray(), moving: !!camAnimation }),
   selectRegion,
+  selectView,
+  lookFrom: (position, target) => moveCamera(new THREE.Vector3(...position), new THREE.Vector3(...target), 0),
   regionIds: () => regionList().map((r) => r.id),
+  // where a next view's camera ball is on the page (CSS pixels), for a click
+  viewOnScreen: (index) => {
+    const ball = viewBalls[index];
+    if (!ball) return null;
+    camera.updateMatrixWorld();
+    const ndc = ball.position.clone().project(camera);
+    const rect = renderer.domElement.getBoundingClientRect();
+    return { x: rect.left + (ndc.x + 1) / 2 * rect.width, y: rect.top + (1 - ndc.y) / 2 * rect.height, z: ndc.z };
+  },
   webgl: renderer.webgl !== false,
   // the share of the view's pixels that are not background (rendered and read in one task: the drawing
   // buffer is not preserved, for speed); 0 without WebGL
