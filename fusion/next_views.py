@@ -6,7 +6,8 @@ was seen empty, or was never observed. Candidate views lie in the station's work
 around the object, a turntable ring, or free space around it) and look at the object; each is scored by casting
 a grid of its rays through the voxels (exact traversal) up to the sensor's range:
 
-- a ray that reaches surface first observes it, at range r and incidence theta, where the sensor measures (range
+- a ray that reaches surface first observes it, at range r (where the ray enters the surface's voxel) and
+  incidence theta (to the voxel's mean normal), where the sensor measures (range
   and incidence within its limits); each cell it covers gets m = (v f / r)^2 cos(theta) new samples of variance
   sigma_n^2(r, theta) along the normal (the sensor's noise model, Omega of Sec. 2 projected on the normal), so its
   positional variance sigma_c^2 (n^T Sigma n of the fused position, ``CloudSnapshot.covariance6``) becomes
@@ -22,10 +23,9 @@ The best ``k`` views are chosen greedily by their joint gain (lazily: a gain onl
 so a view is rescored only when it reaches the top): after each choice the voxels it reveals count as observed
 and the cells it sees as measured once more; a ray of a later view stops at a voxel a chosen view reveals
 (what lies there, surface or empty, is that view's gain). ``objective="unobserved"`` scores instead by the
-unobserved voxels
-a view sees (each weighted by its visibility, as above): the volumetric information gain of Isler et al. 2016,
-"An information gain formulation for active volumetric 3D reconstruction" (ICRA), and Delmerico et al. 2018
-(Autonomous Robots 42), kept as the reference planner of the benchmark.
+unobserved voxels a view sees (each weighted by its visibility, as above): the volumetric information gain of
+Isler et al. 2016, "An information gain formulation for active volumetric 3D reconstruction" (ICRA), and
+Delmerico et al. 2018 (Autonomous Robots 42), kept as the reference planner of the benchmark.
 
 Everything is a pure function of the arrays it is given.
 """
@@ -215,11 +215,13 @@ def occupancy_grid(
             f"the volume of interest is {shape} voxels of {voxel} m, more than {MAX_GRID_VOXELS}: plan with "
             "coarser seen-empty voxels"
         )
-    state = np.zeros(shape, np.int8)
+    state = np.zeros(math.prod(shape), np.int8)  # flat, C order
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
     empty = _cells.unpack(np.ascontiguousarray(seen_empty_keys, dtype=np.int64)) - lo
     inside = np.all((empty >= 0) & (empty < np.array(shape)), axis=1)
-    state[tuple(empty[inside].T)] = EMPTY
-    unique, inverse = np.unique(coords - lo, axis=0, return_inverse=True)
+    state[empty[inside] @ strides] = EMPTY
+    flat = (coords - lo) @ strides
+    unique, inverse = np.unique(flat, return_inverse=True)  # the surface voxels, by flat index
     inverse = inverse.reshape(-1)
     normals = snapshot.normals.astype(np.float64)
     cov = snapshot.covariance6.astype(np.float64)
@@ -235,9 +237,10 @@ def occupancy_grid(
     unit_normal = np.asarray(
         np.where(length[:, None] > 1e-9, normal / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0]), np.float64
     )
-    state[tuple(unique.T)] = SURFACE
-    surface = np.full(shape, -1, np.int32)
-    surface[tuple(unique.T)] = np.arange(len(unique), dtype=np.int32)
+    state[unique] = SURFACE
+    surface = np.full(math.prod(shape), -1, np.int32)
+    surface[unique] = np.arange(len(unique), dtype=np.int32)
+    state, surface = state.reshape(shape), surface.reshape(shape)
     positions = snapshot.positions
     centre = 0.5 * (positions.min(axis=0) + positions.max(axis=0)) if center is None else np.asarray(center, float)
     radius = float(np.linalg.norm(positions - centre, axis=1).max()) if object_radius_m is None else object_radius_m
@@ -321,72 +324,153 @@ def next_best_views(
     (N, 4, 4) poses to rank instead of the workspace's. Raises ValueError on an empty cloud or a bad argument.
     """
     k = as_positive_int(k, name="k", at_most=64)
-    if objective not in OBJECTIVES:
-        raise ValueError(f"unknown objective {objective!r}; known: {', '.join(OBJECTIVES)}")
-    if not (math.isfinite(travel_per_m) and travel_per_m >= 0):
-        raise ValueError(f"travel_per_m must be finite and >= 0, got {travel_per_m}")
-    workspace = Workspace() if workspace is None else workspace
-    grid = occupancy_grid(snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m,
-                          center=workspace.center, object_radius_m=workspace.object_radius_m)  # fmt: skip
-    if candidates is None:
-        poses = candidate_poses(workspace=workspace, camera=camera, center=grid.center,
-                                object_radius_m=grid.radius, seed=seed)  # fmt: skip
-    else:
-        poses = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
-    if len(poses) == 0:
-        raise ValueError("no candidate views in the workspace")
-    directions, footprint = _camera_rays(camera, *(as_positive_int(r, name="rays", at_most=1024) for r in rays))
-    table = _variance_table(camera, observation_variance)
-    here = None if current_pose is None else np.asarray(current_pose, dtype=np.float64).reshape(4, 4)[:3, 3]
-    state = grid.state.copy()
-    variance = grid.variance.copy()
-    cos_limit = math.cos(math.radians(camera.max_incidence_deg))
-    fine = snapshot.voxel_size
-
-    arguments = (
-        directions, footprint, state, grid.surface, variance, grid.normal, grid.cells, grid.origin, grid.voxel,
-        (grid.center - grid.origin) / grid.voxel, (grid.radius / grid.voxel + 0.5) ** 2, fine, fine * fine / 12.0,
-        float(camera.K[0, 0]), camera.min_range_m, camera.max_range_m, cos_limit, table,
+    plan = _Plan.build(
+        snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m, camera=camera,
+        observation_variance=observation_variance, workspace=workspace, current_pose=current_pose,
+        objective=objective, travel_per_m=travel_per_m, rays=rays, candidates=candidates, seed=seed,
     )  # fmt: skip
-
-    def value(index: int, parts: NDArray[np.float64]) -> float:
-        gain = parts[0] + parts[1] if objective == "information" else parts[2]
-        travel = 0.0 if here is None else float(np.linalg.norm(poses[index][:3, 3] - here))
-        return float(gain * math.exp(-travel_per_m * travel))
-
-    def score(index: int, commit: bool) -> tuple[float, NDArray[np.float64]]:
-        parts = _cast(poses[index], *arguments, commit)
-        return value(index, parts), parts
-
-    first = _cast_all(np.ascontiguousarray(poses), *arguments)  # every candidate at once, in parallel
-    heap = [(-value(i, first[i]), i, 0) for i in range(len(poses))]
+    heap = [(-plan.value(i, plan.first[i]), i, 0) for i in range(len(plan.poses))]
     heapq.heapify(heap)
     chosen: list[NextView] = []
     while heap and len(chosen) < k:
         _, index, fresh_at = heapq.heappop(heap)
         if fresh_at != len(chosen):  # scored before the last choice: rescore, and take it if it stays on top
-            heapq.heappush(heap, (-score(index, False)[0], index, len(chosen)))
+            heapq.heappush(heap, (-plan.value(index, plan.cast(index, commit=False)), index, len(chosen)))
             continue
-        gain, parts = score(index, True)
-        travel = 0.0 if here is None else float(np.linalg.norm(poses[index][:3, 3] - here))
-        pose = poses[index].copy()
-        chosen.append(
-            NextView(
-                pose=pose,
-                position=pose[:3, 3].copy(),
-                target=_target_of(pose, grid.center),
-                gain=float(gain),
-                components={
-                    "uncertainty": float(parts[0]),
-                    "frontier": float(parts[1]),
-                    "unobserved": float(parts[2]),
-                    "travel_m": travel,
-                    "travel_factor": math.exp(-travel_per_m * travel),
-                },
-                visible_cells=int(parts[3]),
-            )
-        )
+        chosen.append(plan.view(index, plan.cast(index, commit=True)))
     return chosen
+
+
+def best_view_of_each(
+    snapshot: CloudSnapshot,
+    *,
+    seen_empty_keys: NDArray[np.int64],
+    seen_voxel_m: float,
+    camera: Camera,
+    observation_variance: ObservationVariance,
+    candidates: FloatArray,
+    groups: ArrayLike,
+    current_pose: ArrayLike | None = None,
+    travel_per_m: float = 0.25,
+    rays: tuple[int, int] = (64, 48),
+) -> dict[int, NextView]:
+    """The best of the candidate views (N, 4, 4) of each group (groups (N,) ints, e.g. the views aimed at one
+    region), each scored alone as ``next_best_views`` scores them; groups whose views all stand inside the
+    surface have none."""
+    labels = np.asarray(groups, dtype=np.int64).reshape(-1)
+    poses = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
+    if len(labels) != len(poses):
+        raise ValueError(f"groups has {len(labels)} labels for {len(poses)} candidates")
+    plan = _Plan.build(
+        snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m, camera=camera,
+        observation_variance=observation_variance, workspace=None, current_pose=current_pose,
+        objective="information", travel_per_m=travel_per_m, rays=rays, candidates=poses, seed=0,
+    )  # fmt: skip
+    best: dict[int, tuple[float, int]] = {}
+    for i, label in enumerate(labels[plan.kept]):
+        gain = plan.value(i, plan.first[i])
+        if int(label) not in best or gain > best[int(label)][0]:
+            best[int(label)] = (gain, i)
+    return {label: plan.view(i, plan.first[i]) for label, (_, i) in best.items()}
+
+
+@dataclass(eq=False)
+class _Plan:
+    """The grid and candidates of one planning query, with every candidate scored once (``first``)."""
+
+    poses: FloatArray  # (N, 4, 4) the candidates that do not stand inside the surface
+    kept: NDArray[np.bool_]  # which of the candidates given (or generated) those are
+    grid: _Grid
+    arguments: tuple[object, ...]
+    here: FloatArray | None
+    objective: str
+    travel_per_m: float
+    first: FloatArray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.first = _cast_all(np.ascontiguousarray(self.poses), *self.arguments)  # all at once, in parallel
+
+    @classmethod
+    def build(
+        cls,
+        snapshot: CloudSnapshot,
+        *,
+        seen_empty_keys: NDArray[np.int64],
+        seen_voxel_m: float,
+        camera: Camera,
+        observation_variance: ObservationVariance,
+        workspace: Workspace | None,
+        current_pose: ArrayLike | None,
+        objective: str,
+        travel_per_m: float,
+        rays: tuple[int, int],
+        candidates: FloatArray | None,
+        seed: int,
+    ) -> _Plan:
+        if objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {objective!r}; known: {', '.join(OBJECTIVES)}")
+        if not (math.isfinite(travel_per_m) and travel_per_m >= 0):
+            raise ValueError(f"travel_per_m must be finite and >= 0, got {travel_per_m}")
+        workspace = Workspace() if workspace is None else workspace
+        grid = occupancy_grid(snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m,
+                              center=workspace.center, object_radius_m=workspace.object_radius_m)  # fmt: skip
+        if candidates is None:
+            poses = candidate_poses(workspace=workspace, camera=camera, center=grid.center,
+                                    object_radius_m=grid.radius, seed=seed)  # fmt: skip
+        else:
+            poses = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
+        kept = ~_inside_surface(grid, poses[:, :3, 3])  # a camera cannot stand inside what it scans
+        if not kept.any():
+            raise ValueError("no candidate views in the workspace (all inside the surface seen)")
+        directions, footprint = _camera_rays(camera, *(as_positive_int(r, name="rays", at_most=1024) for r in rays))
+        table = _variance_table(camera, observation_variance)
+        here = None if current_pose is None else np.asarray(current_pose, dtype=np.float64).reshape(4, 4)[:3, 3]
+        fine = snapshot.voxel_size
+        arguments = (
+            directions, footprint, grid.state.copy(), grid.surface, grid.variance.copy(), grid.normal, grid.cells,
+            grid.origin, grid.voxel, (grid.center - grid.origin) / grid.voxel, (grid.radius / grid.voxel + 0.5) ** 2,
+            fine, fine * fine / 12.0, float(camera.K[0, 0]), camera.min_range_m, camera.max_range_m,
+            math.cos(math.radians(camera.max_incidence_deg)), table,
+        )  # fmt: skip
+        return cls(poses[kept], kept, grid, arguments, here, objective, travel_per_m)
+
+    def travel(self, index: int) -> float:
+        return 0.0 if self.here is None else float(np.linalg.norm(self.poses[index][:3, 3] - self.here))
+
+    def value(self, index: int, parts: FloatArray) -> float:
+        gain = parts[0] + parts[1] if self.objective == "information" else parts[2]
+        return float(gain * math.exp(-self.travel_per_m * self.travel(index)))
+
+    def cast(self, index: int, *, commit: bool) -> FloatArray:
+        """Score candidate ``index`` on the grid as it stands (with ``commit``: then take it)."""
+        return np.asarray(_cast(self.poses[index], *self.arguments, commit))
+
+    def view(self, index: int, parts: FloatArray) -> NextView:
+        pose = self.poses[index].copy()
+        travel = self.travel(index)
+        return NextView(
+            pose=pose,
+            position=pose[:3, 3].copy(),
+            target=_target_of(pose, self.grid.center),
+            gain=self.value(index, parts),
+            components={
+                "uncertainty": float(parts[0]),
+                "frontier": float(parts[1]),
+                "unobserved": float(parts[2]),
+                "travel_m": travel,
+                "travel_factor": math.exp(-self.travel_per_m * travel),
+            },
+            visible_cells=int(parts[3]),
+        )
+
+
+def _inside_surface(grid: _Grid, positions: FloatArray) -> NDArray[np.bool_]:
+    """(N,) whether each position (N, 3) lies in a surface voxel of the grid."""
+    index = np.floor((positions - grid.origin) / grid.voxel).astype(np.int64)
+    inside = np.all((index >= 0) & (index < np.array(grid.state.shape)), axis=1)
+    out = np.zeros(len(positions), np.bool_)
+    out[inside] = grid.state[tuple(index[inside].T)] == SURFACE
+    return out
 
 
 def _target_of(pose: FloatArray, center: FloatArray) -> FloatArray:
@@ -557,7 +641,7 @@ def _cast(
                         if commit:
                             revealed[n_revealed, 0], revealed[n_revealed, 1], revealed[n_revealed, 2] = ix, iy, iz
                             n_revealed += 1
-                visibility *= 0.5
+                visibility *= UNOBSERVED_VISIBILITY
                 if visibility < 1e-3:
                     break
             if tx <= ty and tx <= tz:

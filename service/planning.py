@@ -4,14 +4,23 @@ all plan through here."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion import CloudSnapshot
-from fusion.next_views import Camera, NextView, ObservationVariance, Workspace, next_best_views
+from fusion import CloudSnapshot, Region
+from fusion.next_views import (
+    Camera,
+    NextView,
+    ObservationVariance,
+    Workspace,
+    best_view_of_each,
+    look_at,
+    next_best_views,
+)
 from service.pipeline import CameraView, ScanSession
 
 
@@ -79,6 +88,61 @@ def plan_next_views(
         objective=objective,
         travel_per_m=float(options.get("travel_per_m", 0.25)),
     )
+
+
+REGION_VIEWS = 8  # regions (best first) whose suggested view the planner chooses
+REGION_VIEW_TILT_DEG = 30.0  # candidate views of a region: along its normal and six tilted this far from it
+
+
+def region_views(scan: ScanSession, snapshot: CloudSnapshot, regions: list[Region], *, options: dict[str, Any],
+                 standoff_m: float) -> list[Region]:  # fmt: skip
+    """``regions`` with the suggested views of the first ``REGION_VIEWS`` chosen by the planner: of the views
+    ``standoff_m`` (within the sensor's range) from each region's centroid, along its normal or tilted
+    ``REGION_VIEW_TILT_DEG`` from it, looking at the centroid, the one expected to bring the most (the region's own
+    heuristic view is among them). Unchanged before a depth frame was fused."""
+    view = scan.camera
+    if view is None or scan.seen is None or scan.missed is None or not regions or len(snapshot) == 0:
+        return regions
+    camera = planner_camera(view, options)
+    distance = min(max(standoff_m, camera.min_range_m * 1.05), camera.max_range_m)
+    up = np.asarray(options.get("up", (0.0, 0.0, 1.0)), dtype=np.float64)
+    poses, groups = [], []
+    for index, region in enumerate(regions[:REGION_VIEWS]):
+        for direction in _cone(np.asarray(region.normal, dtype=np.float64), math.radians(REGION_VIEW_TILT_DEG)):
+            try:
+                poses.append(look_at(region.centroid + distance * direction, region.centroid, up))
+            except ValueError:  # eye and target coincide: not a view
+                continue
+            groups.append(index)
+    if not poses:
+        return regions
+    try:
+        best = best_view_of_each(
+            snapshot, seen_empty_keys=np.concatenate([scan.seen.keys(), scan.missed.keys()]),
+            seen_voxel_m=scan.seen.voxel_size, camera=camera,
+            observation_variance=observation_variance(view.noise, focal_px=float(view.K[0, 0])),
+            candidates=np.asarray(poses), groups=groups, current_pose=view.pose,
+            travel_per_m=float(options.get("travel_per_m", 0.25)),
+        )  # fmt: skip
+    except ValueError:  # e.g. every candidate inside the surface: keep the heuristic views
+        return regions
+    out = list(regions)
+    for index, chosen in best.items():
+        region = regions[index]
+        out[index] = dataclasses.replace(region, next_view_position=chosen.position, next_view_target=region.centroid)
+    return out
+
+
+def _cone(axis: NDArray[np.float64], tilt: float) -> list[NDArray[np.float64]]:
+    """The unit ``axis`` and six unit directions ``tilt`` radians from it, evenly around it."""
+    axis = axis / np.linalg.norm(axis)
+    side = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    third = np.cross(axis, side)
+    return [axis] + [
+        math.cos(tilt) * axis + math.sin(tilt) * (math.cos(a) * side + math.sin(a) * third)
+        for a in np.arange(6) * math.pi / 3
+    ]
 
 
 def view_to_dict(view: NextView) -> dict[str, Any]:

@@ -5,7 +5,8 @@ numba compiles a kernel at its first call and caches the machine code beside its
 minute to compile on a 2-core machine, which a session's first refresh (and the reads waiting on it) would pay.
 ``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
 a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, a live
-and a full snapshot, tracking frames without poses, the maps and the regions) and prints how long that took.
+and a full snapshot, tracking frames without poses, the seen-empty layers and the next views, the maps and the
+regions) and prints how long that took.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ def warm_up() -> float:
         cloud.snapshot(refresh=False)
         cloud.refresh()  # the first: new cells summed afresh; the second: old ones updated incrementally
     _warm_tracking()
+    _warm_planning()
     snapshot = cloud.snapshot()
     if len(snapshot):
         centre = snapshot.positions.mean(axis=0)
@@ -51,6 +53,23 @@ def _warm_tracking() -> None:
     first = dataclasses.replace(box.frame(1), pose=None)  # 45 degrees round: three faces of the box
     for k in range(2):  # the same view twice: the second is tracked, then fused with its pose's covariance
         session.add_frame(dataclasses.replace(first, seq=k, timestamp=k / 30))
+
+
+def _warm_planning() -> None:
+    """The seen-empty layers' and the planner's kernels, as a session's next views and regions run them."""
+    from fusion import low_confidence_regions
+    from ingest import open_source
+    from service.pipeline import ScanSession
+    from service.planning import plan_next_views, region_views
+    from service.settings import PlannerSettings
+
+    options = PlannerSettings().model_dump()
+    session = ScanSession(voxel_size=0.02, seen_voxel_cells=2)
+    for frame in open_source("synthetic", frames=2, width=64, height=48, focal_px=60.0, fps=1.0):
+        session.add_frame(frame)
+    snapshot = session.snapshot()
+    plan_next_views(session, snapshot, k=2, options=options)
+    region_views(session, snapshot, low_confidence_regions(snapshot), options=options, standoff_m=0.5)
 
 
 def main() -> int:

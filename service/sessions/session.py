@@ -20,7 +20,7 @@ from fusion import CloudSnapshot, Region, low_confidence_regions
 from fusion.next_views import NextView
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.pipeline import ScanSession
-from service.planning import plan_next_views
+from service.planning import plan_next_views, region_views
 from service.sessions.limits import (
     QuotaExceeded,
     SessionLimits,
@@ -408,7 +408,9 @@ class Session:
         """Current low-confidence regions; ids persist across calls while a region persists."""
         snapshot = self.snapshot()
         with self._regions_lock:
-            self._regions = low_confidence_regions(snapshot, previous=self._regions, **self.region_options)
+            found = low_confidence_regions(snapshot, previous=self._regions, **self.region_options)
+            standoff = float(self.region_options.get("standoff_m", 0.5))
+            self._regions = region_views(self.scan, snapshot, found, options=self.planner_options, standoff_m=standoff)
             return list(self._regions)
 
     def next_views(self, k: int) -> list[NextView]:

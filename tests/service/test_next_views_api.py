@@ -61,6 +61,22 @@ def test_the_views_look_at_the_side_never_seen_best_first(server: str, half_seen
         assert parts["travel_m"] == pytest.approx(math.dist(view["position"], [0.7, -0.1, -0.2]), abs=1e-4)
 
 
+def test_the_regions_suggest_the_planners_view_of_them(server: str, half_seen: str) -> None:
+    status, regions = call("GET", f"{server}/sessions/{half_seen}/regions?limit=8", token=ALPHA)
+    assert status == 200 and regions
+    tilted = 0
+    for region in regions:
+        position, target = np.array(region["next_view"]["position"]), np.array(region["next_view"]["target"])
+        np.testing.assert_allclose(target, region["centroid"], atol=1e-5)  # it looks at the region
+        offset = position - target
+        assert np.linalg.norm(offset) == pytest.approx(0.5, abs=1e-4)  # SCANFUSE_REGIONS__STANDOFF_M
+        angle = math.degrees(math.acos(np.dot(offset / np.linalg.norm(offset), region["normal"])))
+        assert angle == pytest.approx(0.0, abs=0.01) or angle == pytest.approx(30.0, abs=0.01)
+        tilted += angle > 1
+    # the heuristic's view along the normal is one of the candidates: some regions are better seen at a slant
+    assert tilted > 0, regions
+
+
 def test_bad_requests_name_the_problem(server: str, half_seen: str) -> None:
     for k in ("0", "17", "x"):
         status, answer = call("GET", f"{server}/sessions/{half_seen}/next_views?k={k}", token=ALPHA)

@@ -133,7 +133,8 @@ def test_pushes_racing_a_delete_are_journaled_whole_or_refused(tmp_path: Path) -
     outcomes: list[str] = []
 
     def pusher() -> None:
-        for _ in range(30):
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # until the delete refuses it (refusals while busy are quick)
             try:
                 session.push(frames[0])
                 outcomes.append("accepted")
@@ -141,8 +142,10 @@ def test_pushes_racing_a_delete_are_journaled_whole_or_refused(tmp_path: Path) -
                 outcomes.append("busy")
             except SessionClosed:
                 outcomes.append("closed")
+                return
             except Exception as exc:  # what must not happen
                 outcomes.append(f"{type(exc).__name__}: {exc}")
+                return
 
     threads = [threading.Thread(target=pusher) for _ in range(4)]
     for thread in threads:
