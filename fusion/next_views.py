@@ -36,7 +36,7 @@ import heapq
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numba import njit, prange
@@ -381,7 +381,7 @@ class _Plan:
     poses: FloatArray  # (N, 4, 4) the candidates that do not stand inside the surface
     kept: NDArray[np.bool_]  # which of the candidates given (or generated) those are
     grid: _Grid
-    arguments: tuple[object, ...]
+    arguments: tuple[Any, ...]  # the grid and camera arguments of _cast, after the pose
     here: FloatArray | None
     objective: str
     travel_per_m: float
