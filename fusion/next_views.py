@@ -443,7 +443,8 @@ class _Plan:
 
     def cast(self, index: int, *, commit: bool) -> FloatArray:
         """Score candidate ``index`` on the grid as it stands (with ``commit``: then take it)."""
-        return np.asarray(_cast(self.poses[index], *self.arguments, commit))
+        kernel: Any = _cast  # mypy cannot count a starred tuple's arguments
+        return np.asarray(kernel(self.poses[index], *self.arguments, commit))
 
     def view(self, index: int, parts: FloatArray) -> NextView:
         pose = self.poses[index].copy()
