@@ -22,6 +22,7 @@ _BUILTIN_MODULES = {
     "recording": "ingest.sources.recording",
     "dataset": "ingest.sources.dataset",
     "synthetic": "ingest.sources.synthetic",
+    "simulated": "ingest.sources.simulated",
 }
 
 
@@ -41,7 +42,7 @@ def source_kinds() -> list[str]:
 
 
 def open_source(kind: str, **options: Any) -> Iterable[Frame]:
-    """Frames from the source ``kind`` (oak, recording, dataset, synthetic); options go to its factory."""
+    """Frames from the source ``kind`` (oak, recording, dataset, synthetic, simulated); options go to its factory."""
     if kind not in _FACTORIES and kind in _BUILTIN_MODULES:
         importlib.import_module(_BUILTIN_MODULES[kind])
     if kind not in _FACTORIES:

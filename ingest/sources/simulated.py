@@ -3,6 +3,7 @@
     scene = mesh_scene("bunny.ply", box=True)       # the object, optionally in an open box that occludes it
     camera = SimulatedCamera(scene, noise="stereo")
     frame = camera.frame(pose, seq=0)               # a DepthFrame with the pose, K and the noise model
+    frames = open_source("simulated", mesh="bunny.ply", poses=poses)  # the same as a source, poses (N, 4, 4)
 
 Every pixel is ray cast against the mesh with Open3D's ``RaycastingScene`` (its BVH does in C++ what we would
 otherwise write); the depth gets the sensor model's noise exactly as the ``synthetic`` source's analytic scenes
@@ -14,6 +15,7 @@ object's height around it, open at the top.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,9 +23,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion._validation import as_positive_float
+from fusion.poses import check_rigid
 from ingest.backprojection import pixel_rays
 from ingest.frames import DepthFrame
 from ingest.noise import NoiseModel
+from ingest.sources import register_source
 from ingest.sources.synthetic import Scene, add_noise, noise_model, render
 
 FloatArray = NDArray[np.float64]
@@ -197,3 +202,42 @@ class SimulatedCamera:
             noise=self.noise,
             ground_truth=depth.astype(np.float32),
         )
+
+
+class SimulatedSource:
+    """Iterable of the DepthFrames a ``SimulatedCamera`` sees from each of ``poses`` (N, 4, 4), in order."""
+
+    def __init__(self, camera: SimulatedCamera, poses: FloatArray, *, fps: float) -> None:
+        self.camera, self.poses, self.fps = camera, poses, fps
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def __iter__(self) -> Iterator[DepthFrame]:
+        for seq, pose in enumerate(self.poses):
+            yield self.camera.frame(pose, seq=seq, timestamp=seq / self.fps)
+
+
+@register_source("simulated")
+def open_simulated(
+    *,
+    mesh: str | Path,
+    poses: Any,
+    box: bool = False,
+    noise: NoiseModel | str = "stereo",
+    width: int = 640,
+    height: int = 480,
+    focal_px: float = 500.0,
+    seed: int = 0,
+    fps: float = 30.0,
+) -> SimulatedSource:
+    """Frames of a mesh (``mesh_scene``: optionally in an open box) seen from the requested poses (N, 4, 4)
+    T_world_camera, OpenCV axes, with seeded sensor noise. Raises ValueError naming a bad mesh, pose or size."""
+    matrices = np.asarray(poses, dtype=np.float64)
+    if matrices.ndim != 3 or matrices.shape[1:] != (4, 4) or not np.isfinite(matrices).all():
+        raise ValueError(f"poses must be finite (N, 4, 4) camera-to-world matrices, got shape {matrices.shape}")
+    for index, pose in enumerate(matrices):
+        check_rigid(pose, f"poses[{index}]")
+    camera = SimulatedCamera(mesh_scene(mesh, box=box), noise=noise, width=width, height=height,
+                             focal_px=focal_px, seed=seed)  # fmt: skip
+    return SimulatedSource(camera, matrices, fps=as_positive_float(fps, name="fps"))

@@ -82,3 +82,22 @@ def test_what_is_not_a_mesh_is_refused_by_name(tmp_path: Path) -> None:
         read_mesh(tmp_path / "points.ply")
     with pytest.raises(ValueError, match="depth range"):
         SimulatedCamera(mesh_scene(sphere_mesh(tmp_path / "s.ply")), min_depth_m=2.0, max_depth_m=1.0)
+
+
+def test_the_simulated_source_yields_a_frame_per_requested_pose(tmp_path: Path) -> None:
+    from ingest import open_source
+
+    poses = np.array([look_at([0.6, 0, 0.3], [0, 0, 0.1]), look_at([0, -0.6, 0.3], [0, 0, 0.1])])
+    source = open_source("simulated", mesh=sphere_mesh(tmp_path / "s.ply", radius=0.1), poses=poses, width=80,
+                         height=60, focal_px=70.0, fps=10.0)  # fmt: skip
+    frames = list(source)
+    assert len(source) == 2 and [f.seq for f in frames] == [0, 1] and [f.timestamp for f in frames] == [0.0, 0.1]
+    for frame, pose in zip(frames, poses, strict=True):
+        np.testing.assert_allclose(frame.pose, pose)
+        assert frame.depth.shape == (60, 80) and (frame.depth > 0).mean() > 0.05  # the ball, 0.1 m across
+    bad = poses.copy()
+    bad[1, :3, :3] *= 2.0
+    with pytest.raises(ValueError, match=r"poses\[1\]"):
+        open_source("simulated", mesh=tmp_path / "s.ply", poses=bad)
+    with pytest.raises(ValueError, match=r"\(N, 4, 4\)"):
+        open_source("simulated", mesh=tmp_path / "s.ply", poses=np.eye(4))
