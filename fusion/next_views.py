@@ -11,9 +11,10 @@ a grid of its rays through the voxels (exact traversal) up to the sensor's range
   and incidence within its limits); each cell it covers gets m = (v f / r)^2 cos(theta) new samples of variance
   sigma_n^2(r, theta) along the normal (the sensor's noise model, Omega of Sec. 2 projected on the normal), so its
   positional variance sigma_c^2 (n^T Sigma n of the fused position, ``CloudSnapshot.covariance6``) becomes
-  sigma_c^2 / (1 + q), q = m sigma_c^2 / sigma_n^2. A cell's uncertainty is u = sigma_c^2 / (sigma_c^2 + v^2 / 12),
-  its variance against that of a point uniform in the cell (1 for a cell never measured, near 0 once it is known
-  much better than the cell size): its drop, summed over the cells, is the *uncertainty* gain, in cells;
+  sigma_c^2 / (1 + q), q = m sigma_c^2 / sigma_n^2. A cell's uncertainty is u = max(0, 1 - (v^2 / 12) / sigma_c^2):
+  1 for a cell never measured, 0 once it is known as well as the cell size resolves it (v^2 / 12 is the variance
+  of a point uniform in the cell; measuring such a cell again refines what the cloud cannot show). Its drop,
+  summed over the cells, is the *uncertainty* gain, in cells;
 - a ray that enters never-observed space first reveals the patch it meets there (surface or empty): the
   *frontier* gain, the patch's area in cells; beyond it the ray goes on with visibility halved per unobserved
   voxel (unobserved space is occupied with probability 1/2), so surface behind counts less;
@@ -622,8 +623,8 @@ def _cast(
                     samples = (fine * focal / distance) ** 2 * cosine  # pixels per cell
                     q = visibility * samples * variance[j] / table[rb, ab]
                     patch = footprint[r] * distance * distance / cosine / (fine * fine)  # cells the ray covers
-                    before = variance[j] / (variance[j] + resolution2)
-                    after = variance[j] / (1.0 + q) / (variance[j] / (1.0 + q) + resolution2)
+                    before = max(0.0, 1.0 - resolution2 / variance[j])
+                    after = max(0.0, 1.0 - resolution2 * (1.0 + q) / variance[j])
                     out[0] += visibility * patch * (before - after)
                     if not seen[j] and visibility >= 0.5:
                         seen[j] = True

@@ -186,9 +186,7 @@ def simulate_in_process(
                        no_return_range_m=float(options["no_return_range_m"]))  # fmt: skip
 
     def push(frame: DepthFrame) -> tuple[FloatArray, float]:
-        outcome = scan.add_frame(frame)
-        if not outcome.accepted:
-            raise RuntimeError(f"the simulated frame {frame.seq} was not fused: {outcome.reason}")
+        scan.add_frame(frame)  # a view of nothing (every ray missed) fuses nothing: the view is spent all the same
         return scan.cloud.cell_means()[0], voxel_size
 
     def next_pose(name: str) -> FloatArray | None:

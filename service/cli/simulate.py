@@ -179,8 +179,6 @@ def _push(http: HttpStation, session: str, frame: Any) -> tuple[np.ndarray, floa
         if time.monotonic() > deadline:
             raise StreamError(f"view {frame.seq} was not fused within {FUSED_TIMEOUT_S:g} s")
         time.sleep(0.02)
-    if data["frames_rejected"]:
-        raise StreamError(f"the server did not fuse view {frame.seq}")
     status, _, raw = http.request("GET", f"{path}/cloud?format=bin&max_points=5000000", raw=True)
     if status != 200:
         raise StreamError(f"session {session}: the cloud answered {status}")

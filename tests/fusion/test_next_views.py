@@ -92,7 +92,7 @@ def test_a_view_from_the_seen_side_reveals_nothing_behind_the_surface(
     # the seen surface hides the sphere's back from the +x view: only the rim's unobserved space shows
     assert by_side[0.7].components["frontier"] < 0.2 * by_side[-0.7].components["frontier"]
     assert by_side[-0.7].components["frontier"] > 500  # about half a sphere's worth of cells never observed
-    assert by_side[0.7].visible_cells > 500 and by_side[0.7].components["uncertainty"] > 0  # it sees what was fused
+    assert by_side[0.7].visible_cells > 500  # it sees what was fused
 
 
 def test_views_are_chosen_by_joint_gain(half_seen_sphere: tuple[Scan, SimulatedCamera]) -> None:
@@ -131,20 +131,20 @@ def test_travel_discounts_far_views(half_seen_sphere: tuple[Scan, SimulatedCamer
 
 def test_the_uncertainty_gain_is_the_literal_variance_drop() -> None:
     """One ray straight down onto a plane of cells whose noise covariance we read back: the gain is
-    patch * (u(s2) - u(s2 / (1 + q))), u(s) = s / (s + v^2 / 12), q = m s2 / sigma_n^2, m = (v f / r)^2."""
+    patch * (u(s2) - u(s2 / (1 + q))), u(s) = max(0, 1 - v^2 / 12 / s), q = m s2 / sigma_n^2, m = (v f / r)^2."""
     voxel, coarse, focal, size = 0.01, 0.04, 500.0, 10
-    cloud = FusedCloud(voxel)
+    cloud = FusedCloud(voxel, noise_aware=False)  # normals from the cells' spread alone: the plane's, +-z
     seen = SeenSpace(coarse)
     xs, ys = np.meshgrid(np.arange(-0.2, 0.2, 0.002) + 0.0005, np.arange(-0.2, 0.2, 0.002) + 0.0005)
     plane = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.001)])
-    sigma2 = np.array([1e-6, 2e-6, 4e-6])  # per-axis noise of the points
+    sigma2 = np.array([4e-4, 4e-4, 4e-4])  # the points' noise: 25 a cell, fused to 1.6e-5 each way
     cloud.integrate(plane, np.tile(np.diag(sigma2), (len(plane), 1, 1)), viewpoint=[0.0, 0.0, 1.0])
     seen.carve([0.0, 0.0, 1.0], plane)
     camera = Camera(K=np.array([[focal, 0, size / 2], [0, focal, size / 2], [0, 0, 1]]), width=size, height=size,
                     min_range_m=0.1, max_range_m=2.0)  # fmt: skip
     eye = np.array([0.005, 0.005, 0.5])
     pose = look_at(eye, eye - [0, 0, 1], up=(0, 1, 0))
-    sigma_obs2 = 3e-6
+    sigma_obs2 = 4e-3  # a noisy look: the cells end above v^2 / 12 = 8.3e-6 still, so both terms of the drop count
     (view,) = next_best_views(
         cloud.snapshot(), seen_empty_keys=seen.keys(), seen_voxel_m=coarse, camera=camera,
         observation_variance=constant_variance(sigma_obs2), candidates=pose[None], rays=(1, 1), k=1,
@@ -159,7 +159,9 @@ def test_the_uncertainty_gain_is_the_literal_variance_drop() -> None:
     patch = (size / focal) ** 2 * r * r / voxel**2
 
     def u(s: float) -> float:
-        return s / (s + voxel**2 / 12)
+        return max(0.0, 1.0 - voxel**2 / 12 / s)
+
+    assert u(s2) > 0.3 and u(s2 / (1 + q)) > 0.1  # the case tests both ends of the drop
 
     assert view.components["frontier"] == 0.0  # the space above the plane was seen empty
     assert view.components["uncertainty"] == pytest.approx(patch * (u(s2) - u(s2 / (1 + q))), rel=1e-9)
