@@ -144,10 +144,11 @@ def suggestion_times(repeats: int) -> tuple[int, dict[int, list[float]], float]:
             start = time.perf_counter()
             plan_next_views(scan, snapshot, k=k, options=options)
             times[k].append(time.perf_counter() - start)
-    assert scan.cloud.seen is not None and scan.cloud.missed is not None
-    keys = np.concatenate([scan.cloud.seen.keys(), scan.cloud.missed.keys()])
+    if scan.seen is None or scan.missed is None:
+        raise SystemExit("the session has no seen-empty layers")
+    keys = np.concatenate([scan.seen.keys(), scan.missed.keys()])
     start = time.perf_counter()
-    occupancy_grid(snapshot, seen_empty_keys=keys, seen_voxel_m=scan.cloud.seen.voxel_size)
+    occupancy_grid(snapshot, seen_empty_keys=keys, seen_voxel_m=scan.seen.voxel_size)
     return scan.cloud.cells, times, time.perf_counter() - start
 
 
