@@ -56,6 +56,7 @@ PAD_VOXELS = 2  # the volume of interest reaches this many voxels beyond the sur
 MAX_GRID_VOXELS = 1 << 25  # 32 M voxels (~200 MB of grids): a finer one asks for a coarser seen-empty layer
 UNOBSERVED_VISIBILITY = 0.5  # a ray's visibility is multiplied by it at each unobserved voxel it crosses
 _RANGE_BINS, _ANGLE_BINS = 64, 16
+_KEY_MASK, _KEY_OFFSET = _cells._MASK, _cells._OFFSET  # the packing of voxel keys (``_cells.pack``)
 
 # observation variance along the surface normal, metres^2, of ranges (N,) metres and incidences (N,) radians
 ObservationVariance = Callable[[FloatArray, FloatArray], FloatArray]
@@ -218,9 +219,7 @@ def occupancy_grid(
         )
     state = np.zeros(math.prod(shape), np.int8)  # flat, C order
     strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
-    empty = _cells.unpack(np.ascontiguousarray(seen_empty_keys, dtype=np.int64)) - lo
-    inside = np.all((empty >= 0) & (empty < np.array(shape)), axis=1)
-    state[empty[inside] @ strides] = EMPTY
+    _mark_empty(np.ascontiguousarray(seen_empty_keys, dtype=np.int64), lo, np.array(shape, np.int64), state)
     flat = (coords - lo) @ strides
     unique, inverse = np.unique(flat, return_inverse=True)  # the surface voxels, by flat index
     inverse = inverse.reshape(-1)
@@ -506,6 +505,21 @@ def _variance_table(camera: Camera, observation_variance: ObservationVariance) -
     if not (np.isfinite(table).all() and (table > 0).all()):
         raise ValueError("observation_variance must be finite and > 0 over the camera's range")
     return np.ascontiguousarray(table)
+
+
+@njit(cache=True, nogil=True)
+def _mark_empty(
+    keys: NDArray[np.int64], lo: NDArray[np.int64], shape: NDArray[np.int64], state: NDArray[np.int8]
+) -> None:
+    """Set the flat (C-order) grid ``state`` of ``shape`` whose voxel (0, 0, 0) is ``lo`` to EMPTY at each packed
+    voxel key inside it."""
+    mask, offset = np.int64(_KEY_MASK), np.int64(_KEY_OFFSET)
+    for key in keys:
+        x = ((key >> 42) & mask) - offset - lo[0]
+        y = ((key >> 21) & mask) - offset - lo[1]
+        z = (key & mask) - offset - lo[2]
+        if 0 <= x < shape[0] and 0 <= y < shape[1] and 0 <= z < shape[2]:
+            state[(x * shape[1] + y) * shape[2] + z] = EMPTY
 
 
 @njit(cache=True, nogil=True, parallel=True)

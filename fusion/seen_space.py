@@ -185,11 +185,11 @@ class SeenSpace:
                 done += rays
             return self._count - before
 
-    def keys(self) -> NDArray[np.int64]:
-        """(M,) packed voxel keys seen empty, sorted."""
+    def keys(self, *, sort: bool = True) -> NDArray[np.int64]:
+        """(M,) packed voxel keys seen empty, sorted (else in the table's order, cheaper)."""
         with self._lock:
-            table = self._table.copy()
-        return np.sort(table[table != EMPTY])
+            keys = self._table[self._table != EMPTY]
+        return np.sort(keys) if sort else keys
 
     def voxels(self) -> NDArray[np.int64]:
         """(M, 3) integer coordinates of the voxels seen empty (voxel = floor(x / voxel_size))."""

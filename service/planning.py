@@ -75,7 +75,7 @@ def plan_next_views(
     view = scan.camera
     if view is None or scan.seen is None or scan.missed is None or len(snapshot) == 0:
         raise NoViewYet("no depth frame has been fused yet: the next views are planned for its camera")
-    seen = np.concatenate([scan.seen.keys(), scan.missed.keys()])
+    seen = np.concatenate([scan.seen.keys(sort=False), scan.missed.keys(sort=False)])
     return next_best_views(
         snapshot,
         seen_empty_keys=seen,
@@ -118,7 +118,7 @@ def region_views(scan: ScanSession, snapshot: CloudSnapshot, regions: list[Regio
         return regions
     try:
         best = best_view_of_each(
-            snapshot, seen_empty_keys=np.concatenate([scan.seen.keys(), scan.missed.keys()]),
+            snapshot, seen_empty_keys=np.concatenate([scan.seen.keys(sort=False), scan.missed.keys(sort=False)]),
             seen_voxel_m=scan.seen.voxel_size, camera=camera,
             observation_variance=observation_variance(view.noise, focal_px=float(view.K[0, 0])),
             candidates=np.asarray(poses), groups=groups, current_pose=view.pose,
