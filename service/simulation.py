@@ -14,6 +14,7 @@ simulate`` (``service.cli.simulate``) closes the same loop through a real server
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast
@@ -106,7 +107,8 @@ class Station:
         return float(np.mean(np.isfinite(distance)))
 
     def planner_options(self) -> dict[str, Any]:
-        """The planner's settings for this station (``PlannerSettings`` fields)."""
+        """The planner's settings for this station (``PlannerSettings`` fields): its workspace, the object's
+        centre and reach, the camera's range; no travel cost (every view of a simulated station costs the same)."""
         return {
             "workspace": self.workspace,
             "radius_m": self.radius_m,
@@ -118,17 +120,20 @@ class Station:
         }
 
 
-def region_pose(regions: list[Any], station: Station) -> FloatArray | None:
-    """The first region's suggested view (position, target) as a pose, or None without regions."""
-    for region in regions:
-        position, target = np.asarray(region[0], float), np.asarray(region[1], float)
-        if np.linalg.norm(position - target) > 0:
-            return look_at(position, target)
+def region_pose(views: list[tuple[Any, Any]]) -> FloatArray | None:
+    """The pose of the first regions' suggested view, (position, target) pairs best first; None without one."""
+    for position, target in views:
+        eye, aim = np.asarray(position, dtype=np.float64), np.asarray(target, dtype=np.float64)
+        if np.linalg.norm(eye - aim) > 0:
+            return look_at(eye, aim)
     return None
 
 
 @dataclass
 class Step:
+    """One view of a simulated scan: its number (from 1), the coverage after it, the fused cells, and how long
+    choosing the next view took (seconds)."""
+
     view: int
     coverage: float
     cells: int
@@ -148,8 +153,6 @@ def run_loop(
     """Take up to ``views`` views: render, ``push`` (-> fused cell positions, voxel size), measure the coverage,
     then move where ``strategy`` says (``next_pose(strategy)``; random when it has nothing). Stops early once
     the coverage reaches ``goal``."""
-    import time
-
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; known: {', '.join(STRATEGIES)}")
     pose = station.first_pose()
@@ -193,7 +196,7 @@ def simulate_in_process(
         snapshot = scan.snapshot()
         if name == "regions":
             found = low_confidence_regions(snapshot, **{"standoff_m": station.radius_m, **(region_options or {})})
-            return region_pose([(r.next_view_position, r.next_view_target) for r in found], station)
+            return region_pose([(r.next_view_position, r.next_view_target) for r in found])
         objective: Literal["information", "unobserved"] = "unobserved" if name == "unobserved" else "information"
         chosen = plan_next_views(scan, snapshot, k=1, options=options, objective=objective)
         return chosen[0].pose if chosen else None

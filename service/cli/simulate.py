@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
                 strategy=args.strategy,
                 views=args.views,
                 push=lambda frame: _push(http, session, frame),
-                next_pose=lambda strategy: _next_pose(http, session, strategy, station),
+                next_pose=lambda strategy: _next_pose(http, session, strategy),
                 goal=args.goal,
                 on_step=on_step,
             )
@@ -186,7 +186,7 @@ def _push(http: HttpStation, session: str, frame: Any) -> tuple[np.ndarray, floa
     return rows[:, :3].astype(np.float64), float(data["voxel_size_m"])
 
 
-def _next_pose(http: HttpStation, session: str, strategy: str, station: Station) -> np.ndarray | None:
+def _next_pose(http: HttpStation, session: str, strategy: str) -> np.ndarray | None:
     from service.cli.stream import StreamError, _detail
     from service.simulation import region_pose
 
@@ -195,7 +195,7 @@ def _next_pose(http: HttpStation, session: str, strategy: str, station: Station)
         status, data = http.call("GET", f"{path}/regions?limit=5")
         if status != 200:
             raise StreamError(f"regions: {status} {_detail(data)}")
-        return region_pose([(r["next_view"]["position"], r["next_view"]["target"]) for r in data], station)
+        return region_pose([(r["next_view"]["position"], r["next_view"]["target"]) for r in data])
     status, data = http.call("GET", f"{path}/next_views?k=1")
     if status != 200:
         raise StreamError(f"next_views: {status} {_detail(data)}")

@@ -711,7 +711,8 @@ def valid_request(method: str, path: str, ids: dict[str, str], frame: Any) -> tu
     }
     plain = {("GET", p) for p in ("/sources", "/metrics", "/sessions", "/jobs")} | {
         ("GET", "/sessions/{session_id}"), ("GET", "/sessions/{session_id}/cloud"),
-        ("GET", "/sessions/{session_id}/regions"), ("POST", "/sessions/{session_id}/stop"),
+        ("GET", "/sessions/{session_id}/regions"), ("GET", "/sessions/{session_id}/next_views"),
+        ("POST", "/sessions/{session_id}/stop"),
         ("DELETE", "/sessions/{session_id}"), ("GET", "/jobs/{job_id}"), ("GET", "/jobs/{job_id}/result"),
         ("DELETE", "/jobs/{job_id}"),
     }  # fmt: skip
