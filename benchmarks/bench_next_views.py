@@ -40,7 +40,7 @@ from service.pipeline import ScanSession
 from service.planning import plan_next_views
 from service.runtime import limit_blas_threads
 from service.settings import PlannerSettings
-from service.simulation import Station, default_radius, simulate_in_process, views_to_goal
+from service.simulation import SEEN_VOXEL_CELLS, Station, default_radius, simulate_in_process, views_to_goal
 
 BUNNY = Path(__file__).resolve().parents[2] / "shared/data/stanford-bunny-scans/reconstruction/bun_zipper.ply"
 SCENES = {  # name: (box, workspace, goal, most views)
@@ -91,8 +91,8 @@ def main() -> None:
     big_cells, times, grid_s = suggestion_times(args.repeats)
     day = datetime.date.today().isoformat()
     print(f"\n### Next views (issue 19) — {day}\n")
-    print(f"Machine: {machine()}. `benchmarks/bench_next_views.py --seeds {args.seeds}`; the planner's defaults "
-          f"({PlannerSettings().seen_voxel_cells}-cell seen-empty voxels, 64x48 rays, "
+    print(f"Machine: {machine()}. `benchmarks/bench_next_views.py --seeds {args.seeds}`; the simulated station's "
+          f"planner settings ({SEEN_VOXEL_CELLS}-cell seen-empty voxels, 64x48 rays, "
           f"{PlannerSettings().positions} positions x 3 aims), 2 mm cells, one frame per view.\n")  # fmt: skip
     print("| scene | goal | strategy | views to the goal (median; each seed) | / random | coverage after 3 / 5 / 10 / "
           "20 views (median) | suggestion ms (median) |")  # fmt: skip
@@ -126,7 +126,8 @@ def suggestion_times(repeats: int) -> tuple[int, dict[int, list[float]], float]:
     from fusion.next_views import occupancy_grid
 
     options = PlannerSettings().model_dump()
-    scan = ScanSession(voxel_size=0.005, seen_voxel_cells=options["seen_voxel_cells"])
+    options["seen_voxel_cells"] = SEEN_VOXEL_CELLS  # as measured in the table (a server's default is coarser)
+    scan = ScanSession(voxel_size=0.005, seen_voxel_cells=SEEN_VOXEL_CELLS)
     frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))
     while scan.cloud.cells < 1_000_000:
         for frame in frames:

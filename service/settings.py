@@ -114,7 +114,7 @@ class PlannerSettings(BaseModel):
     travel_per_m: float = Field(0.25, ge=0, description="a view's gain is multiplied by exp(-this * metres travelled)")
     positions: int = Field(96, ge=4, le=10_000, description="candidate camera positions in the workspace")
     seen_voxel_cells: int = Field(
-        2, ge=1, le=64, description="edge of the voxels of the seen-empty layer (where frames saw no surface), in cells"
+        4, ge=1, le=64, description="edge of the voxels of the seen-empty layer (where frames saw no surface), in cells"
     )
     no_return_range_m: float = Field(
         1.5, gt=0, description="rays that measured nothing count as looked at up to this range"

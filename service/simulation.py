@@ -37,6 +37,7 @@ COVERAGE_SAMPLES = 20_000
 FIRST_VIEW_ELEVATION_DEG = 30.0
 MIN_RANDOM_ELEVATION_DEG = 6.0  # a hemisphere's random views stay this far above its rim
 
+SEEN_VOXEL_CELLS = 2  # an object on a station: seen-empty voxels of 2 cells (a server's default is 4, for rooms)
 RADIUS_PER_SIZE = 2.3  # the workspace's default radius, in object sizes (the bunny: 0.36 m)
 
 FloatArray = NDArray[np.float64]
@@ -108,7 +109,8 @@ class Station:
 
     def planner_options(self) -> dict[str, Any]:
         """The planner's settings for this station (``PlannerSettings`` fields): its workspace, the object's
-        centre and reach, the camera's range; no travel cost (every view of a simulated station costs the same)."""
+        centre and reach, the camera's range, ``SEEN_VOXEL_CELLS``; no travel cost (every view of a simulated
+        station costs the same)."""
         return {
             "workspace": self.workspace,
             "radius_m": self.radius_m,
@@ -117,6 +119,7 @@ class Station:
             "min_range_m": self.camera.min_depth_m,
             "max_range_m": max(self.camera.max_depth_m, self.radius_m * 1.5),
             "travel_per_m": 0.0,
+            "seen_voxel_cells": SEEN_VOXEL_CELLS,
         }
 
 
