@@ -18,7 +18,10 @@ a grid of its rays through the voxels (exact traversal) up to the sensor's range
 - a ray that enters never-observed space first reveals the patch it meets there (surface or empty): the
   *frontier* gain, the patch's area in cells; beyond it the ray goes on with visibility halved per unobserved
   voxel (unobserved space is occupied with probability 1/2), so surface behind counts less;
-- a view far from the current one costs travel: the sum is multiplied by exp(-travel_per_m * distance).
+- a view far from the current one costs travel: the sum is multiplied by exp(-travel_per_m * distance);
+- a view taken already (within ``TAKEN_DISTANCE_M`` and ``TAKEN_ANGLE_DEG`` of one of ``taken_poses``) revealed
+  what it could: the frontier it is predicted to see there is what the sensor could not measure from it (grazing
+  incidence, a gap the grid cannot show), so it counts only its uncertainty gain.
 
 The best ``k`` views are chosen greedily by their joint gain (lazily: a gain only shrinks as views are chosen,
 so a view is rescored only when it reaches the top): after each choice the voxels it reveals count as observed
@@ -35,7 +38,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -45,7 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fusion import _cells
 from fusion._validation import as_positive_float, as_positive_int
-from fusion.fused_cloud import CloudSnapshot
+from fusion.fused_cloud import CloudSnapshot, SurfaceView
 
 FloatArray = NDArray[np.float64]
 
@@ -58,6 +61,11 @@ UNOBSERVED_VISIBILITY = 0.5  # a ray's visibility is multiplied by it at each un
 _RANGE_BINS, _ANGLE_BINS = 64, 16
 _KEY_MASK, _KEY_OFFSET = _cells._MASK, _cells._OFFSET  # the packing of voxel keys (``_cells.pack``)
 
+TAKEN_DISTANCE_M, TAKEN_ANGLE_DEG = 0.02, 10.0  # a candidate this near a view taken (and as turned) is taken
+SHORTLIST = 24  # candidates cast in full after a first ranking with COARSE_RAYS fewer rays each way
+COARSE_RAYS = 4
+# packed voxel keys seen empty: one array, or several (e.g. ``SeenSpace.slots()`` of each layer; -1 skipped)
+SeenKeys = NDArray[np.int64] | Sequence[NDArray[np.int64]]
 # observation variance along the surface normal, metres^2, of ranges (N,) metres and incidences (N,) radians
 ObservationVariance = Callable[[FloatArray, FloatArray], FloatArray]
 
@@ -154,21 +162,27 @@ class _Grid:
 def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> FloatArray:
     """T_world_camera (4, 4) of an OpenCV camera (x right, y down, z forward) at eye (3,) looking at target (3,),
     its image's up towards ``up`` (another axis when the view is along it)."""
-    eye_v, target_v = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
-    forward = target_v - eye_v
-    norm = np.linalg.norm(forward)
-    if not norm > 0:
+    eye_v = np.asarray(eye, dtype=np.float64).reshape(1, 3)
+    return np.asarray(look_at_many(eye_v, np.asarray(target, dtype=np.float64).reshape(1, 3), up)[0])
+
+
+def look_at_many(eyes: ArrayLike, targets: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> FloatArray:
+    """(N, 4, 4) ``look_at`` of each of eyes (N, 3) towards targets (N, 3)."""
+    eye_v = np.asarray(eyes, dtype=np.float64).reshape(-1, 3)
+    forward = np.asarray(targets, dtype=np.float64).reshape(-1, 3) - eye_v
+    norm = np.linalg.norm(forward, axis=1)
+    if not (norm > 0).all():
         raise ValueError("look_at: eye and target coincide")
-    forward /= norm
-    up_v = np.asarray(up, dtype=np.float64)
+    forward /= norm[:, None]
+    up_v = np.asarray(up, dtype=np.float64).reshape(3)
     right = np.cross(forward, up_v)
-    if np.linalg.norm(right) < 1e-6 * np.linalg.norm(up_v):
-        right = np.cross(forward, np.roll(up_v, 1) + np.array([0.0, 1e-3, 0.0]))
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye_v
-    return pose
+    along_up = np.linalg.norm(right, axis=1) < 1e-6 * np.linalg.norm(up_v)
+    right[along_up] = np.cross(forward[along_up], np.roll(up_v, 1) + np.array([0.0, 1e-3, 0.0]))
+    right /= np.linalg.norm(right, axis=1)[:, None]
+    poses = np.zeros((len(eye_v), 4, 4))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2], poses[:, :3, 3] = right, np.cross(forward, right), forward, eye_v
+    poses[:, 3, 3] = 1.0
+    return poses
 
 
 def fibonacci_directions(count: int) -> FloatArray:
@@ -180,37 +194,26 @@ def fibonacci_directions(count: int) -> FloatArray:
     return np.column_stack([r * np.cos(azimuth), r * np.sin(azimuth), z])
 
 
-def stereo_observation_variance(*, focal_px: float, baseline_m: float, sigma_disparity_px: float,
-                                sigma_pixel_px: float = 0.5) -> ObservationVariance:  # fmt: skip
-    """sigma_n^2(r, theta) of a stereo camera: depth sigma z^2 sigma_d / (f b) and lateral z sigma_px / f, projected
-    on the normal (cos^2 and sin^2 of the incidence)."""
-
-    def variance(ranges: FloatArray, incidence: FloatArray) -> FloatArray:
-        axial = ranges * ranges * (sigma_disparity_px / (focal_px * baseline_m))
-        lateral = ranges * (sigma_pixel_px / focal_px)
-        return np.asarray(axial**2 * np.cos(incidence) ** 2 + lateral**2 * np.sin(incidence) ** 2)
-
-    return variance
-
-
 def occupancy_grid(
-    snapshot: CloudSnapshot,
+    snapshot: CloudSnapshot | SurfaceView,
     *,
-    seen_empty_keys: NDArray[np.int64],
+    seen_empty_keys: NDArray[np.int64] | Sequence[NDArray[np.int64]],
     seen_voxel_m: float,
     center: ArrayLike | None = None,
     object_radius_m: float | None = None,
 ) -> _Grid:
     """The surface seen and the space around it on a grid of ``seen_voxel_m`` voxels: surface voxels (the fused
-    cells in them, their positional variance along the mean normal), seen-empty voxels and the unobserved rest;
+    cells in them, their positional variance along the mean normal), seen-empty voxels (seen_empty_keys: packed
+    keys, or several arrays of them such as ``SeenSpace.slots()``; entries -1 are skipped) and the unobserved rest;
     the object's centre (default: the centre of the surface's bounding box) and radius (default: its farthest
     cell from the centre)."""
     voxel = as_positive_float(seen_voxel_m, name="seen_voxel_m")
     if len(snapshot) == 0:
         raise ValueError("no fused cells yet: a next view needs a first frame")
-    coords = np.floor(snapshot.positions / voxel).astype(np.int64)
-    lo = coords.min(axis=0) - PAD_VOXELS
-    hi = coords.max(axis=0) + PAD_VOXELS
+    positions = np.ascontiguousarray(snapshot.positions, dtype=np.float64)
+    low, high = _bounds(positions)
+    lo = np.floor(low / voxel).astype(np.int64) - PAD_VOXELS
+    hi = np.floor(high / voxel).astype(np.int64) + PAD_VOXELS
     shape = tuple(int(s) for s in hi - lo + 1)
     if math.prod(shape) > MAX_GRID_VOXELS:
         raise ValueError(
@@ -218,38 +221,28 @@ def occupancy_grid(
             "coarser seen-empty voxels"
         )
     state = np.zeros(math.prod(shape), np.int8)  # flat, C order
-    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
-    _mark_empty(np.ascontiguousarray(seen_empty_keys, dtype=np.int64), lo, np.array(shape, np.int64), state)
-    flat = (coords - lo) @ strides
-    unique, inverse = np.unique(flat, return_inverse=True)  # the surface voxels, by flat index
-    inverse = inverse.reshape(-1)
-    normals = snapshot.normals.astype(np.float64)
-    cov = snapshot.covariance6.astype(np.float64)
-    nx, ny, nz = normals[:, 0], normals[:, 1], normals[:, 2]
-    along = (cov[:, 0] * nx * nx + cov[:, 3] * ny * ny + cov[:, 5] * nz * nz
-             + 2 * (cov[:, 1] * nx * ny + cov[:, 2] * nx * nz + cov[:, 4] * ny * nz))  # fmt: skip
-    cells = np.bincount(inverse, minlength=len(unique))
+    dims = np.array(shape, np.int64)
+    for keys in [seen_empty_keys] if isinstance(seen_empty_keys, np.ndarray) else seen_empty_keys:
+        _mark_empty(np.ascontiguousarray(keys, dtype=np.int64).reshape(-1), lo, dims, state)
+    surface = np.full(math.prod(shape), -1, np.int32)
+    centre = 0.5 * (low + high) if center is None else np.asarray(center, dtype=np.float64).reshape(3)
+    cells, precision, normal, farthest = _surface_voxels(
+        positions, np.ascontiguousarray(snapshot.normals), np.ascontiguousarray(snapshot.covariance6), voxel, lo,
+        dims, centre, state, surface,
+    )  # fmt: skip
     # the harmonic mean: a voxel measured well stays so when noise spills a few fresh cells into it
-    precision = np.bincount(inverse, weights=1.0 / np.maximum(along, 1e-12), minlength=len(unique))
     variance = np.asarray(cells / precision, dtype=np.float64)
-    normal = np.column_stack([np.bincount(inverse, weights=normals[:, a], minlength=len(unique)) for a in range(3)])
     length = np.linalg.norm(normal, axis=1)
     unit_normal = np.asarray(
         np.where(length[:, None] > 1e-9, normal / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0]), np.float64
     )
-    state[unique] = SURFACE
-    surface = np.full(math.prod(shape), -1, np.int32)
-    surface[unique] = np.arange(len(unique), dtype=np.int32)
-    state, surface = state.reshape(shape), surface.reshape(shape)
-    positions = snapshot.positions
-    centre = 0.5 * (positions.min(axis=0) + positions.max(axis=0)) if center is None else np.asarray(center, float)
-    radius = float(np.linalg.norm(positions - centre, axis=1).max()) if object_radius_m is None else object_radius_m
+    radius = farthest if object_radius_m is None else object_radius_m
     return _Grid(
-        state,
-        surface,
+        state.reshape(shape),
+        surface.reshape(shape),
         variance,
         unit_normal,
-        cells.astype(np.int32),
+        cells,
         lo.astype(np.float64) * voxel,
         voxel,
         centre,
@@ -296,42 +289,63 @@ def candidate_poses(
     # each position looks at the centre, and at two points a third of the object's radius off it
     offsets = np.vstack([np.zeros(3), rng.normal(size=(2, 3))])
     offsets[1:] *= object_radius_m / 3 / np.linalg.norm(offsets[1:], axis=1, keepdims=True)
-    poses = [look_at(p, center + o, up) for p in positions for o in offsets]
-    return np.asarray(poses)
+    eyes = np.repeat(positions, len(offsets), axis=0)
+    return look_at_many(eyes, center + np.tile(offsets, (len(positions), 1)), up)
 
 
 def next_best_views(
-    snapshot: CloudSnapshot,
+    snapshot: CloudSnapshot | SurfaceView,
     *,
-    seen_empty_keys: NDArray[np.int64],
+    seen_empty_keys: SeenKeys,
     seen_voxel_m: float,
     camera: Camera,
     observation_variance: ObservationVariance,
     workspace: Workspace | None = None,
     current_pose: ArrayLike | None = None,
+    taken_poses: ArrayLike | None = None,
     k: int = 3,
     objective: Literal["information", "unobserved"] = "information",
     travel_per_m: float = 0.25,
     rays: tuple[int, int] = (64, 48),
     candidates: FloatArray | None = None,
+    shortlist: int | None = SHORTLIST,
     seed: int = 0,
 ) -> list[NextView]:
     """The ``k`` best next views, best first (see the module's docstring).
 
-    snapshot: the fused cloud; seen_empty_keys (M,): ``SeenSpace.keys()`` of voxels of ``seen_voxel_m``;
-    observation_variance: sigma_n^2(range, incidence) of the sensor; current_pose (4, 4): where the camera is
-    (travel is measured from it; None: no travel cost); rays: columns x rows of rays cast per view; candidates:
-    (N, 4, 4) poses to rank instead of the workspace's. Raises ValueError on an empty cloud or a bad argument.
+    snapshot: the fused cloud; seen_empty_keys: packed keys of voxels of ``seen_voxel_m`` seen empty
+    (``SeenSpace.keys()`` or, without a copy, each layer's ``SeenSpace.slots()``); observation_variance:
+    sigma_n^2(range, incidence) of the sensor; current_pose (4, 4): where the camera is (travel is measured from
+    it; None: no travel cost); taken_poses (M, 4, 4): views taken already (their frontier gain counts none);
+    rays: columns x rows of rays cast per view; candidates: (N, 4, 4) poses to rank
+    instead of the workspace's; shortlist: with more candidates than that, each choice first scores every
+    candidate left with ``COARSE_RAYS`` times fewer rays each way and casts only that many of the best in full
+    (None: every candidate in full, lazily). Raises ValueError on an empty cloud or a bad argument.
     """
     k = as_positive_int(k, name="k", at_most=64)
+    keep = None if shortlist is None else as_positive_int(shortlist, name="shortlist")
     plan = _Plan.build(
         snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m, camera=camera,
         observation_variance=observation_variance, workspace=workspace, current_pose=current_pose,
-        objective=objective, travel_per_m=travel_per_m, rays=rays, candidates=candidates, seed=seed,
+        taken_poses=taken_poses, objective=objective, travel_per_m=travel_per_m, rays=rays, candidates=candidates,
+        seed=seed,
     )  # fmt: skip
-    heap = [(-plan.value(i, plan.first[i]), i, 0) for i in range(len(plan.poses))]
-    heapq.heapify(heap)
     chosen: list[NextView] = []
+    if keep is not None and len(plan.poses) > keep:
+        # the frontier and uncertainty sums of a few rays estimate the same areas as those of many: the best in
+        # full are almost always among the best of the rough scores, made afresh after each choice
+        left = np.ones(len(plan.poses), np.bool_)
+        while len(chosen) < min(k, len(plan.poses)):
+            open_ = np.flatnonzero(left)
+            rough = plan.values(open_, plan.score(open_, coarse=True))
+            top = open_[np.argsort(-rough, kind="stable")[:keep]]
+            index = int(top[int(np.argmax(plan.values(top, plan.score(top))))])
+            left[index] = False
+            chosen.append(plan.view(index, plan.cast(index, commit=True)))
+        return chosen
+    first = plan.score(np.arange(len(plan.poses)))
+    heap = [(-plan.value(i, first[i]), i, 0) for i in range(len(plan.poses))]
+    heapq.heapify(heap)
     while heap and len(chosen) < k:
         _, index, fresh_at = heapq.heappop(heap)
         if fresh_at != len(chosen):  # scored before the last choice: rescore, and take it if it stays on top
@@ -342,9 +356,9 @@ def next_best_views(
 
 
 def best_view_of_each(
-    snapshot: CloudSnapshot,
+    snapshot: CloudSnapshot | SurfaceView,
     *,
-    seen_empty_keys: NDArray[np.int64],
+    seen_empty_keys: SeenKeys,
     seen_voxel_m: float,
     camera: Camera,
     observation_variance: ObservationVariance,
@@ -363,44 +377,44 @@ def best_view_of_each(
         raise ValueError(f"groups has {len(labels)} labels for {len(poses)} candidates")
     plan = _Plan.build(
         snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m, camera=camera,
-        observation_variance=observation_variance, workspace=None, current_pose=current_pose,
+        observation_variance=observation_variance, workspace=None, current_pose=current_pose, taken_poses=None,
         objective="information", travel_per_m=travel_per_m, rays=rays, candidates=poses, seed=0,
     )  # fmt: skip
+    first = plan.score(np.arange(len(plan.poses)))
     best: dict[int, tuple[float, int]] = {}
     for i, label in enumerate(labels[plan.kept]):
-        gain = plan.value(i, plan.first[i])
+        gain = plan.value(i, first[i])
         if int(label) not in best or gain > best[int(label)][0]:
             best[int(label)] = (gain, i)
-    return {label: plan.view(i, plan.first[i]) for label, (_, i) in best.items()}
+    return {label: plan.view(i, first[i]) for label, (_, i) in best.items()}
 
 
 @dataclass(eq=False)
 class _Plan:
-    """The grid and candidates of one planning query, with every candidate scored once (``first``)."""
+    """The grid and candidates of one planning query; the grid's state and variances change as views are taken."""
 
     poses: FloatArray  # (N, 4, 4) the candidates that do not stand inside the surface
     kept: NDArray[np.bool_]  # which of the candidates given (or generated) those are
     grid: _Grid
     arguments: tuple[Any, ...]  # the grid and camera arguments of _cast, after the pose
+    coarse_rays: tuple[FloatArray, FloatArray]  # directions and footprints of COARSE_RAYS fewer rays each way
+    taken: NDArray[np.bool_]  # (N,) the candidates near a view taken: no frontier gain
     here: FloatArray | None
     objective: str
     travel_per_m: float
-    first: FloatArray = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.first = _cast_all(np.ascontiguousarray(self.poses), *self.arguments)  # all at once, in parallel
 
     @classmethod
     def build(
         cls,
-        snapshot: CloudSnapshot,
+        snapshot: CloudSnapshot | SurfaceView,
         *,
-        seen_empty_keys: NDArray[np.int64],
+        seen_empty_keys: SeenKeys,
         seen_voxel_m: float,
         camera: Camera,
         observation_variance: ObservationVariance,
         workspace: Workspace | None,
         current_pose: ArrayLike | None,
+        taken_poses: ArrayLike | None,
         objective: str,
         travel_per_m: float,
         rays: tuple[int, int],
@@ -422,7 +436,8 @@ class _Plan:
         kept = ~_inside_surface(grid, poses[:, :3, 3])  # a camera cannot stand inside what it scans
         if not kept.any():
             raise ValueError("no candidate views in the workspace (all inside the surface seen)")
-        directions, footprint = _camera_rays(camera, *(as_positive_int(r, name="rays", at_most=1024) for r in rays))
+        columns, rows = (as_positive_int(r, name="rays", at_most=1024) for r in rays)
+        directions, footprint = _camera_rays(camera, columns, rows)
         table = _variance_table(camera, observation_variance)
         here = None if current_pose is None else np.asarray(current_pose, dtype=np.float64).reshape(4, 4)[:3, 3]
         fine = snapshot.voxel_size
@@ -432,12 +447,24 @@ class _Plan:
             fine, fine * fine / 12.0, float(camera.K[0, 0]), camera.min_range_m, camera.max_range_m,
             math.cos(math.radians(camera.max_incidence_deg)), table,
         )  # fmt: skip
-        return cls(poses[kept], kept, grid, arguments, here, objective, travel_per_m)
+        coarse = _camera_rays(camera, max(1, columns // COARSE_RAYS), max(1, rows // COARSE_RAYS))
+        taken = _near_taken(poses[kept], taken_poses)
+        return cls(poses[kept], kept, grid, arguments, coarse, taken, here, objective, travel_per_m)
+
+    def score(self, indices: NDArray[np.int64], *, coarse: bool = False) -> FloatArray:
+        """(n, 4) ``_cast`` parts of the candidates ``indices`` on the grid as it stands, in parallel."""
+        arguments = (*self.coarse_rays, *self.arguments[2:]) if coarse else self.arguments
+        kernel: Any = _cast_all  # mypy cannot count a starred tuple's arguments
+        return np.asarray(kernel(np.ascontiguousarray(self.poses[indices]), *arguments))
+
+    def values(self, indices: NDArray[np.int64], parts: FloatArray) -> FloatArray:
+        return np.array([self.value(int(i), p) for i, p in zip(indices, parts, strict=True)])
 
     def travel(self, index: int) -> float:
         return 0.0 if self.here is None else float(np.linalg.norm(self.poses[index][:3, 3] - self.here))
 
     def value(self, index: int, parts: FloatArray) -> float:
+        parts = self._counted(index, parts)
         gain = parts[0] + parts[1] if self.objective == "information" else parts[2]
         return float(gain * math.exp(-self.travel_per_m * self.travel(index)))
 
@@ -446,7 +473,14 @@ class _Plan:
         kernel: Any = _cast  # mypy cannot count a starred tuple's arguments
         return np.asarray(kernel(self.poses[index], *self.arguments, commit))
 
+    def _counted(self, index: int, parts: FloatArray) -> FloatArray:
+        """The parts of a _cast that count: none of the frontier or unobserved voxels of a view taken."""
+        if not self.taken[index]:
+            return parts
+        return np.array([parts[0], 0.0, 0.0, parts[3]])
+
     def view(self, index: int, parts: FloatArray) -> NextView:
+        parts = self._counted(index, parts)
         pose = self.poses[index].copy()
         travel = self.travel(index)
         return NextView(
@@ -463,6 +497,24 @@ class _Plan:
             },
             visible_cells=int(parts[3]),
         )
+
+
+def _near_taken(poses: FloatArray, taken_poses: ArrayLike | None) -> NDArray[np.bool_]:
+    """(N,) whether each of poses (N, 4, 4) lies within TAKEN_DISTANCE_M of one of taken_poses (M, 4, 4) and
+    looks within TAKEN_ANGLE_DEG of its direction."""
+    near = np.zeros(len(poses), np.bool_)
+    if taken_poses is None:
+        return near
+    taken = np.asarray(taken_poses, dtype=np.float64).reshape(-1, 4, 4)
+    if not np.isfinite(taken).all():
+        raise ValueError("taken_poses must be finite (M, 4, 4) camera-to-world poses")
+    cosine = math.cos(math.radians(TAKEN_ANGLE_DEG))
+    for start in range(0, len(taken), 1024):  # (N, 1024) at a time
+        block = taken[start : start + 1024]
+        apart = np.linalg.norm(poses[:, None, :3, 3] - block[None, :, :3, 3], axis=2)
+        turned = np.einsum("nk,mk->nm", poses[:, :3, 2], block[:, :3, 2])
+        near |= ((apart <= TAKEN_DISTANCE_M) & (turned >= cosine)).any(axis=1)
+    return near
 
 
 def _inside_surface(grid: _Grid, positions: FloatArray) -> NDArray[np.bool_]:
@@ -508,13 +560,73 @@ def _variance_table(camera: Camera, observation_variance: ObservationVariance) -
 
 
 @njit(cache=True, nogil=True)
+def _bounds(positions: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The lowest and highest coordinates (3,), (3,) of positions (N, 3), N > 0."""
+    low, high = positions[0].copy(), positions[0].copy()
+    for i in range(1, positions.shape[0]):
+        for a in range(3):
+            low[a] = min(low[a], positions[i, a])
+            high[a] = max(high[a], positions[i, a])
+    return low, high
+
+
+@njit(cache=True, nogil=True)
+def _surface_voxels(
+    positions: NDArray[np.float64],
+    normals: NDArray[np.floating[Any]],
+    covariance6: NDArray[np.floating[Any]],
+    voxel: float,
+    lo: NDArray[np.int64],
+    shape: NDArray[np.int64],
+    centre: NDArray[np.float64],
+    state: NDArray[np.int8],
+    surface: NDArray[np.int32],
+) -> tuple[NDArray[np.int32], FloatArray, FloatArray, float]:
+    """Mark the voxels of the cells (positions (N, 3) inside the flat grid ``state`` of ``shape`` from ``lo``) as
+    SURFACE, numbering them in ``surface``; per surface voxel (S,): its cells, the sum of their precisions
+    1 / (n^T Sigma n) along their normals, and the sum of the normals (S, 3); and the farthest cell's distance from
+    ``centre``."""
+    n = positions.shape[0]
+    cells = np.zeros(n, np.int32)
+    precision = np.zeros(n)
+    normal = np.zeros((n, 3))
+    count, farthest = 0, 0.0
+    for i in range(n):
+        x = np.int64(math.floor(positions[i, 0] / voxel)) - lo[0]
+        y = np.int64(math.floor(positions[i, 1] / voxel)) - lo[1]
+        z = np.int64(math.floor(positions[i, 2] / voxel)) - lo[2]
+        flat = (x * shape[1] + y) * shape[2] + z
+        j = surface[flat]
+        if j < 0:
+            j = count
+            surface[flat] = j
+            state[flat] = SURFACE
+            count += 1
+        a, b, c = np.float64(normals[i, 0]), np.float64(normals[i, 1]), np.float64(normals[i, 2])
+        c0, c1, c2 = np.float64(covariance6[i, 0]), np.float64(covariance6[i, 1]), np.float64(covariance6[i, 2])
+        c3, c4, c5 = np.float64(covariance6[i, 3]), np.float64(covariance6[i, 4]), np.float64(covariance6[i, 5])
+        along = c0 * a * a + c3 * b * b + c5 * c * c + 2.0 * (c1 * a * b + c2 * a * c + c4 * b * c)
+        cells[j] += 1
+        precision[j] += 1.0 / max(along, 1e-12)
+        normal[j, 0] += a
+        normal[j, 1] += b
+        normal[j, 2] += c
+        dx, dy, dz = positions[i, 0] - centre[0], positions[i, 1] - centre[1], positions[i, 2] - centre[2]
+        farthest = max(farthest, dx * dx + dy * dy + dz * dz)
+    return cells[:count].copy(), precision[:count].copy(), normal[:count].copy(), math.sqrt(farthest)
+
+
+@njit(cache=True, nogil=True, parallel=True)
 def _mark_empty(
     keys: NDArray[np.int64], lo: NDArray[np.int64], shape: NDArray[np.int64], state: NDArray[np.int8]
 ) -> None:
     """Set the flat (C-order) grid ``state`` of ``shape`` whose voxel (0, 0, 0) is ``lo`` to EMPTY at each packed
-    voxel key inside it."""
+    voxel key inside it (keys -1, a hash table's empty slots, are skipped)."""
     mask, offset = np.int64(_KEY_MASK), np.int64(_KEY_OFFSET)
-    for key in keys:
+    for i in prange(keys.shape[0]):  # threads may write the same voxel: the same value
+        key = keys[i]
+        if key < 0:
+            continue
         x = ((key >> 42) & mask) - offset - lo[0]
         y = ((key >> 21) & mask) - offset - lo[1]
         z = (key & mask) - offset - lo[2]
@@ -586,7 +698,8 @@ def _cast(
     n_range, n_angle = table.shape[0], table.shape[1]
     range_step = (max_range - max(min_range, 1e-3)) / (n_range - 1)
     angle_step = math.acos(cos_limit) / (n_angle - 1)
-    seen = np.zeros(variance.shape[0], np.bool_)
+    hits = np.empty(directions.shape[0], np.int32)  # the surface voxel each ray sees (at most one)
+    n_hits = 0
     revealed = np.empty((directions.shape[0], 3), np.int64)  # marked once the view is done: its rays meet them
     n_revealed = 0
     max_t = max_range / voxel
@@ -640,9 +753,9 @@ def _cast(
                     before = max(0.0, 1.0 - resolution2 / variance[j])
                     after = max(0.0, 1.0 - resolution2 * (1.0 + q) / variance[j])
                     out[0] += visibility * patch * (before - after)
-                    if not seen[j] and visibility >= 0.5:
-                        seen[j] = True
-                        out[3] += cells[j]
+                    if visibility >= 0.5:
+                        hits[n_hits] = j
+                        n_hits += 1
                     if commit:
                         variance[j] /= 1.0 + q
                 break
@@ -678,6 +791,9 @@ def _cast(
                 tz += ddz
                 if iz < 0 or iz >= nz:
                     break
+    if n_hits > 0:
+        for j in np.unique(hits[:n_hits]):
+            out[3] += cells[j]
     for i in range(n_revealed):
         state[revealed[i, 0], revealed[i, 1], revealed[i, 2]] = REVEALED
     return out

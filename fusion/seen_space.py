@@ -191,6 +191,14 @@ class SeenSpace:
             keys = self._table[self._table != EMPTY]
         return np.sort(keys) if sort else keys
 
+    def slots(self) -> NDArray[np.int64]:
+        """(S,) the hash table's slots, read-only: the packed keys of ``keys()`` in the table's order and ``EMPTY``
+        (-1) in free slots; no copy (what carving adds meanwhile may show). For consumers that skip -1."""
+        with self._lock:
+            table = self._table.view()
+        table.setflags(write=False)
+        return table
+
     def voxels(self) -> NDArray[np.int64]:
         """(M, 3) integer coordinates of the voxels seen empty (voxel = floor(x / voxel_size))."""
         return np.asarray(_cells.unpack(self.keys()))

@@ -18,6 +18,7 @@ local fit over a 5x5 pixel window, times the sensor's confidence map when it has
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
@@ -43,6 +44,7 @@ from ingest.noise import depth_sigmas
 FIT_RADIUS_PX = 2  # the live frames' own fits: a 5x5 window (frame_to_points' fit_radius_px)
 LIVE_REFRESH_S = 0.5  # while frames keep coming, the statistics are refreshed at most this often
 CARVE_INTERVAL_S = 0.25  # a live camera's rays are carved into the seen-empty layers at most this often
+TAKEN_VIEWS = 4096  # poses of the frames carved that a session keeps (the last 17 minutes at 4 a second)
 # while frames keep coming, a refresh defers the cells whose moments changed by less than this (FusedCloud.refresh):
 # on a sweep over the shipped recording, lambda within 0.0064 (p99) of the exact one, refreshes 0.74 -> 0.46 s
 # (benchmarks/bench_live_refresh.py)
@@ -150,7 +152,8 @@ class ScanSession:
     ``fusion.seen_space.SeenSpace``) and what depth frames' rays crossed without a return up to
     ``no_return_range_m`` (``missed``), from a frame at most every ``carve_interval_s`` of frame time (consecutive
     frames of a 30 fps camera see nearly the same space); None: neither. ``camera`` is the ``CameraView`` of the
-    last depth frame fused.
+    last depth frame fused; ``taken_views()`` the poses of the last ``TAKEN_VIEWS`` frames carved (the planner does
+    not expect a view taken already to reveal anything new).
     """
 
     def __init__(
@@ -174,6 +177,8 @@ class ScanSession:
         self.no_return_range_m = float(no_return_range_m)
         self.carve_interval_s = float(carve_interval_s)
         self._carved_at = -math.inf  # frame time of the last frame whose rays were carved
+        self._taken: collections.deque[NDArray[np.float64]] = collections.deque(maxlen=TAKEN_VIEWS)
+        self._taken_lock = threading.Lock()
         self.camera: CameraView | None = None
         self.points_options = {"fit_radius_px": FIT_RADIUS_PX if fidelity else None, **(points_options or {})}
         self.registration_options = dict(registration_options or {})
@@ -290,6 +295,13 @@ class ScanSession:
             max_depth_m=float(options.get("max_depth_m", math.inf)),
         )
         self.missed.carve(pose[:3, 3], ends, margin_voxels=0.0)
+        with self._taken_lock:
+            self._taken.append(np.array(pose, dtype=np.float64))
+
+    def taken_views(self) -> NDArray[np.float64]:
+        """(M, 4, 4) camera-to-world poses of the last frames carved (at most ``TAKEN_VIEWS``), oldest first."""
+        with self._taken_lock:
+            return np.array(self._taken, dtype=np.float64).reshape(-1, 4, 4)
 
     def _place(self, frame: Frame, points: PointSet) -> _Placement:
         """Fuse ``points`` where they belong: as they are (already in the world frame), at the world's origin

@@ -11,7 +11,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion import CloudSnapshot, Region
+from fusion import CloudSnapshot, Region, SurfaceView
 from fusion.next_views import (
     Camera,
     NextView,
@@ -64,26 +64,26 @@ def planner_workspace(options: dict[str, Any]) -> Workspace:
 
 def plan_next_views(
     scan: ScanSession,
-    snapshot: CloudSnapshot,
+    snapshot: CloudSnapshot | SurfaceView,
     *,
     k: int,
     options: dict[str, Any],
     objective: Literal["information", "unobserved"] = "information",
 ) -> list[NextView]:
-    """The ``k`` best next views of ``scan`` (its cloud as ``snapshot``), best first. ``options``: the fields of
+    """The ``k`` best next views of ``scan`` (its cloud as ``snapshot``, or its ``FusedCloud.surface``), best first. ``options``: the fields of
     ``PlannerSettings``. Raises NoViewYet before a posed depth frame was fused, ValueError for bad options."""
     view = scan.camera
     if view is None or scan.seen is None or scan.missed is None or len(snapshot) == 0:
         raise NoViewYet("no depth frame has been fused yet: the next views are planned for its camera")
-    seen = np.concatenate([scan.seen.keys(sort=False), scan.missed.keys(sort=False)])
     return next_best_views(
         snapshot,
-        seen_empty_keys=seen,
+        seen_empty_keys=[scan.seen.slots(), scan.missed.slots()],
         seen_voxel_m=scan.seen.voxel_size,
         camera=planner_camera(view, options),
         observation_variance=observation_variance(view.noise, focal_px=float(view.K[0, 0])),
         workspace=planner_workspace(options),
         current_pose=view.pose,
+        taken_poses=scan.taken_views(),
         k=k,
         objective=objective,
         travel_per_m=float(options.get("travel_per_m", 0.25)),
@@ -118,7 +118,7 @@ def region_views(scan: ScanSession, snapshot: CloudSnapshot, regions: list[Regio
         return regions
     try:
         best = best_view_of_each(
-            snapshot, seen_empty_keys=np.concatenate([scan.seen.keys(sort=False), scan.missed.keys(sort=False)]),
+            snapshot, seen_empty_keys=[scan.seen.slots(), scan.missed.slots()],
             seen_voxel_m=scan.seen.voxel_size, camera=camera,
             observation_variance=observation_variance(view.noise, focal_px=float(view.K[0, 0])),
             candidates=np.asarray(poses), groups=groups, current_pose=view.pose,

@@ -10,7 +10,19 @@ import numpy as np
 import pytest
 
 from fusion import FusedCloud
-from fusion.next_views import Camera, NextView, Workspace, candidate_poses, look_at, next_best_views
+from fusion.next_views import (
+    EMPTY,
+    SURFACE,
+    UNKNOWN,
+    Camera,
+    NextView,
+    Workspace,
+    candidate_poses,
+    look_at,
+    look_at_many,
+    next_best_views,
+    occupancy_grid,
+)
 from fusion.seen_space import SeenSpace
 from ingest.backprojection import frame_to_points, no_return_rays
 from ingest.sources.simulated import SimulatedCamera
@@ -119,6 +131,30 @@ def test_the_unobserved_objective_scores_by_unobserved_voxels(
     assert views[0].components["unobserved"] > 0
 
 
+def test_a_view_taken_already_is_not_expected_to_reveal_anything(
+    half_seen_sphere: tuple[Scan, SimulatedCamera],
+) -> None:
+    cloud, camera = half_seen_sphere
+    far, side = look_at([-0.7, 0.0, 0.0], [0, 0, 0]), look_at([0.0, 0.7, 0.0], [0, 0, 0])
+    assert plan(cloud, camera, candidates=np.array([far, side]), k=1)[0].position[0] == pytest.approx(-0.7)
+    nearby = look_at([-0.7, 0.015, 0.0], [0, 0, 0.01])  # 1.5 cm away, turned 2 degrees
+    chosen = plan(cloud, camera, candidates=np.array([far, side]), k=1, taken_poses=nearby[None])[0]
+    assert chosen.position[1] == pytest.approx(0.7)  # the far view was taken: the side view reveals more
+    fresh = plan(cloud, camera, candidates=far[None], k=1)[0]
+    again = plan(cloud, camera, candidates=far[None], k=1, taken_poses=nearby[None])[0]
+    assert fresh.components["frontier"] > 0 and again.components["frontier"] == 0.0
+    assert again.components["unobserved"] == 0.0
+    assert again.components["uncertainty"] == pytest.approx(fresh.components["uncertainty"])
+    assert again.gain == pytest.approx(again.components["uncertainty"])
+    # 20 degrees turned, or 5 cm away, is another view
+    turned = look_at([-0.7, 0.0, 0.0], [0, 0.25, 0])
+    away = look_at([-0.7, 0.05, 0.0], [0, 0, 0])
+    for other in (turned, away):
+        assert plan(cloud, camera, candidates=far[None], k=1, taken_poses=other[None])[0].components["frontier"] > 0
+    with pytest.raises(ValueError, match="taken_poses"):
+        plan(cloud, camera, candidates=far[None], k=1, taken_poses=np.full((1, 4, 4), np.nan))
+
+
 def test_travel_discounts_far_views(half_seen_sphere: tuple[Scan, SimulatedCamera]) -> None:
     cloud, camera = half_seen_sphere
     here = look_at([0.7, 0.0, 0.0], [0, 0, 0])
@@ -166,6 +202,69 @@ def test_the_uncertainty_gain_is_the_literal_variance_drop() -> None:
     assert view.components["frontier"] == 0.0  # the space above the plane was seen empty
     assert view.components["uncertainty"] == pytest.approx(patch * (u(s2) - u(s2 / (1 + q))), rel=1e-9)
     assert view.visible_cells == int(inside.sum())
+
+
+def test_the_grid_holds_the_cells_the_space_seen_empty_and_nothing_else(
+    half_seen_sphere: tuple[Scan, SimulatedCamera],
+) -> None:
+    scan, _camera = half_seen_sphere
+    snapshot, coarse = scan.cloud.snapshot(), scan.seen.voxel_size
+    grid = occupancy_grid(snapshot, seen_empty_keys=[scan.seen.slots(), scan.missed.slots()], seen_voxel_m=coarse)
+    corner = np.round(grid.origin / coarse).astype(np.int64)
+    # the reference: each cell's coarse voxel, its precision along its own normal from the full 3x3 covariance
+    voxels: dict[tuple[int, int, int], list[tuple[float, np.ndarray]]] = {}
+    for position, normal, c in zip(snapshot.positions, snapshot.normals, snapshot.covariance6, strict=True):
+        sigma = np.array([[c[0], c[1], c[2]], [c[1], c[3], c[4]], [c[2], c[4], c[5]]], dtype=np.float64)
+        n = normal.astype(np.float64)
+        key = tuple(int(v) for v in np.floor(position / coarse).astype(np.int64) - corner)
+        voxels.setdefault(key, []).append((float(n @ sigma @ n), n))  # type: ignore[arg-type]
+    assert len(grid.cells) == len(voxels)
+    for key, members in voxels.items():
+        assert grid.state[key] == SURFACE
+        j = grid.surface[key]
+        assert grid.cells[j] == len(members)
+        harmonic = len(members) / sum(1.0 / along for along, _ in members)
+        assert grid.variance[j] == pytest.approx(harmonic, rel=1e-6)
+        mean = np.sum([n for _, n in members], axis=0)
+        np.testing.assert_allclose(grid.normal[j], mean / np.linalg.norm(mean), atol=1e-6)
+    empty = {tuple(v) for v in np.vstack([scan.seen.voxels(), scan.missed.voxels()]) - corner}
+    shape = grid.state.shape
+    inside = {v for v in empty if all(0 <= v[a] < shape[a] for a in range(3))} - set(voxels)
+    assert len(inside) > 1000
+    expected = np.full(shape, UNKNOWN, np.int8)
+    expected[tuple(np.array(sorted(inside)).T)] = EMPTY
+    expected[tuple(np.array(sorted(voxels)).T)] = SURFACE
+    np.testing.assert_array_equal(grid.state, expected)
+
+
+def test_the_shortlist_keeps_the_views_casting_every_candidate_finds(
+    half_seen_sphere: tuple[Scan, SimulatedCamera],
+) -> None:
+    scan, camera = half_seen_sphere
+    workspace = Workspace(shape="sphere", radius_m=0.7, center=(0, 0, 0))  # 288 candidates: a shortlist of 24
+    every = plan(scan, camera, workspace=workspace, k=3, shortlist=None)
+    shortlisted = plan(scan, camera, workspace=workspace, k=3)
+    assert shortlisted[0].gain >= 0.95 * every[0].gain
+    assert sum(v.gain for v in shortlisted) >= 0.9 * sum(v.gain for v in every)
+    with pytest.raises(ValueError, match="shortlist"):
+        plan(scan, camera, workspace=workspace, shortlist=0)
+
+
+def test_look_at_gives_rotations_towards_the_target_with_the_image_up_along_up() -> None:
+    rng = np.random.default_rng(3)
+    eyes, targets = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    eyes[0], targets[0] = [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]  # looking straight down the up axis
+    poses = look_at_many(eyes, targets, up=(0.0, 0.0, 1.0))
+    rotations = poses[:, :3, :3]
+    np.testing.assert_allclose(rotations.transpose(0, 2, 1) @ rotations, np.tile(np.eye(3), (50, 1, 1)), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-9)
+    towards = (targets - eyes) / np.linalg.norm(targets - eyes, axis=1, keepdims=True)
+    np.testing.assert_allclose(poses[:, :3, 2], towards, atol=1e-9)
+    np.testing.assert_allclose(poses[:, :3, 3], eyes)
+    assert (-poses[1:, 2, 1] > 0).all()  # the image's up (-y) has a positive share of world up
+    np.testing.assert_allclose(look_at(eyes[5], targets[5]), poses[5])
+    with pytest.raises(ValueError, match="coincide"):
+        look_at([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
 
 
 def test_workspaces_keep_their_shape() -> None:

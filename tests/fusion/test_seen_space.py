@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusion.seen_space import SeenSpace
+from fusion.seen_space import EMPTY, SeenSpace
 
 
 def segment_crosses_box(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
@@ -80,6 +80,16 @@ def test_bad_rays_are_refused_and_nothing_is_added() -> None:
     np.testing.assert_array_equal(space.keys(), before)
 
 
+def test_the_slots_are_the_keys_and_empty_slots_without_a_copy() -> None:
+    space = SeenSpace(0.01)
+    space.carve([0.0, 0.0, 0.0], np.random.default_rng(0).uniform(-0.5, 0.5, size=(200, 3)))
+    slots = space.slots()
+    assert not slots.flags.writeable
+    used = slots[slots != EMPTY]
+    assert len(used) == len(space) and len(slots) > len(space)
+    np.testing.assert_array_equal(np.sort(used), space.keys())
+
+
 def test_rays_are_thinned_to_max_rays_evenly() -> None:
     space = SeenSpace(0.1, max_rays=4)
     ends = np.array([[x, 5.05, 0.05] for x in np.arange(16) + 0.05])
@@ -113,3 +123,7 @@ def test_a_session_records_the_space_in_front_of_what_it_saw_and_where_nothing_r
     np.testing.assert_allclose(scan.camera.pose[:3, 3], [0.0, 0.6, 0.0])
     scan.add_frame(camera.frame(look_at([0.0, 0.6, 0.0], [0.0, 0.0, 0.0]), seq=2, timestamp=0.4))
     assert len(scan.seen) > before
+    # the views taken: the poses of the frames carved (not the one within the interval), oldest first
+    taken = scan.taken_views()
+    assert taken.shape == (2, 4, 4)
+    np.testing.assert_allclose(taken[:, :3, 3], [eye, [0.0, 0.6, 0.0]])
