@@ -135,6 +135,20 @@ class CloudSnapshot:
         return np.asarray(_cells.unpack(self.keys))
 
 
+@dataclass(frozen=True, eq=False)
+class SurfaceView:
+    """The part of a ``CloudSnapshot`` a view planner reads (the same fields, the same meaning): positions (N, 3),
+    normals (N, 3), covariance6 (N, 6) and voxel_size; ``FusedCloud.surface`` copies only these."""
+
+    positions: FloatArray
+    normals: NDArray[np.float32]
+    covariance6: NDArray[np.float32]
+    voxel_size: float
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+
 T = TypeVar("T", bound=np.generic)
 
 
@@ -585,6 +599,22 @@ class FusedCloud:
     def _positions(self, keys: NDArray[np.int64], s1: FloatArray, w: FloatArray) -> FloatArray:
         """(N, 3) the cells' mean positions: cell centre plus the mean offset of their observations."""
         return np.asarray((_cells.unpack(keys) + 0.5) * self.voxel_size + s1 / w[:, None])
+
+    def surface(self, *, refresh: bool = True) -> SurfaceView:
+        """The cells' positions, normals and noise covariances as ``snapshot(refresh=refresh)`` would give them,
+        without the rest (a third of its cost: no local covariances, no statistics copied but the normals)."""
+        with self._refresh_lock if refresh else contextlib.nullcontext(), self._lock:
+            if refresh:
+                self._refresh_locked()
+            n = self._n if refresh else self._new_from
+            w, s1, w2 = self._w[:n].copy(), self._s1[:n].copy(), self._w2[:n].copy()
+            omega, keys, normals = self._omega[:n].copy(), self._keys[:n].copy(), self._normals[:n].copy()
+        effective = (w2 / (w * w)).astype(np.float32)
+        covariance6 = ((omega / w[:, None]) * effective[:, None]).astype(np.float32)
+        arrays: list[NDArray[Any]] = [self._positions(keys, s1, w), normals, covariance6]
+        for array in arrays:
+            array.setflags(write=False)
+        return SurfaceView(positions=arrays[0], normals=normals, covariance6=covariance6, voxel_size=self.voxel_size)
 
     def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.

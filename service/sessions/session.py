@@ -415,7 +415,8 @@ class Session:
 
     def next_views(self, k: int) -> list[NextView]:
         """The ``k`` best next views, best first (``service.planning``); NoViewYet before a depth frame was fused."""
-        return plan_next_views(self.scan, self.snapshot(), k=k, options=self.planner_options)
+        surface = self.scan.cloud.surface(refresh=not self._more_coming())  # what snapshot() holds, and no more
+        return plan_next_views(self.scan, surface, k=k, options=self.planner_options)
 
     def status(self) -> dict[str, Any]:
         summary = self.scan.summary

@@ -241,3 +241,26 @@ def test_the_confidence_summary_read_in_place_matches_a_snapshot(kitchen_frames:
     assert mean == pytest.approx(float(np.mean(live.confidence)), abs=1e-6)
     assert share == pytest.approx(float(np.mean(live.confidence >= 0.7)), abs=1e-12)
     assert 0.0 < share < 1.0
+
+
+def test_the_surface_a_planner_reads_is_the_snapshots(kitchen_frames: list) -> None:
+    """``surface`` copies the positions, normals and noise covariances a snapshot holds (the cells refreshed last
+    while frames are pending), and nothing else; they follow the raw observations: each position is its cell's
+    observations' mean."""
+    cloud = FusedCloud(0.01, fidelity=False)
+    first, second = kitchen_frames[0], kitchen_frames[1]
+    cloud.integrate(first.points, first.covariances, viewpoint=first.viewpoint)
+    cloud.refresh()
+    cloud.integrate(second.points, second.covariances, viewpoint=second.viewpoint)  # not refreshed yet
+    for refresh in (False, True):
+        surface, snapshot = cloud.surface(refresh=refresh), cloud.snapshot(refresh=refresh)
+        assert len(surface) == len(snapshot) and surface.voxel_size == snapshot.voxel_size
+        for name in ("positions", "normals", "covariance6"):
+            np.testing.assert_array_equal(getattr(surface, name), getattr(snapshot, name))
+            assert not getattr(surface, name).flags.writeable
+    assert len(cloud.surface(refresh=False)) == cloud.cells  # refreshed above: nothing pending
+    points = np.vstack([first.points, second.points])
+    cells = np.floor(points / 0.01).astype(np.int64)
+    key = tuple(np.asarray(snapshot.voxels[0]))
+    inside = np.all(cells == key, axis=1)
+    np.testing.assert_allclose(surface.positions[0], points[inside].mean(axis=0), atol=1e-9)
