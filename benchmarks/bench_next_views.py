@@ -13,12 +13,14 @@ the frames fused in a ScanSession as a server fuses them) scans the shared Stanf
   the heuristic the planner replaces),
 - ``random``: uniformly random positions of the workspace looking at the object.
 
-Two scenes: the bunny alone (views on a sphere around it; goal 97 % coverage, at most 30 views) and the bunny in an
-open box whose walls occlude it (views on the upper hemisphere; goal 85 %, at most 60 views). Coverage: the share
-of 20 000 area-uniform samples of the bunny within 1.5 cells of a fused cell. Each strategy runs with several seeds
-(the sensor noise; random views also take their positions from it); the table gives the median views to the goal
-and its ratio to random's. Then the planner's time for one suggestion on a real cloud of >= 1 M cells (the shipped
-recording at 5 mm).
+Three scenes: the bunny alone (views on a sphere around it; goal 97 % coverage, at most 30 views), the bunny in an
+open box whose walls occlude it (views on the upper hemisphere; goal 85 %, at most 60 views) and the bunny on a
+cluttered table (``ingest.sources.simulated.cluttered_table``: eight boxes and cylinders around it; upper
+hemisphere; goal 95 %, at most 60 views). Coverage: the share of 20 000 area-uniform samples of the bunny within
+1.5 cells of a fused cell. Each strategy runs with several seeds (the sensor noise; random views also take their
+positions from it); the table gives the median views to the goal and its ratio to random's. Then the time of one
+suggestion on a real cloud of >= 1 M cells (the shipped recording at 5 mm): the snapshot the API takes and the
+planner, with a server's seen-empty voxels and with the station's finer ones.
 """
 
 from __future__ import annotations
@@ -28,24 +30,27 @@ import datetime
 import json
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
+from fusion.next_views import next_best_views, occupancy_grid
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from ingest.sources.simulated import SimulatedCamera, mesh_scene
 from service.pipeline import ScanSession
-from service.planning import plan_next_views
+from service.planning import observation_variance, plan_next_views, planner_camera, planner_workspace
 from service.runtime import limit_blas_threads
 from service.settings import PlannerSettings
 from service.simulation import SEEN_VOXEL_CELLS, Station, default_radius, simulate_in_process, views_to_goal
 
 BUNNY = Path(__file__).resolve().parents[2] / "shared/data/stanford-bunny-scans/reconstruction/bun_zipper.ply"
-SCENES = {  # name: (box, workspace, goal, most views)
-    "bunny": (False, "sphere", 0.97, 30),
-    "bunny in a box": (True, "hemisphere", 0.85, 60),
+SCENES = {  # name: (setting, workspace, goal, most views)
+    "bunny": ("alone", "sphere", 0.97, 30),
+    "bunny in a box": ("box", "hemisphere", 0.85, 60),
+    "bunny on a cluttered table": ("table", "hemisphere", 0.95, 60),
 }
 STRATEGIES = ("next-views", "unobserved", "regions", "random")
 VOXEL_M = 0.002
@@ -64,9 +69,9 @@ def main() -> None:
         raise SystemExit(f"{args.mesh} not found: the bunny comes with ../shared/data")
 
     curves: dict[tuple[str, str], list[list[float]]] = {}
-    rows = []
-    for scene_name, (box, workspace, goal, most) in SCENES.items():
-        scene = mesh_scene(args.mesh, box=box)
+    rows: list[tuple[Any, ...]] = []
+    for scene_name, (setting, workspace, goal, most) in SCENES.items():
+        scene = mesh_scene(args.mesh, box=setting == "box", table=setting == "table")
         needed: dict[str, list[float]] = {}
         for strategy in STRATEGIES:
             runs, plan_ms = [], []
@@ -88,7 +93,7 @@ def main() -> None:
             if row[0] == scene_name:
                 rows[i] = (*row, statistics.median(row[4]) / random_median)
 
-    big_cells, times, grid_s = suggestion_times(args.repeats)
+    big_cells, timings = suggestion_times(args.repeats)
     day = datetime.date.today().isoformat()
     print(f"\n### Next views (issue 19) — {day}\n")
     print(f"Machine: {machine()}. `benchmarks/bench_next_views.py --seeds {args.seeds}`; the simulated station's "
@@ -103,11 +108,16 @@ def main() -> None:
         shown = f">{most}" if median == float("inf") else f"{median:.0f}"
         after = " / ".join(f"{coverage_after(curves[(scene_name, strategy)], n):.3f}" for n in (3, 5, 10, 20))
         print(f"| {scene_name} | {goal:.0%} | {strategy} | {shown} ({each}) | {ratio:.2f} | {after} | {plan:.0f} |")
-    print(f"\nOne suggestion (k = 1) on the shipped recording fused at 5 mm ({big_cells:,} cells): median "
-          f"{1e3 * statistics.median(times[1]):.0f} ms of {args.repeats}, k = 3: "
-          f"{1e3 * statistics.median(times[3]):.0f} "
-          f"ms; of which the occupancy grid {1e3 * grid_s:.0f} ms (target <= 200 ms).")  # fmt: skip
     print("`-` marks a seed that did not reach the goal within the views allowed (counted as infinite).")
+    candidates = 3 * PlannerSettings().positions * 3  # a free workspace: 3 radii x positions x 3 aims
+    print(f"\nOne suggestion on the shipped recording fused at 5 mm ({big_cells:,} cells, free workspace: "
+          f"{candidates} candidates), medians of {args.repeats} (target <= 200 ms):\n")  # fmt: skip
+    print("| seen-empty voxels | snapshot ms | surface ms | occupancy grid ms | k = 1 ms | k = 3 ms | k = 1, every "
+          "candidate in full ms | GET next_views: surface + k = 1 ms |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for label, ms in timings.items():
+        print(f"| {label} | {ms['snapshot']:.0f} | {ms['surface']:.0f} | {ms['grid']:.0f} | {ms['k1']:.0f} | "
+              f"{ms['k3']:.0f} | {ms['full']:.0f} | {ms['surface'] + ms['k1']:.0f} |")  # fmt: skip
     if args.curves is not None:
         args.curves.write_text(json.dumps({f"{k[0]}/{k[1]}": v for k, v in curves.items()}) + "\n")
     if args.figure is not None:
@@ -121,14 +131,22 @@ def coverage_after(runs: list[list[float]], views: int) -> float:
     return statistics.median(run[min(views, len(run)) - 1] for run in runs)
 
 
-def suggestion_times(repeats: int) -> tuple[int, dict[int, list[float]], float]:
-    """(cells, {k: seconds of each suggestion}, seconds of the occupancy grid) on the recording at 5 mm."""
-    from fusion.next_views import occupancy_grid
-
-    options = PlannerSettings().model_dump()
-    options["seen_voxel_cells"] = SEEN_VOXEL_CELLS  # as measured in the table (a server's default is coarser)
-    scan = ScanSession(voxel_size=0.005, seen_voxel_cells=SEEN_VOXEL_CELLS)
+def suggestion_times(repeats: int) -> tuple[int, dict[str, dict[str, float]]]:
+    """(cells, {seen-empty voxel setting: median milliseconds of a snapshot, of the surface the API's next_views
+    reads (``FusedCloud.surface``), the occupancy grid, a suggestion of k = 1 and k = 3 views, and k = 1 with every
+    candidate cast in full}) on the recording at 5 mm."""
     frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))
+    out: dict[str, dict[str, float]] = {}
+    cells = 0
+    server = PlannerSettings().seen_voxel_cells
+    for seen_cells, label in ((server, "a server's default"), (SEEN_VOXEL_CELLS, "the simulated station's")):
+        cells, out[f"{seen_cells} cells ({seen_cells * 5} mm, {label})"] = time_one_setting(frames, seen_cells, repeats)
+    return cells, out
+
+
+def time_one_setting(frames: list[Any], seen_cells: int, repeats: int) -> tuple[int, dict[str, float]]:
+    options = {**PlannerSettings().model_dump(), "seen_voxel_cells": seen_cells, "workspace": "free"}
+    scan = ScanSession(voxel_size=0.005, seen_voxel_cells=seen_cells)
     while scan.cloud.cells < 1_000_000:
         for frame in frames:
             scan.add_frame(frame)
@@ -137,20 +155,39 @@ def suggestion_times(repeats: int) -> tuple[int, dict[int, list[float]], float]:
         else:
             break  # the recording holds fewer: report what there is
     snapshot = scan.snapshot()
-    options["workspace"] = "free"
-    times: dict[int, list[float]] = {1: [], 3: []}
-    for k in times:
-        plan_next_views(scan, snapshot, k=k, options=options)  # compile / warm
+    if scan.seen is None or scan.missed is None or scan.camera is None:
+        raise SystemExit("the session has no seen-empty layers")
+    seen, missed, view = scan.seen, scan.missed, scan.camera
+
+    def grid() -> None:
+        occupancy_grid(snapshot, seen_empty_keys=[seen.slots(), missed.slots()], seen_voxel_m=seen.voxel_size)
+
+    def full() -> None:  # as plan_next_views, every candidate cast with every ray
+        next_best_views(
+            snapshot, seen_empty_keys=[seen.slots(), missed.slots()], seen_voxel_m=seen.voxel_size,
+            camera=planner_camera(view, options), workspace=planner_workspace(options),
+            observation_variance=observation_variance(view.noise, focal_px=float(view.K[0, 0])),
+            current_pose=view.pose, taken_poses=scan.taken_views(), k=1, shortlist=None,
+        )  # fmt: skip
+
+    jobs: dict[str, Callable[[], object]] = {
+        "snapshot": scan.snapshot,
+        "surface": scan.cloud.surface,
+        "grid": grid,
+        "k1": lambda: plan_next_views(scan, snapshot, k=1, options=options),
+        "k3": lambda: plan_next_views(scan, snapshot, k=3, options=options),
+        "full": full,
+    }
+    row = {}
+    for name, job in jobs.items():
+        job()  # compile / warm
+        seconds = []
         for _ in range(repeats):
             start = time.perf_counter()
-            plan_next_views(scan, snapshot, k=k, options=options)
-            times[k].append(time.perf_counter() - start)
-    if scan.seen is None or scan.missed is None:
-        raise SystemExit("the session has no seen-empty layers")
-    keys = np.concatenate([scan.seen.keys(), scan.missed.keys()])
-    start = time.perf_counter()
-    occupancy_grid(snapshot, seen_empty_keys=keys, seen_voxel_m=scan.seen.voxel_size)
-    return scan.cloud.cells, times, time.perf_counter() - start
+            job()
+            seconds.append(time.perf_counter() - start)
+        row[name] = 1e3 * statistics.median(seconds)
+    return scan.cloud.cells, row
 
 
 def draw(curves: dict[tuple[str, str], list[list[float]]], path: Path) -> None:
@@ -159,7 +196,7 @@ def draw(curves: dict[tuple[str, str], list[list[float]]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(SCENES), figsize=(10, 3.6), dpi=100)
+    fig, axes = plt.subplots(1, len(SCENES), figsize=(14, 3.6), dpi=100)
     colours = {"next-views": "tab:blue", "unobserved": "tab:orange", "regions": "tab:green", "random": "tab:gray"}
     for ax, (scene_name, (_box, _ws, goal, most)) in zip(axes, SCENES.items(), strict=True):
         for strategy in STRATEGIES:

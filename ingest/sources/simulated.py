@@ -9,7 +9,8 @@ Every pixel is ray cast against the mesh with Open3D's ``RaycastingScene`` (its 
 otherwise write); the depth gets the sensor model's noise exactly as the ``synthetic`` source's analytic scenes
 do (``ingest.sources.synthetic.add_noise``). The object is moved so that its bounding box's centre is at the
 origin and its base on z = 0 (+z up); the box's floor is z = 0 and its walls rise ``wall_height`` times the
-object's height around it, open at the top.
+object's height around it, open at the top; a cluttered table's top is z = 0, with boxes and cylinders around the
+object (``cluttered_table``).
 """
 
 from __future__ import annotations
@@ -114,25 +115,113 @@ def read_mesh(path: str | Path) -> tuple[FloatArray, NDArray[np.int32]]:
     return vertices, triangles
 
 
-def mesh_scene(path: str | Path, *, box: bool = False, wall_height: float = 1.2, margin: float = 0.5) -> MeshScene:
+def mesh_scene(
+    path: str | Path,
+    *,
+    box: bool = False,
+    table: bool = False,
+    wall_height: float = 1.2,
+    margin: float = 0.5,
+    clutter: int = 8,
+    clutter_seed: int = 0,
+) -> MeshScene:
     """The mesh at ``path`` with its bounding box's centre over the origin and its base on z = 0; with ``box``,
     inside an open box (floor and four walls ``wall_height`` times the object's height, ``margin`` times its size
-    away from it on each side)."""
+    away from it on each side); with ``table``, on a table among ``clutter`` boxes and cylinders
+    (``cluttered_table``, laid out by ``clutter_seed``)."""
+    if box and table:
+        raise ValueError("a scene is either in a box or on a table, not both")
     vertices, triangles = read_mesh(path)
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     vertices = vertices - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
-    if not box:
+    if not (box or table):
         return MeshScene(vertices, triangles, len(triangles), name=Path(path).stem)
     size = hi - lo
-    half = 0.5 * size[:2] + margin * size[:2].max()
-    wall, _ = open_box(half_x=float(half[0]), half_y=float(half[1]), height=float(wall_height * size[2]))
-    box_vertices, box_triangles = wall
+    if box:
+        half = 0.5 * size[:2] + margin * size[:2].max()
+        (extra_vertices, extra_triangles), _ = open_box(half_x=float(half[0]), half_y=float(half[1]),
+                                                        height=float(wall_height * size[2]))  # fmt: skip
+        name = f"{Path(path).stem}-in-box"
+    else:
+        reach = float(np.linalg.norm(vertices[:, :2], axis=1).max())
+        extra_vertices, extra_triangles = cluttered_table(
+            reach=reach, size=float(size[:2].max()), height=float(size[2]), items=clutter, seed=clutter_seed
+        )
+        name = f"{Path(path).stem}-on-table"
     return MeshScene(
-        np.vstack([vertices, box_vertices]),
-        np.vstack([triangles, box_triangles + len(vertices)]).astype(np.int32),
+        np.vstack([vertices, extra_vertices]),
+        np.vstack([triangles, extra_triangles + len(vertices)]).astype(np.int32),
         len(triangles),
-        name=f"{Path(path).stem}-in-box",
+        name=name,
     )
+
+
+def cluttered_table(
+    *, reach: float, size: float, height: float, items: int = 8, seed: int = 0
+) -> tuple[FloatArray, NDArray[np.int32]]:
+    """(vertices, triangles) of a table top (z = 0, a square 2 (reach + size) wide around the origin) and ``items``
+    closed boxes and cylinders standing on it around an object that reaches ``reach`` metres from the z axis
+    (``size``: its width, ``height``: its height): one every 360 / items degrees (jittered), 0.5 to 1.3 times the
+    object's height, 0.1 to 0.2 times its width in radius, their near sides 0.05 to 0.35 widths beyond its reach."""
+    rng = np.random.default_rng(seed)
+    half = reach + size
+    parts: list[tuple[FloatArray, NDArray[np.int32]]] = [
+        (np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]]),
+         np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)),
+    ]  # fmt: skip
+    for i in range(max(0, int(items))):
+        angle = 2 * math.pi * i / max(items, 1) + rng.uniform(-0.3, 0.3)
+        radius = size * rng.uniform(0.1, 0.2)
+        distance = reach + radius + size * rng.uniform(0.05, 0.35)
+        centre = distance * np.array([math.cos(angle), math.sin(angle)])
+        tall = height * rng.uniform(0.5, 1.3)
+        if i % 2 == 0:
+            parts.append(_cuboid(centre, radius / math.sqrt(2), tall, yaw=rng.uniform(0, math.pi / 2)))
+        else:
+            parts.append(_cylinder(centre, radius, tall))
+    vertices, triangles, base = [], [], 0
+    for v, t in parts:
+        vertices.append(v)
+        triangles.append(t + base)
+        base += len(v)
+    return np.vstack(vertices), np.vstack(triangles).astype(np.int32)
+
+
+def _cuboid(centre: FloatArray, half: float, height: float, *, yaw: float) -> tuple[FloatArray, NDArray[np.int32]]:
+    """A closed box standing on z = 0: its footprint a square of half side ``half`` turned ``yaw`` about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]]) @ np.array([[c, s], [-s, c]])
+    ring = corners + centre
+    vertices = np.vstack([np.column_stack([ring, np.zeros(4)]), np.column_stack([ring, np.full(4, height)])])
+    quads = [(0, 1, 2, 3), (4, 5, 6, 7)] + [(q, (q + 1) % 4, (q + 1) % 4 + 4, q + 4) for q in range(4)]
+    triangles = [(a, b, c_) for a, b, c_, _ in quads] + [(a, c_, d) for a, _, c_, d in quads]
+    return vertices, np.array(triangles, dtype=np.int32)
+
+
+def _cylinder(
+    centre: FloatArray, radius: float, height: float, segments: int = 24
+) -> tuple[FloatArray, NDArray[np.int32]]:
+    """A closed cylinder standing on z = 0, its side as ``segments`` quads."""
+    angles = 2 * math.pi * np.arange(segments) / segments
+    ring = centre + radius * np.column_stack([np.cos(angles), np.sin(angles)])
+    vertices = np.vstack(
+        [
+            np.column_stack([ring, np.zeros(segments)]),
+            np.column_stack([ring, np.full(segments, height)]),
+            [[centre[0], centre[1], 0.0], [centre[0], centre[1], height]],
+        ]
+    )
+    bottom, top = 2 * segments, 2 * segments + 1
+    triangles = []
+    for q in range(segments):
+        n = (q + 1) % segments
+        triangles += [
+            (q, n, n + segments),
+            (q, n + segments, q + segments),
+            (bottom, n, q),
+            (top, q + segments, n + segments),
+        ]
+    return vertices, np.array(triangles, dtype=np.int32)
 
 
 def open_box(*, half_x: float, half_y: float, height: float) -> tuple[tuple[FloatArray, NDArray[np.int32]], int]:
@@ -224,6 +313,7 @@ def open_simulated(
     mesh: str | Path,
     poses: Any,
     box: bool = False,
+    table: bool = False,
     noise: NoiseModel | str = "stereo",
     width: int = 640,
     height: int = 480,
@@ -232,12 +322,13 @@ def open_simulated(
     fps: float = 30.0,
 ) -> SimulatedSource:
     """Frames of a mesh (``mesh_scene``: optionally in an open box) seen from the requested poses (N, 4, 4)
-    T_world_camera, OpenCV axes, with seeded sensor noise. Raises ValueError naming a bad mesh, pose or size."""
+    T_world_camera, OpenCV axes, with seeded sensor noise; ``table``: on a cluttered table. Raises ValueError
+    naming a bad mesh, pose or size."""
     matrices = np.asarray(poses, dtype=np.float64)
     if matrices.ndim != 3 or matrices.shape[1:] != (4, 4) or not np.isfinite(matrices).all():
         raise ValueError(f"poses must be finite (N, 4, 4) camera-to-world matrices, got shape {matrices.shape}")
     for index, pose in enumerate(matrices):
         check_rigid(pose, f"poses[{index}]")
-    camera = SimulatedCamera(mesh_scene(mesh, box=box), noise=noise, width=width, height=height,
+    camera = SimulatedCamera(mesh_scene(mesh, box=box, table=table), noise=noise, width=width, height=height,
                              focal_px=focal_px, seed=seed)  # fmt: skip
     return SimulatedSource(camera, matrices, fps=as_positive_float(fps, name="fps"))

@@ -44,10 +44,12 @@ def add_parser(commands: Commands) -> None:
     parser.add_argument("--strategy", choices=("next-views", "regions", "random"), default="next-views")
     parser.add_argument("--views", type=int, default=20, help="views to take (default 20)")
     parser.add_argument("--goal", type=float, default=None, help="stop once the coverage reaches this share")
-    parser.add_argument("--box", action="store_true", help="put the object in an open box that occludes it")
+    scene = parser.add_mutually_exclusive_group()
+    scene.add_argument("--box", action="store_true", help="put the object in an open box that occludes it")
+    scene.add_argument("--table", action="store_true", help="stand the object on a table among boxes and cylinders")
     parser.add_argument(
         "--workspace", choices=("sphere", "hemisphere"), default=None,
-        help="where the camera goes (default: sphere; hemisphere with --box)",
+        help="where the camera goes (default: sphere; hemisphere with --box or --table)",
     )  # fmt: skip
     parser.add_argument(
         "--radius", type=float, default=None, help="workspace radius, metres (default: 2.3x the object)"
@@ -71,10 +73,11 @@ def run(args: argparse.Namespace) -> int:
     if args.goal is not None and not 0 < args.goal <= 1:
         return fail(NAME, f"--goal must be in (0, 1], got {args.goal}", 2)
     try:
-        scene = mesh_scene(args.mesh, box=args.box)
+        scene = mesh_scene(args.mesh, box=args.box, table=args.table)
         radius = args.radius if args.radius is not None else default_radius(scene)
         station = Station(SimulatedCamera(scene, seed=args.seed), workspace=args.workspace or
-                          ("hemisphere" if args.box else "sphere"), radius_m=radius, seed=args.seed)  # fmt: skip
+                          ("hemisphere" if args.box or args.table else "sphere"), radius_m=radius,
+                          seed=args.seed)  # fmt: skip
     except ValueError as exc:
         return fail(NAME, str(exc), 2)
     token = args.token if args.token is not None else os.environ.get("SCANFUSE_TOKEN")
@@ -104,8 +107,8 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.write(f"coverage curve ({args.strategy}): {' '.join(f'{c:.3f}' for c in curve)}\n")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        record = {"mesh": str(args.mesh), "strategy": args.strategy, "box": args.box, "seed": args.seed,
-                  "radius_m": radius, "voxel_size_m": args.voxel, "coverage": curve}  # fmt: skip
+        record = {"mesh": str(args.mesh), "strategy": args.strategy, "box": args.box, "table": args.table,
+                  "seed": args.seed, "radius_m": radius, "voxel_size_m": args.voxel, "coverage": curve}  # fmt: skip
         args.out.write_text(json.dumps(record, indent=1) + "\n")
     return 0
 

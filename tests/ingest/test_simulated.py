@@ -10,7 +10,7 @@ import open3d as o3d
 import pytest
 
 from fusion.next_views import look_at
-from ingest.sources.simulated import MeshScene, SimulatedCamera, mesh_scene, read_mesh
+from ingest.sources.simulated import MeshScene, SimulatedCamera, cluttered_table, mesh_scene, read_mesh
 from ingest.sources.synthetic import scene
 
 
@@ -71,6 +71,37 @@ def test_a_scene_stands_its_object_on_the_floor_of_an_open_box(tmp_path: Path) -
     assert top.ground_truth is not None and top.ground_truth[15, 20] == pytest.approx(0.6 - 0.2, abs=2e-3)
     # only the object's triangles are sampled for coverage
     assert boxed.surface_samples(500)[:, 2].max() <= 0.2 + 1e-9
+
+
+def test_a_cluttered_table_stands_boxes_and_cylinders_around_the_object(tmp_path: Path) -> None:
+    path = sphere_mesh(tmp_path / "sphere.ply", radius=0.1)
+    alone = mesh_scene(path)
+    table = mesh_scene(path, table=True, clutter=6, clutter_seed=3)
+    vertices, triangles = cluttered_table(reach=0.1, size=0.2, height=0.2, items=6, seed=3)
+    assert table.object_triangles == len(alone.triangles)
+    assert len(table.triangles) == len(alone.triangles) + len(triangles)
+    np.testing.assert_allclose(table.vertices[len(alone.vertices) :], vertices, atol=1e-4)  # the ball's reach
+    top, items = vertices[:4], vertices[4:]
+    assert np.all(top[:, 2] == 0.0) and np.abs(top[:, :2]).max() == pytest.approx(0.1 + 0.2)
+    # every item stands on the table, outside the ball's reach, 0.5 to 1.3 times its height
+    assert items[:, 2].min() == 0.0 and np.linalg.norm(items[:, :2], axis=1).min() > 0.1
+    clutter = MeshScene(vertices, triangles, len(triangles))
+    groups = np.split(np.arange(len(items)), np.cumsum([8, 50, 8, 50, 8]))  # a box's 8 vertices, a cylinder's 50
+    for group in groups:
+        centre = items[group].mean(axis=0)  # over its footprint's centre, half its height up
+        assert 0.5 * 0.2 <= items[group, 2].max() <= 1.3 * 0.2
+        # cast level with its middle from the ball's centre outwards, it meets the item's near side first
+        direction = np.array([centre[0], centre[1], 0.0]) / np.linalg.norm(centre[:2])
+        t = clutter.intersect(np.array([[0.0, 0.0, centre[2]]]), direction[None])[0]
+        assert 0.1 < t < np.linalg.norm(centre[:2])
+    # a camera low over the table behind an item sees the item in front of the ball
+    first = items[groups[0]].mean(axis=0)
+    eye = np.array([first[0], first[1], 0.0]) * 3.0 + [0.0, 0.0, 0.05]
+    frame = SimulatedCamera(table, width=40, height=30, focal_px=40.0).frame(look_at(eye, [0.0, 0.0, 0.05]), seq=0)
+    assert frame.ground_truth is not None
+    assert 0 < frame.ground_truth[15, 20] < np.linalg.norm(eye[:2]) - 0.1 - 1e-3  # nearer than the ball
+    with pytest.raises(ValueError, match="either in a box or on a table"):
+        mesh_scene(path, box=True, table=True)
 
 
 def test_what_is_not_a_mesh_is_refused_by_name(tmp_path: Path) -> None:

@@ -49,11 +49,16 @@ def test_next_views_cover_a_ball_through_the_server(server: str, sphere_mesh: Pa
     assert f"{curve[-1]:.3f}" in done.stdout.splitlines()[-1]
 
 
-def test_random_views_through_a_server_of_its_own(sphere_mesh: Path) -> None:
-    done = scanfuse("simulate", str(sphere_mesh), "--strategy", "random", "--views", "2", "--voxel", "0.004")
+def test_random_views_of_a_cluttered_table_through_a_server_of_its_own(sphere_mesh: Path, tmp_path: Path) -> None:
+    out = tmp_path / "curve.json"
+    done = scanfuse("simulate", str(sphere_mesh), "--strategy", "random", "--views", "2", "--voxel", "0.004",
+                    "--table", "--out", str(out))  # fmt: skip
     assert done.returncode == 0, done.stderr
+    assert "ball-on-table" in done.stdout.splitlines()[0]
     curve = [float(v) for v in done.stdout.splitlines()[-1].split(":")[1].split()]
     assert len(curve) == 2 and 0 < curve[0] <= curve[1] + 0.02
+    record = json.loads(out.read_text())
+    assert record["table"] is True and record["box"] is False and record["coverage"] == pytest.approx(curve, abs=1e-3)
 
 
 def test_a_missing_mesh_or_bad_views_are_refused(tmp_path: Path) -> None:
@@ -61,4 +66,6 @@ def test_a_missing_mesh_or_bad_views_are_refused(tmp_path: Path) -> None:
     assert done.returncode == 2 and "does not exist" in done.stderr
     done = scanfuse("simulate", str(tmp_path / "nothing.ply"), "--views", "0")
     assert done.returncode == 2 and "--views" in done.stderr
+    done = scanfuse("simulate", str(tmp_path / "nothing.ply"), "--box", "--table")
+    assert done.returncode == 2 and "not allowed with argument --box" in done.stderr
     np.testing.assert_equal(list(tmp_path.iterdir()), [])
