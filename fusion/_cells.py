@@ -796,3 +796,33 @@ def prepare_frame(
         else:
             weights[i] = 1.0
     return -1, 0
+
+
+@njit(cache=True, nogil=True)
+def surface_arrays(
+    n: int,
+    keys: NDArray[np.int64],
+    s1: NDArray[np.float64],
+    w: NDArray[np.float64],
+    w2: NDArray[np.float32],
+    omega: NDArray[np.float32],
+    normals: NDArray[np.float32],
+    voxel: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.float32]]:
+    """Of the first ``n`` cells, in one pass: positions (n, 3), the cell's centre plus the mean offset s1 / W of its
+    observations; a copy of the normals (n, 3); covariance6 (n, 6), the noise covariance of the fused position
+    (sum w Omega / W) (sum w^2 / W^2) (``FusedCloud.snapshot``'s, rounded the same way)."""
+    positions = np.empty((n, 3))
+    unit = np.empty((n, 3), np.float32)
+    covariance6 = np.empty((n, 6), np.float32)
+    for i in range(n):
+        k = keys[i]
+        positions[i, 0] = (np.float64(((k >> 42) & _MASK) - _OFFSET) + 0.5) * voxel + s1[i, 0] / w[i]
+        positions[i, 1] = (np.float64(((k >> 21) & _MASK) - _OFFSET) + 0.5) * voxel + s1[i, 1] / w[i]
+        positions[i, 2] = (np.float64((k & _MASK) - _OFFSET) + 0.5) * voxel + s1[i, 2] / w[i]
+        effective = np.float64(np.float32(np.float64(w2[i]) / (w[i] * w[i])))
+        for a in range(3):
+            unit[i, a] = normals[i, a]
+        for a in range(6):
+            covariance6[i, a] = np.float32((np.float64(omega[i, a]) / w[i]) * effective)
+    return positions, unit, covariance6

@@ -607,14 +607,13 @@ class FusedCloud:
             if refresh:
                 self._refresh_locked()
             n = self._n if refresh else self._new_from
-            w, s1, w2 = self._w[:n].copy(), self._s1[:n].copy(), self._w2[:n].copy()
-            omega, keys, normals = self._omega[:n].copy(), self._keys[:n].copy(), self._normals[:n].copy()
-        effective = (w2 / (w * w)).astype(np.float32)
-        covariance6 = ((omega / w[:, None]) * effective[:, None]).astype(np.float32)
-        arrays: list[NDArray[Any]] = [self._positions(keys, s1, w), normals, covariance6]
-        for array in arrays:
+            # computed in one pass under the lock: cheaper than copying the moments out first
+            positions, normals, covariance6 = _cells.surface_arrays(
+                n, self._keys, self._s1, self._w, self._w2, self._omega, self._normals, self.voxel_size
+            )
+        for array in (positions, normals, covariance6):
             array.setflags(write=False)
-        return SurfaceView(positions=arrays[0], normals=normals, covariance6=covariance6, voxel_size=self.voxel_size)
+        return SurfaceView(positions=positions, normals=normals, covariance6=covariance6, voxel_size=self.voxel_size)
 
     def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.

@@ -23,13 +23,16 @@ a grid of its rays through the voxels (exact traversal) up to the sensor's range
   what it could: the frontier it is predicted to see there is what the sensor could not measure from it (grazing
   incidence, a gap the grid cannot show), so it counts only its uncertainty gain.
 
-The best ``k`` views are chosen greedily by their joint gain (lazily: a gain only shrinks as views are chosen,
-so a view is rescored only when it reaches the top): after each choice the voxels it reveals count as observed
-and the cells it sees as measured once more; a ray of a later view stops at a voxel a chosen view reveals
-(what lies there, surface or empty, is that view's gain). ``objective="unobserved"`` scores instead by the
-unobserved voxels a view sees (each weighted by its visibility, as above): the volumetric information gain of
-Isler et al. 2016, "An information gain formulation for active volumetric 3D reconstruction" (ICRA), and
-Delmerico et al. 2018 (Autonomous Robots 42), kept as the reference planner of the benchmark.
+The best ``k`` views are chosen greedily by their joint gain: after each choice the voxels it reveals count as
+observed and the cells it sees as measured once more; a ray of a later view stops at a voxel a chosen view reveals
+(what lies there, surface or empty, is that view's gain). With more candidates than ``SHORTLIST``, each choice
+scores them all with ``COARSE_RAYS`` times fewer rays each way and casts the best ``SHORTLIST`` in full (the
+same views as casting all in full on the tests' half-seen sphere, in a third of the time on 1 M cells); else
+every candidate is cast in full, lazily (a gain only shrinks as views are chosen, so a view is rescored only when
+it reaches the top). ``objective="unobserved"`` scores instead by the unobserved voxels a view sees (each
+weighted by its visibility, as above): the volumetric information gain of Isler et al. 2016, "An information gain
+formulation for active volumetric 3D reconstruction" (ICRA), and Delmerico et al. 2018 (Autonomous Robots 42),
+kept as the reference planner of the benchmark.
 
 Everything is a pure function of the arrays it is given.
 """
@@ -149,7 +152,7 @@ class NextView:
 @dataclass(frozen=True, eq=False)
 class _Grid:
     state: NDArray[np.int8]  # (X, Y, Z)
-    surface: NDArray[np.int32]  # (X, Y, Z) index into the surface arrays, -1
+    surface: NDArray[np.int32]  # (X, Y, Z) index into the surface arrays where the state is SURFACE, else unset
     variance: FloatArray  # (S,) harmonic mean of the positional variances of the voxel's cells along the normal, m^2
     normal: FloatArray  # (S, 3) unit
     cells: NDArray[np.int32]  # (S,)
@@ -224,7 +227,7 @@ def occupancy_grid(
     dims = np.array(shape, np.int64)
     for keys in [seen_empty_keys] if isinstance(seen_empty_keys, np.ndarray) else seen_empty_keys:
         _mark_empty(np.ascontiguousarray(keys, dtype=np.int64).reshape(-1), lo, dims, state)
-    surface = np.full(math.prod(shape), -1, np.int32)
+    surface = np.empty(math.prod(shape), np.int32)  # set only where the state is SURFACE (and read only there)
     centre = 0.5 * (low + high) if center is None else np.asarray(center, dtype=np.float64).reshape(3)
     cells, precision, normal, farthest = _surface_voxels(
         positions, np.ascontiguousarray(snapshot.normals), np.ascontiguousarray(snapshot.covariance6), voxel, lo,
@@ -596,8 +599,9 @@ def _surface_voxels(
         y = np.int64(math.floor(positions[i, 1] / voxel)) - lo[1]
         z = np.int64(math.floor(positions[i, 2] / voxel)) - lo[2]
         flat = (x * shape[1] + y) * shape[2] + z
-        j = surface[flat]
-        if j < 0:
+        if state[flat] == SURFACE:
+            j = surface[flat]
+        else:
             j = count
             surface[flat] = j
             state[flat] = SURFACE
