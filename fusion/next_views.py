@@ -200,7 +200,7 @@ def fibonacci_directions(count: int) -> FloatArray:
 def occupancy_grid(
     snapshot: CloudSnapshot | SurfaceView,
     *,
-    seen_empty_keys: NDArray[np.int64] | Sequence[NDArray[np.int64]],
+    seen_empty_keys: SeenKeys,
     seen_voxel_m: float,
     center: ArrayLike | None = None,
     object_radius_m: float | None = None,

@@ -70,8 +70,9 @@ def plan_next_views(
     options: dict[str, Any],
     objective: Literal["information", "unobserved"] = "information",
 ) -> list[NextView]:
-    """The ``k`` best next views of ``scan`` (its cloud as ``snapshot``, or its ``FusedCloud.surface``), best first. ``options``: the fields of
-    ``PlannerSettings``. Raises NoViewYet before a posed depth frame was fused, ValueError for bad options."""
+    """The ``k`` best next views of ``scan`` (its cloud as ``snapshot``, or its ``FusedCloud.surface``), best first,
+    the views it has taken already expected to reveal nothing new. ``options``: the fields of ``PlannerSettings``.
+    Raises NoViewYet before a posed depth frame was fused, ValueError for bad options."""
     view = scan.camera
     if view is None or scan.seen is None or scan.missed is None or len(snapshot) == 0:
         raise NoViewYet("no depth frame has been fused yet: the next views are planned for its camera")
