@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion._validation import as_non_negative_int, as_positive_float, as_positive_int
+from fusion.next_views import look_at
 from ingest.backprojection import pixel_rays
 from ingest.frames import DepthFrame
 from ingest.noise import LaserNoise, NoiseModel, StereoNoise, StructuredLightNoise
@@ -208,22 +209,6 @@ def scene(name: str) -> Scene:
     if name == "hole":
         return Plate(half_size=0.25, hole_radius=0.1, name="hole")
     raise ValueError(f"unknown synthetic scene {name!r}; known: {', '.join(SCENE_NAMES)}")
-
-
-def look_at(eye: FloatArray, target: FloatArray, up: FloatArray | None = None) -> FloatArray:
-    """T_world_camera (4, 4) of an OpenCV camera (x right, y down, z forward) at eye (3,) looking at target (3,)."""
-    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)
-    forward = np.asarray(target, dtype=np.float64) - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    norm = np.linalg.norm(right)
-    if norm < 1e-9:
-        raise ValueError("look_at: the viewing direction is parallel to the up vector")
-    right /= norm
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
-    return pose
 
 
 def orbit_poses(count: int, target: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> FloatArray:

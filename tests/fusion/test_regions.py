@@ -10,10 +10,11 @@ import pytest
 
 from fusion import FusedCloud
 from fusion.fused_cloud import CloudSnapshot
+from fusion.next_views import look_at
 from fusion.regions import Region, low_confidence_regions
 from ingest.backprojection import PointSet, frame_to_points, pixel_rays
 from ingest.sources import open_source
-from ingest.sources.synthetic import add_noise, look_at, render
+from ingest.sources.synthetic import add_noise, render
 from tests.utils.geometry import random_rotation
 
 RADIUS = 0.2  # the synthetic sphere
