@@ -602,7 +602,8 @@ class FusedCloud:
 
     def surface(self, *, refresh: bool = True) -> SurfaceView:
         """The cells' positions, normals and noise covariances as ``snapshot(refresh=refresh)`` would give them,
-        without the rest (a third of its cost: no local covariances, no statistics copied but the normals)."""
+        without the rest (no local covariances, no statistics but the normals: 18 ms on 1 M cells, a snapshot 191 ms;
+        docs/BENCHMARKS.md, "Next views")."""
         with self._refresh_lock if refresh else contextlib.nullcontext(), self._lock:
             if refresh:
                 self._refresh_locked()

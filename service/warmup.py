@@ -69,6 +69,7 @@ def _warm_planning() -> None:
         session.add_frame(frame)
     snapshot = session.snapshot()
     plan_next_views(session, snapshot, k=2, options=options)
+    plan_next_views(session, session.cloud.surface(), k=1, options=options)  # what GET next_views reads
     region_views(session, snapshot, low_confidence_regions(snapshot), options=options, standoff_m=0.5)
 
 
