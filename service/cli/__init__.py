@@ -21,7 +21,7 @@ from service.cli import (
     simulate,
     stream,
 )
-from service.runtime import limit_blas_threads
+from service.runtime import limit_blas_threads, limit_malloc_arenas
 
 # one module per command, each with add_parser(commands) and the run(args) -> exit code it sets as `func`
 COMMANDS = (
@@ -38,6 +38,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         command.add_parser(commands)
     args = parser.parse_args(argv)
     limit_blas_threads()
+    limit_malloc_arenas()
     code: int = args.func(args)
     return code
 
