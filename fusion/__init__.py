@@ -48,7 +48,9 @@ if TYPE_CHECKING:  # the names as mypy sees them; at run time __getattr__ loads 
     from fusion.maps import evaluate_maps as evaluate_maps
     from fusion.maps import likelihood_map as likelihood_map
     from fusion.regions import Region as Region
+    from fusion.regions import RegionState as RegionState
     from fusion.regions import low_confidence_regions as low_confidence_regions
+    from fusion.regions import update_regions as update_regions
     from fusion.registration import RegistrationResult as RegistrationResult
     from fusion.registration import register_frame as register_frame
     from fusion.resampling import IncrementalFits as IncrementalFits
@@ -77,7 +79,7 @@ _HOMES: dict[str, tuple[str, ...]] = {
     "fusion.grids": ("SampledMaps", "grid_points", "maps_on_grid", "maps_on_plane", "plane_points"),
     "fusion.local_fits": ("LocalFits", "analyze", "estimate_spacing", "scale_space"),
     "fusion.maps": ("confidence_map", "evaluate_maps", "likelihood_map"),
-    "fusion.regions": ("Region", "low_confidence_regions"),
+    "fusion.regions": ("Region", "RegionState", "low_confidence_regions", "update_regions"),
     "fusion.registration": ("RegistrationResult", "register_frame"),
     "fusion.resampling": ("IncrementalFits", "ResamplingResult", "ResamplingStep", "downsample", "upsample"),
 }

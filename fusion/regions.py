@@ -25,20 +25,33 @@ straight edge crosses give 0.5-1 voxel and the next row 0-0.5, so 0.35 marks a b
 Outer borders of an open surface (a table's edge) are hole boundaries too: the cloud cannot tell them apart.
 
 Candidates of one kind are grouped into connected components over the 26-neighbourhood of their voxels;
-components of fewer than ``min_cells`` cells are dropped. Each region gets a suggested next view (``standoff_m``
-along its dominant normal, looking at its centroid) and an expected gain, by which the list is ranked:
-area * (1 - mean confidence) for ``uncertain``, area for ``sparse``.
+components of fewer than ``min_cells`` cells are dropped.
+
+Cubes. On noisy room-scale data the low-confidence cells of a whole wall connect, so a component is cut along a
+fixed grid of cubes of edge ``max_extent_m`` (floor(max_extent_m / voxel) cells; cube (0, 0, 0) starts at voxel
+(0, 0, 0)): the candidates of each cube are labelled on their own ("pieces"), and pieces of one kind whose cells
+touch across a cube's face are joined again, the pairs whose union is least wide first (then by their lowest voxel
+keys, so the result does not depend on the order in which pieces were found), as long as the union stays within
+``max_extent_m`` on every axis. A component narrower than a cube thus comes out whole wherever the grid's faces
+run, and a wide one in pieces no wider than a cube. Because a cell's kinds depend only on the cells within one
+voxel, a cube's pieces change only when a cell in it or within one voxel of it changes: ``update_regions``
+relabels those cubes only and keeps the pieces of the others (and the regions they make up, with their ids).
+
+Each region gets a suggested next view (``standoff_m`` along its dominant normal, looking at its centroid) and an
+expected gain, by which the list is ranked: area * (1 - mean confidence) for ``uncertain``, area for ``sparse``.
 
 Implementation: the cells' 4x4x4 blocks are hashed and sorted in Morton order, the cells copied in that order,
 and each block's cells with their neighbours within one voxel gathered into a 6x6x6 halo, so that the per-cell
 pass reads no hash (it runs in parallel); union-find over the candidates is serial. O(cells) per query, plus
-O(candidates) for the regions and for matching ids (by voxel key).
+O(candidates) for the regions and for matching ids (by voxel key); an update costs that for the cells of the cubes
+it relabels (and the cells within one voxel of them), plus one O(cells) comparison with the earlier snapshot.
+Measured on 1 M cells: docs/BENCHMARKS.md, "Region queries".
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -120,48 +133,371 @@ def low_confidence_regions(
     shared / min(cells of either), is >= match_overlap in (0, 1], each previous id going to one region at most
     (the one sharing most cells; ties to the better-ranked). Every other region gets a fresh id above all previous
     ids, in rank order (ids of regions that vanished earlier and are not in ``previous`` can come back).
-    max_extent_m: components are cut along a grid of cubes of this size (None: never), so that a region is
-    something one view can cover: on noisy room-scale data the low-confidence cells of a whole wall connect.
-    Raises ValueError naming the bad parameter.
+    max_extent_m: a component wider than this is cut along a fixed grid of cubes of this edge (None: never), so
+    that a region is something one view can cover: on noisy room-scale data the low-confidence cells of a whole
+    wall connect (module docstring: "Cubes"). Raises ValueError naming the bad parameter.
+
+    A live session asks again and again as its cloud grows: ``update_regions`` gives the same regions and
+    relabels only the cubes where something changed.
     """
     if not isinstance(snapshot, CloudSnapshot):
         raise ValueError(f"snapshot must be a CloudSnapshot, got {type(snapshot).__name__}")
-    threshold = as_fraction(confidence_threshold, name="confidence_threshold")
-    min_count = as_non_negative_int(min_count, name="min_count")
-    min_cells = as_positive_int(min_cells, name="min_cells")
-    standoff = as_positive_float(standoff_m, name="standoff_m")
-    overlap = as_fraction(match_overlap, name="match_overlap", allow_zero=False)
-    tile = None if max_extent_m is None else as_positive_float(max_extent_m, name="max_extent_m")
+    params = _parameters(confidence_threshold, min_count, min_cells, standoff_m, match_overlap, max_extent_m)
     prior = _as_regions(previous)
+    state = _query(snapshot, None, params)
+    return _assign_ids(list(state.regions), prior, params.overlap)
 
+
+def update_regions(
+    snapshot: CloudSnapshot,
+    state: RegionState | None = None,
+    *,
+    confidence_threshold: float = 0.7,
+    min_count: int = 3,
+    min_cells: int = 3,
+    standoff_m: float = 0.5,
+    match_overlap: float = 0.3,
+    max_extent_m: float | None = 0.5,
+) -> RegionState:
+    """The regions of ``snapshot`` (``RegionState.regions``: exactly those of ``low_confidence_regions`` with the
+    same parameters and ``previous=state.regions``), reusing what ``state``, the result of this function on an
+    earlier snapshot of the same cloud, found where nothing changed.
+
+    A cell's kinds depend on it and on the cells within one voxel; a cube of the grid along which regions are cut
+    (``max_extent_m``) is relabelled when one of its cells, or a cell within one voxel of it, was added or changed
+    (position, normal, lambda, observations or weight) since ``state``'s snapshot; the pieces of the other cubes
+    are kept, and the pieces of every cube are joined again across the cubes' faces. The cost is that of the
+    cubes relabelled plus a pass over all cells to compare them (O(N), a few ms per million cells). Anything
+    else (a first query, other parameters, a snapshot that is not a later one of the same cloud: its first
+    cells' keys differ) relabels everything. Ids: a region made of the same pieces as one of ``state`` keeps its
+    id; the others are matched by shared cells as ``low_confidence_regions`` does with ``previous``; fresh ids
+    are never reused within a chain of states. Raises ValueError naming a bad parameter.
+    """
+    if not isinstance(snapshot, CloudSnapshot):
+        raise ValueError(f"snapshot must be a CloudSnapshot, got {type(snapshot).__name__}")
+    if state is not None and not isinstance(state, RegionState):
+        raise ValueError(f"state must be a RegionState or None, got {type(state).__name__}")
+    params = _parameters(confidence_threshold, min_count, min_cells, standoff_m, match_overlap, max_extent_m)
+    return _query(snapshot, state, params)
+
+
+_NO_CUBES = (np.empty(0, np.int32), np.empty(0, np.uint8), np.empty(0, np.int64), np.full((64, 2), _EMPTY, np.int64))
+
+
+@dataclass(frozen=True)
+class _Parameters:
+    threshold: float
+    min_count: int
+    min_cells: int
+    standoff: float
+    overlap: float
+    tile: float | None
+
+
+def _parameters(
+    confidence_threshold: float,
+    min_count: int,
+    min_cells: int,
+    standoff_m: float,
+    match_overlap: float,
+    max_extent_m: float | None,
+) -> _Parameters:
+    return _Parameters(
+        threshold=as_fraction(confidence_threshold, name="confidence_threshold"),
+        min_count=as_non_negative_int(min_count, name="min_count"),
+        min_cells=as_positive_int(min_cells, name="min_cells"),
+        standoff=as_positive_float(standoff_m, name="standoff_m"),
+        overlap=as_fraction(match_overlap, name="match_overlap", allow_zero=False),
+        tile=None if max_extent_m is None else as_positive_float(max_extent_m, name="max_extent_m"),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Piece:
+    """The candidates of one kind in one cube that connect within it: (16,) stats as ``_component_stats`` gives
+    them, members (M,) snapshot indices ascending, the lowest of their keys, and their Region (id -1) when they
+    have at least ``min_cells`` cells."""
+
+    kind: int
+    tile: int
+    stats: FloatArray
+    members: IntArray
+    min_key: int
+    region: Region | None
+
+
+@dataclass(frozen=True, eq=False)
+class _Columns:
+    """The pieces as arrays, by id ascending: ids (P,), boxes (P, 6) (min xyz, max xyz), lowest keys (P,), and
+    whether each is a region by itself (P,) (at least ``min_cells`` cells)."""
+
+    ids: IntArray
+    boxes: FloatArray
+    min_keys: IntArray
+    whole: NDArray[np.bool_]
+
+    @staticmethod
+    def empty() -> _Columns:
+        return _Columns(np.empty(0, np.int64), np.empty((0, 6)), np.empty(0, np.int64), np.empty(0, np.bool_))
+
+    def without(self, removed: list[int]) -> _Columns:
+        keep = ~np.isin(self.ids, np.asarray(removed, np.int64))
+        return _Columns(self.ids[keep], self.boxes[keep], self.min_keys[keep], self.whole[keep])
+
+    def plus(self, other: _Columns) -> _Columns:  # other's ids are all above these
+        return _Columns(
+            np.concatenate([self.ids, other.ids]),
+            np.concatenate([self.boxes, other.boxes]),
+            np.concatenate([self.min_keys, other.min_keys]),
+            np.concatenate([self.whole, other.whole]),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class RegionState:
+    """The result of ``update_regions``: ``regions`` (best gain first, ids assigned) and what the next call reuses.
+
+    relabelled_cells: cells this call labelled afresh (those of the cubes it relabelled, all cells for a first
+    call); cells: the snapshot's. Treat the rest as private; a state is never changed by later calls."""
+
+    regions: tuple[Region, ...]
+    relabelled_cells: int
+    cells: int
+    _snapshot: CloudSnapshot | None = field(repr=False)
+    _params: _Parameters | None = field(repr=False)
+    _pieces: dict[int, _Piece] = field(repr=False)
+    _tile_pieces: dict[int, tuple[int, ...]] = field(repr=False)
+    _columns: _Columns = field(repr=False)
+    _cubes: tuple[NDArray[Any], ...] = field(repr=False)  # _tile_layout's, in its arguments' order
+    _piece_of: NDArray[np.int32] = field(repr=False)  # (2, N): the piece of each cell per kind, -1 for none
+    _joined: dict[frozenset[int], Region] = field(repr=False)  # regions of several pieces (id -1), by pieces
+    _pairs: NDArray[np.int64] = field(repr=False)  # (E, 2) ids of pieces of one kind touching across a face
+    _named: dict[frozenset[int], Region] = field(repr=False)  # the regions given, with their ids, by pieces
+    _next_piece: int = field(repr=False)
+    _next_id: int = field(repr=False)
+
+
+def _query(snapshot: CloudSnapshot, state: RegionState | None, params: _Parameters) -> RegionState:
+    """Pieces per cube (reusing ``state``'s where nothing changed), joined across faces into regions, ids given."""
     n = len(snapshot)
-    if n == 0:
-        return _assign_ids([], prior, overlap)
     h = float(snapshot.voxel_size)
     keys = np.ascontiguousarray(snapshot.keys)
-    _check_key_layout(keys)
-    positions = np.ascontiguousarray(snapshot.positions)
-    normals = np.ascontiguousarray(snapshot.normals)
-    fidelity = np.ascontiguousarray(snapshot.fidelity)
-    variation = np.ascontiguousarray(snapshot.variation)
-    block_of, rank_of, masks, base, near = _layout(keys)
-    count = np.ascontiguousarray(snapshot.count)
-    order, record, flags = _scatter(
-        keys, block_of, rank_of, masks, base, positions, count, normals, variation, h, threshold
+    if n:
+        _check_key_layout(keys)
+    edge = 0 if params.tile is None else max(1, int(np.floor(params.tile / h + 1e-9)))  # cube edge, cells
+    previous = state._snapshot if state is not None else None
+    reuse = (
+        state is not None
+        and previous is not None
+        and state._params == params
+        and float(previous.voxel_size) == h
+        and len(previous) <= n
+        and np.array_equal(previous.keys, keys[: len(previous)])
     )
-    _sparse_flags(masks, base, near, record, flags, int(min_count), BOUNDARY_OFFSET_VOXELS)
+    known = state._cubes if reuse and state is not None else _NO_CUBES
+    tile_of, tile_keys, border, table = _tile_layout(keys, edge, *known)
+    if reuse and state is not None and previous is not None:
+        dirty = _dirty_tiles(
+            len(previous), tile_of, border, len(tile_keys), tile_keys, table,
+            *_inputs(previous), *_inputs(snapshot),
+        )  # fmt: skip
+        if not dirty.any():  # nothing changed (then no cell was added either): the same regions
+            return replace(state, relabelled_cells=0, _snapshot=snapshot)
+        pieces, tile_pieces, columns = dict(state._pieces), dict(state._tile_pieces), state._columns
+        piece_of = np.full((2, n), -1, np.int32)
+        piece_of[:, : len(previous)] = state._piece_of
+        next_piece, joined_before = state._next_piece, state._joined
+    else:
+        dirty = np.ones(len(tile_keys), np.bool_)
+        pieces, tile_pieces, columns = {}, {}, _Columns.empty()
+        piece_of = np.full((2, n), -1, np.int32)
+        next_piece, joined_before = 0, {}
+    removed: list[int] = []
+    for t in np.flatnonzero(dirty):
+        for pid in tile_pieces.pop(int(tile_keys[t]), ()):
+            del pieces[pid]
+            removed.append(pid)
+    relabelled = 0
+    pairs = state._pairs if reuse and state is not None else np.empty((0, 2), np.int64)
+    if dirty.any():
+        if dirty.all():
+            subset, inner = None, None
+            relabelled = n
+        else:
+            subset, inner = _subset(tile_of, border, dirty, tile_keys, table)
+            relabelled = int(inner.sum())
+        piece_of[:, subset[inner] if subset is not None and inner is not None else slice(None)] = -1
+        next_piece, added = _label_pieces(
+            snapshot, subset, inner, tile_of, tile_keys, params, pieces, tile_pieces, piece_of, next_piece
+        )
+        columns = columns.without(removed).plus(added)
+        if params.tile is not None:  # pairs of touching pieces: those of the pieces kept, then the new ones'
+            pairs = pairs[~np.isin(pairs, np.asarray(removed, np.int64)).any(axis=1)]
+            scan = np.arange(n, dtype=np.int64) if subset is None else subset
+            pairs = np.unique(np.concatenate([pairs, _touching_pieces(keys, piece_of, tile_of, border, scan)]), axis=0)
+    found, identities = _join(snapshot, pieces, columns, pairs, params, joined_before)
+    lowest = [min(pieces[p].min_key for p in key) for key in identities]
+    order = sorted(range(len(found)), key=lambda k: (-found[k].gain, KINDS.index(found[k].kind), lowest[k]))
+    found, identities = [found[k] for k in order], [identities[k] for k in order]
+    named = state._named if reuse and state is not None else {}
+    kept = {k: named[key] for k, key in enumerate(identities) if key in named}
+    first_fresh = state._next_id if state is not None else 0
+    prior = list(state.regions) if state is not None else []
+    regions = _assign_ids(found, prior, params.overlap, kept=kept, fresh=first_fresh)
+    return RegionState(
+        regions=tuple(regions),
+        relabelled_cells=relabelled,
+        cells=n,
+        _snapshot=snapshot,
+        _params=params,
+        _pieces=pieces,
+        _tile_pieces=tile_pieces,
+        _columns=columns,
+        _cubes=(tile_of, border, tile_keys, table),
+        _piece_of=piece_of,
+        _pairs=pairs,
+        _joined={key: region for key, region in zip(identities, found, strict=True) if len(key) > 1},
+        _named=dict(zip(identities, regions, strict=True)),
+        _next_piece=next_piece,
+        _next_id=max([first_fresh] + [region.id + 1 for region in regions]),
+    )
+
+
+def _inputs(snapshot: CloudSnapshot) -> tuple[NDArray[Any], ...]:
+    """What a cell's kinds and its region's statistics read: observations, positions, normals, lambda, weight."""
+    return (
+        np.ascontiguousarray(snapshot.count),
+        np.ascontiguousarray(snapshot.positions),
+        np.ascontiguousarray(snapshot.normals),
+        np.ascontiguousarray(snapshot.variation),
+        np.ascontiguousarray(snapshot.fidelity),
+    )
+
+
+def _label_pieces(
+    snapshot: CloudSnapshot,
+    subset: IntArray | None,
+    inner: NDArray[np.bool_] | None,
+    tile_of: NDArray[np.int32],
+    tile_keys: IntArray,
+    params: _Parameters,
+    pieces: dict[int, _Piece],
+    tile_pieces: dict[int, tuple[int, ...]],
+    piece_of: NDArray[np.int32],
+    next_piece: int,
+) -> tuple[int, _Columns]:
+    """Label the cells of the cubes being relabelled (``subset``: them and the cells within one voxel of them,
+    ``inner``: which are theirs; None: every cell) into pieces, added to ``pieces``, ``tile_pieces`` and
+    ``piece_of``; returns the next piece id and the new pieces as columns."""
+    h = float(snapshot.voxel_size)
+    count, positions, normals, variation, fidelity = _inputs(snapshot)
+    keys = np.ascontiguousarray(snapshot.keys)
+    sub_keys, sub_positions, sub_count, sub_normals, sub_variation, sub_tile = (
+        (keys, positions, count, normals, variation, tile_of)
+        if subset is None
+        else (keys[subset], positions[subset], count[subset], normals[subset], variation[subset], tile_of[subset])
+    )
+    block_of, rank_of, masks, base, near = _layout(sub_keys)
+    order, record, flags = _scatter(
+        sub_keys, block_of, rank_of, masks, base, sub_positions, sub_count, sub_normals, sub_variation, h,
+        params.threshold,
+    )  # fmt: skip
+    _sparse_flags(masks, base, near, record, flags, int(params.min_count), BOUNDARY_OFFSET_VOXELS)
+    if inner is not None:
+        flags[~inner[order]] = 0  # the cells around: their own neighbourhoods are not all here
+    added = [_Columns.empty()]
     candidates = np.flatnonzero(flags)
-    parents = _components(candidates, flags, masks, base, near)
-    cells = order[candidates].astype(np.int64)
+    parents = _components(candidates, flags, masks, base, near, np.ascontiguousarray(sub_tile[order]))
+    for kind, bit in enumerate((_UNCERTAIN, _SPARSE)):
+        labels, n_labels = _labels(candidates, flags, parents[kind], bit)
+        if n_labels == 0:
+            continue
+        # by snapshot index: the sums below then add each piece's cells in one order, however it was found
+        dense = np.full(len(sub_keys), -1, np.int32)
+        dense[order[candidates]] = labels
+        chosen = np.flatnonzero(dense >= 0)
+        cells = chosen if subset is None else subset[chosen]
+        stats, members, offsets = _component_stats(
+            dense[chosen], n_labels, cells, positions, normals, fidelity, variation, h
+        )
+        starts = offsets[:-1]
+        min_keys = np.minimum.reduceat(keys[members], starts)
+        tiles = tile_keys[tile_of[members[starts]]]
+        ids = np.arange(next_piece, next_piece + n_labels, dtype=np.int32)
+        piece_of[kind, members] = np.repeat(ids, np.diff(offsets))
+        grouped: dict[int, list[int]] = {}
+        for label in range(n_labels):
+            cells_of = _readonly(members[offsets[label] : offsets[label + 1]])
+            pid = int(ids[label])
+            region = None
+            if len(cells_of) >= params.min_cells:
+                region = _region(KINDS[kind], stats[label], cells_of, params.standoff, snapshot.keys)
+            pieces[pid] = _Piece(kind, int(tiles[label]), stats[label], cells_of, int(min_keys[label]), region)
+            grouped.setdefault(int(tiles[label]), []).append(pid)
+        for tile, pids in grouped.items():
+            tile_pieces[tile] = tile_pieces.get(tile, ()) + tuple(pids)
+        added.append(
+            _Columns(ids.astype(np.int64), stats[:, 4:10].copy(), min_keys, np.diff(offsets) >= params.min_cells)
+        )
+        next_piece += n_labels
+    columns = added[0]
+    for more in added[1:]:
+        columns = columns.plus(more)
+    return next_piece, columns
+
+
+def _join(
+    snapshot: CloudSnapshot,
+    pieces: dict[int, _Piece],
+    columns: _Columns,
+    pairs: NDArray[np.int64],
+    params: _Parameters,
+    joined_before: dict[frozenset[int], Region],
+) -> tuple[list[Region], list[frozenset[int]]]:
+    """The regions (ids -1) and the pieces each is made of: pieces of one kind that touch across a cube's face
+    (26-neighbourhood; ``pairs`` (E, 2) of ids) are joined, the pairs whose union is least wide first, while the
+    union stays within ``max_extent_m`` on every axis (module docstring: "Cubes")."""
+    pids, boxes, min_keys = columns.ids, columns.boxes, columns.min_keys
+    roots = np.arange(len(pids))
+    if len(pids) and len(pairs) and params.tile is not None:
+        a, b = np.searchsorted(pids, pairs[:, 0]), np.searchsorted(pids, pairs[:, 1])
+        width = np.max(np.maximum(boxes[a, 3:], boxes[b, 3:]) - np.minimum(boxes[a, :3], boxes[b, :3]), axis=1)
+        low, high = np.minimum(min_keys[a], min_keys[b]), np.maximum(min_keys[a], min_keys[b])
+        ranked = np.lexsort((high, low, width))
+        roots = _join_greedily(a[ranked], b[ranked], boxes, float(params.tile))
+    order = np.argsort(roots, kind="stable")
+    grouped = roots[order]
+    starts = np.flatnonzero(np.concatenate([[True], grouped[1:] != grouped[:-1]])) if len(roots) else roots
+    sizes = np.diff(np.concatenate([starts, [len(roots)]]))
     found: list[Region] = []
-    for bit, kind in ((_UNCERTAIN, "uncertain"), (_SPARSE, "sparse")):
-        labels, n_labels = _labels(candidates, flags, parents[bit - 1], bit)
-        if tile is not None:
-            labels, n_labels = _split_into_tiles(labels, positions[cells], tile)
-        stats, members, offsets = _component_stats(labels, n_labels, cells, positions, normals, fidelity, variation, h)
-        found += _regions_of_kind(kind, stats, members, offsets, min_cells, standoff, snapshot.keys)
-    found.sort(key=lambda r: (-r.gain, KINDS.index(r.kind), int(r.keys.min())))
-    return _assign_ids(found, prior, overlap)
+    identities: list[frozenset[int]] = []
+    alone = order[starts[sizes == 1]]
+    for pid in pids[alone[columns.whole[alone]]].tolist():
+        found.append(pieces[pid].region)  # type: ignore[arg-type]  # whole: it has one
+        identities.append(frozenset((pid,)))
+    fresh: list[tuple[frozenset[int], list[int]]] = []
+    for start, size in zip(starts[sizes > 1].tolist(), sizes[sizes > 1].tolist(), strict=True):
+        members = pids[order[start : start + size]].tolist()
+        key = frozenset(members)
+        if key in joined_before:
+            found.append(joined_before[key])
+            identities.append(key)
+        elif sum(len(pieces[p].members) for p in members) >= params.min_cells:
+            fresh.append((key, members))
+    if fresh:  # the joined regions not seen before: their statistics over all their cells at once
+        cells = [np.sort(np.concatenate([pieces[p].members for p in members])) for _, members in fresh]
+        labels = np.repeat(np.arange(len(fresh), dtype=np.int32), [len(c) for c in cells])
+        _, positions, normals, variation, fidelity = _inputs(snapshot)
+        h = float(snapshot.voxel_size)
+        stats, members_all, offsets = _component_stats(
+            labels, len(fresh), np.concatenate(cells), positions, normals, fidelity, variation, h
+        )
+        for label, (key, group) in enumerate(fresh):
+            kind = KINDS[pieces[group[0]].kind]
+            cells_of = _readonly(members_all[offsets[label] : offsets[label + 1]])
+            found.append(_region(kind, stats[label], cells_of, params.standoff, snapshot.keys))
+            identities.append(key)
+    return found, identities
 
 
 # --- validation ----------------------------------------------------------------------------------------------------
@@ -195,111 +531,62 @@ def _readonly(array: NDArray[Any]) -> NDArray[Any]:
     return array
 
 
-def _split_into_tiles(labels: NDArray[np.int32], positions: FloatArray, tile: float) -> tuple[NDArray[np.int32], int]:
-    """Labels (K,) of components wider than ``tile`` refined by cubes of edge ``tile`` from the component's
-    lower corner; smaller components stay whole; -1 stays -1. New labels are numbered in order of first
-    appearance, so the result is deterministic."""
-    keys = _tile_keys(labels, positions, tile)
-    member = keys >= 0
-    if not member.any():
-        return labels, 0
-    _, first, inverse = np.unique(keys[member], return_index=True, return_inverse=True)
-    rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
-    out = np.full(len(labels), -1, np.int32)
-    out[member] = rank[inverse.ravel()].astype(np.int32)
-    return out, len(first)
+def _region(kind: str, row: FloatArray, cells: IntArray, standoff: float, keys: NDArray[np.int64]) -> Region:
+    """The region (id -1) of a component with stats ``row`` (16,) as ``_component_stats`` gives them and snapshot
+    indices ``cells`` (ascending, read-only)."""
+    count = len(cells)
+    centroid = _readonly(row[0:3] / count)
+    normal = _readonly(row[12:15].copy())
+    area = float(row[10])
+    mean_confidence = float(row[11] / count)
+    gain = area * (1.0 - mean_confidence) if kind == "uncertain" else area
+    return Region(
+        id=-1,
+        kind=kind,
+        centroid=centroid,
+        bbox_min=_readonly(row[4:7].copy()),
+        bbox_max=_readonly(row[7:10].copy()),
+        cell_count=count,
+        area_m2=area,
+        mean_confidence=mean_confidence,
+        normal=normal,
+        next_view_position=_readonly(centroid + standoff * normal),
+        next_view_target=centroid,
+        gain=float(gain),
+        cells=cells,
+        keys=_readonly(keys[cells]),
+    )
 
 
-@njit(cache=True, nogil=True)
-def _tile_keys(labels: NDArray[np.int32], positions: FloatArray, tile: float) -> NDArray[np.int64]:
-    """(K,) label << 30 | cube x, y, z (10 bits each, from the component's lower corner); -1 for non-members."""
-    n_labels = 0
-    for t in range(labels.shape[0]):
-        n_labels = max(n_labels, labels[t] + 1)
-    lower = np.full((n_labels, 3), np.inf)
-    upper = np.full((n_labels, 3), -np.inf)
-    for t in range(labels.shape[0]):
-        label = labels[t]
-        if label >= 0:
-            for a in range(3):
-                lower[label, a] = min(lower[label, a], positions[t, a])
-                upper[label, a] = max(upper[label, a], positions[t, a])
-    keys = np.full(labels.shape[0], -1, np.int64)
-    for t in range(labels.shape[0]):
-        label = labels[t]
-        if label < 0:
-            continue
-        key = np.int64(label) << 30
-        wide = (
-            upper[label, 0] - lower[label, 0] > tile
-            or upper[label, 1] - lower[label, 1] > tile
-            or upper[label, 2] - lower[label, 2] > tile
-        )
-        if wide:
-            for a in range(3):
-                cube = np.int64(min((positions[t, a] - lower[label, a]) / tile, 1023.0))
-                key |= cube << (20 - 10 * a)
-        keys[t] = key
-    return keys
-
-
-def _regions_of_kind(
-    kind: str,
-    stats: FloatArray,
-    members: NDArray[np.int64],
-    offsets: NDArray[np.int64],
-    min_cells: int,
-    standoff: float,
-    keys: NDArray[np.int64],
+def _assign_ids(
+    found: list[Region],
+    previous: list[Region],
+    overlap: float,
+    *,
+    kept: dict[int, Region] | None = None,
+    fresh: int = 0,
 ) -> list[Region]:
-    """Regions of the components with >= min_cells cells, their ids not yet assigned (-1); stats (L, 16) as
-    ``_component_stats`` gives them."""
-    counts = np.diff(offsets)
-    out: list[Region] = []
-    for label in np.flatnonzero(counts >= min_cells):
-        row = stats[label]
-        count = int(counts[label])
-        cells = _readonly(members[offsets[label] : offsets[label + 1]].copy())
-        centroid = _readonly(row[0:3] / count)
-        normal = _readonly(row[12:15].copy())
-        area = float(row[10])
-        mean_confidence = float(row[11] / count)
-        gain = area * (1.0 - mean_confidence) if kind == "uncertain" else area
-        out.append(
-            Region(
-                id=-1,
-                kind=kind,
-                centroid=centroid,
-                bbox_min=_readonly(row[4:7].copy()),
-                bbox_max=_readonly(row[7:10].copy()),
-                cell_count=count,
-                area_m2=area,
-                mean_confidence=mean_confidence,
-                normal=normal,
-                next_view_position=_readonly(centroid + standoff * normal),
-                next_view_target=centroid,
-                gain=float(gain),
-                cells=cells,
-                keys=_readonly(keys[cells]),
-            )
-        )
-    return out
-
-
-def _assign_ids(found: list[Region], previous: list[Region], overlap: float) -> list[Region]:
-    """Regions in the order of ``found``, with ids carried over from ``previous`` where they overlap enough."""
+    """Regions in the order of ``found``, with ids carried over from ``previous`` where they overlap enough;
+    ``kept``: found index -> the region to give there as it is (the same pieces as before, its id decided);
+    fresh ids start above ``fresh`` - 1 and every previous id."""
+    kept = kept or {}
     ids: list[int | None] = [None] * len(found)
+    for k, region in kept.items():
+        ids[k] = region.id
+    taken = {region.id for region in kept.values()}
     for kind in KINDS:
-        new = [k for k, region in enumerate(found) if region.kind == kind]
-        old = [k for k, region in enumerate(previous) if region.kind == kind]
+        new = [k for k, region in enumerate(found) if region.kind == kind and ids[k] is None]
+        old = [k for k, region in enumerate(previous) if region.kind == kind and region.id not in taken]
         if not new or not old:
             continue
         for n_idx, o_idx in _matches([found[k] for k in new], [previous[k] for k in old], overlap):
             ids[new[n_idx]] = previous[old[o_idx]].id
-    fresh = max((int(region.id) for region in previous), default=-1) + 1
+    fresh = max([fresh] + [int(region.id) + 1 for region in previous])
     out: list[Region] = []
     for k, region in enumerate(found):
+        if k in kept:
+            out.append(kept[k])
+            continue
         region_id = ids[k]
         if region_id is None:
             region_id, fresh = fresh, fresh + 1
@@ -385,6 +672,305 @@ def _shared_keys(
                 n_pairs += 1
                 run = 0
     return pairs_new[:n_pairs].copy(), pairs_old[:n_pairs].copy(), pairs_shared[:n_pairs].copy()
+
+
+# --- cubes: the grid along which regions are cut, and what changed in them ------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _tile_layout(
+    keys: NDArray[np.int64],
+    edge: int,
+    known_tile_of: NDArray[np.int32],
+    known_border: NDArray[np.uint8],
+    known_tile_keys: NDArray[np.int64],
+    known_table: NDArray[np.int64],
+) -> tuple[NDArray[np.int32], NDArray[np.int64], NDArray[np.uint8], NDArray[np.int64]]:
+    """The cube of edge ``edge`` cells (0: one cube for all) of each cell (N,), numbered by first appearance;
+    the cubes' keys (T,) (packed like cell keys); per cell (N,) which faces of its cube it lies on (bit 2a: the
+    low face of axis a, bit 2a + 1: the high one); and a table (capacity, 2) of cube key -> number (``_find``).
+    known_...: this layout for the first cells (M <= N) of the same keys (empty, and an empty table of 64 rows,
+    for none): only the cells after them are placed."""
+    n = keys.shape[0]
+    start = known_tile_of.shape[0]
+    tile_of = np.empty(n, np.int32)
+    tile_of[:start] = known_tile_of
+    border = np.zeros(n, np.uint8)
+    border[:start] = known_border
+    table = known_table.copy()
+    capacity = table.shape[0]
+    n_tiles = known_tile_keys.shape[0]
+    tile_keys = np.empty(capacity // 2, np.int64)
+    tile_keys[:n_tiles] = known_tile_keys
+    last_key, last_index = np.int64(_EMPTY), -1
+    for i in range(start, n):
+        tk = np.int64(0)
+        bits = 0
+        if edge > 0:
+            for a in range(3):
+                v = _coordinate(keys[i], a) - _KEY_OFFSET
+                t = v // edge
+                local = v - t * edge
+                if local == 0:
+                    bits |= 1 << (2 * a)
+                if local == edge - 1:
+                    bits |= 1 << (2 * a + 1)
+                tk |= ((t + _KEY_OFFSET) & _KEY_MASK) << np.int64(42 - 21 * a)
+        border[i] = bits
+        if tk != last_key:  # consecutive cells usually share a cube
+            last_index = _find(table, tk)
+            if last_index < 0:
+                if 2 * (n_tiles + 1) > capacity:
+                    capacity *= 2
+                    table = np.full((capacity, 2), _EMPTY, np.int64)
+                    grown = np.empty(capacity // 2, np.int64)
+                    grown[:n_tiles] = tile_keys[:n_tiles]
+                    tile_keys = grown
+                    for j in range(n_tiles):
+                        _put(table, tile_keys[j], j)
+                last_index = n_tiles
+                _put(table, tk, n_tiles)
+                tile_keys[n_tiles] = tk
+                n_tiles += 1
+            last_key = tk
+        tile_of[i] = last_index
+    return tile_of, tile_keys[:n_tiles].copy(), border, table
+
+
+@njit(cache=True, inline="always")
+def _put(table: NDArray[np.int64], key: np.int64, value: int) -> None:
+    mask = np.int64(table.shape[0] - 1)
+    b = _bucket(key, mask)
+    while table[b, 0] != _EMPTY:
+        b = (b + 1) & mask
+    table[b, 0], table[b, 1] = key, value
+
+
+@njit(cache=True, inline="always")
+def _shifted(key: np.int64, ox: int, oy: int, oz: int) -> np.int64:
+    """The key of the cube (or cell) ``(ox, oy, oz)`` away from the one of ``key``."""
+    return (
+        (((_coordinate(key, 0) + ox) & _KEY_MASK) << np.int64(42))
+        | (((_coordinate(key, 1) + oy) & _KEY_MASK) << np.int64(21))
+        | ((_coordinate(key, 2) + oz) & _KEY_MASK)
+    )
+
+
+@njit(cache=True, inline="always")
+def _faces(bits: int, axis: int, offset: int) -> bool:
+    """Whether a cell on its cube's faces ``bits`` is within one voxel of the cube ``offset`` (-1, 0, 1) along
+    ``axis``."""
+    if offset == 0:
+        return True
+    return bool(bits & (1 << (2 * axis + (offset > 0))))
+
+
+@njit(cache=True, inline="always")
+def _near_dirty(bits: int, tile_key: np.int64, dirty: NDArray[np.bool_], table: NDArray[np.int64]) -> bool:
+    """Whether a cube other than the cell's own, within one voxel of the cell, is marked in ``dirty``."""
+    for ox in range(-1, 2):
+        if not _faces(bits, 0, ox):
+            continue
+        for oy in range(-1, 2):
+            if not _faces(bits, 1, oy):
+                continue
+            for oz in range(-1, 2):
+                if (ox == 0 and oy == 0 and oz == 0) or not _faces(bits, 2, oz):
+                    continue
+                j = _find(table, _shifted(tile_key, ox, oy, oz))
+                if j >= 0 and dirty[j]:
+                    return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _differs(a: float, b: float) -> bool:
+    return a != b and not (a != a and b != b)  # NaN equals NaN here: an unchanged cell without statistics
+
+
+@njit(cache=True, nogil=True)
+def _dirty_tiles(
+    n_before: int,
+    tile_of: NDArray[np.int32],
+    border: NDArray[np.uint8],
+    n_tiles: int,
+    tile_keys: NDArray[np.int64],
+    table: NDArray[np.int64],
+    count0: NDArray[np.int32],
+    positions0: NDArray[np.float64],
+    normals0: NDArray[np.float32],
+    variation0: NDArray[np.float32],
+    fidelity0: NDArray[np.float64],
+    count: NDArray[np.int32],
+    positions: NDArray[np.float64],
+    normals: NDArray[np.float32],
+    variation: NDArray[np.float32],
+    fidelity: NDArray[np.float64],
+) -> NDArray[np.bool_]:
+    """(T,) the cubes to relabel: those holding a cell added since the earlier snapshot (index >= n_before) or
+    changed in what ``_inputs`` lists (arrays ...0: the earlier snapshot's), and the cubes within one voxel of such
+    a cell (its neighbours' kinds read it)."""
+    dirty = np.zeros(n_tiles, np.bool_)
+    for i in range(tile_of.shape[0]):
+        if i < n_before:
+            changed = count0[i] != count[i] or _differs(variation0[i], variation[i])
+            changed = changed or _differs(fidelity0[i], fidelity[i])
+            for a in range(3):
+                changed = changed or _differs(positions0[i, a], positions[i, a])
+                changed = changed or _differs(normals0[i, a], normals[i, a])
+            if not changed:
+                continue
+        dirty[tile_of[i]] = True
+        if border[i]:
+            for ox in range(-1, 2):
+                if not _faces(border[i], 0, ox):
+                    continue
+                for oy in range(-1, 2):
+                    if not _faces(border[i], 1, oy):
+                        continue
+                    for oz in range(-1, 2):
+                        if (ox == 0 and oy == 0 and oz == 0) or not _faces(border[i], 2, oz):
+                            continue
+                        j = _find(table, _shifted(tile_keys[tile_of[i]], ox, oy, oz))
+                        if j >= 0:
+                            dirty[j] = True
+    return dirty
+
+
+@njit(cache=True, nogil=True)
+def _subset(
+    tile_of: NDArray[np.int32],
+    border: NDArray[np.uint8],
+    dirty: NDArray[np.bool_],
+    tile_keys: NDArray[np.int64],
+    table: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """The cells to read for relabelling the ``dirty`` cubes, ascending: theirs (inner True) and those of other
+    cubes within one voxel of them (inner False: their neighbours' kinds read them)."""
+    n = tile_of.shape[0]
+    take = np.empty(n, np.int64)
+    inner = np.empty(n, np.bool_)
+    m = 0
+    for i in range(n):
+        t = tile_of[i]
+        if dirty[t]:
+            take[m], inner[m] = i, True
+            m += 1
+        elif border[i] and _near_dirty(border[i], tile_keys[t], dirty, table):
+            take[m], inner[m] = i, False
+            m += 1
+    return take[:m].copy(), inner[:m].copy()
+
+
+@njit(cache=True, nogil=True)
+def _touching_pieces(
+    keys: NDArray[np.int64],
+    piece_of: NDArray[np.int32],
+    tile_of: NDArray[np.int32],
+    border: NDArray[np.uint8],
+    scan: NDArray[np.int64],
+) -> NDArray[np.int64]:
+    """(E, 2) the pairs of pieces (ids, lower first, each pair once) of one kind with cells that are
+    26-neighbours in different cubes, among the cells ``scan`` (M,)."""
+    on_face = np.empty(scan.shape[0], np.int64)
+    m = 0
+    for t in range(scan.shape[0]):
+        i = scan[t]
+        if border[i] and (piece_of[0, i] >= 0 or piece_of[1, i] >= 0):
+            on_face[m] = i
+            m += 1
+    capacity = 64
+    while capacity < 2 * m:
+        capacity *= 2
+    cells = np.full((capacity, 2), _EMPTY, np.int64)
+    for t in range(m):
+        _put(cells, keys[on_face[t]], on_face[t])
+    pair_capacity = 64
+    pairs = np.full(pair_capacity, _EMPTY, np.int64)
+    n_pairs = 0
+    for t in range(m):
+        i = on_face[t]
+        bits = border[i]
+        for ox in range(-1, 2):
+            for oy in range(-1, 2):
+                for oz in range(-1, 2):
+                    # a neighbour in another cube: across a face of this cell's cube on one axis at least
+                    across = (ox != 0 and _faces(bits, 0, ox)) or (oy != 0 and _faces(bits, 1, oy))
+                    if not (across or (oz != 0 and _faces(bits, 2, oz))):
+                        continue
+                    j = _find(cells, _shifted(keys[i], ox, oy, oz))
+                    if j < 0 or tile_of[j] == tile_of[i]:
+                        continue
+                    for kind in range(2):
+                        p, q = piece_of[kind, i], piece_of[kind, j]
+                        if p < 0 or q < 0 or p == q:
+                            continue
+                        key = (np.int64(min(p, q)) << np.int64(31)) | np.int64(max(p, q))
+                        if 2 * (n_pairs + 1) > pair_capacity:
+                            pair_capacity *= 2
+                            grown = np.full(pair_capacity, _EMPTY, np.int64)
+                            for b in range(pairs.shape[0]):
+                                if pairs[b] != _EMPTY:
+                                    _add_key(grown, pairs[b])
+                            pairs = grown
+                        n_pairs += _add_key(pairs, key)
+    out = np.empty((n_pairs, 2), np.int64)
+    r = 0
+    for b in range(pair_capacity):
+        if pairs[b] != _EMPTY:
+            out[r, 0], out[r, 1] = pairs[b] >> np.int64(31), pairs[b] & np.int64((1 << 31) - 1)
+            r += 1
+    return out
+
+
+@njit(cache=True, inline="always")
+def _add_key(table: NDArray[np.int64], key: np.int64) -> int:
+    """Put ``key`` in an open-addressing set; 1 if it was not there."""
+    mask = np.int64(table.shape[0] - 1)
+    b = _bucket(key, mask)
+    while table[b] != _EMPTY:
+        if table[b] == key:
+            return 0
+        b = (b + 1) & mask
+    table[b] = key
+    return 1
+
+
+@njit(cache=True, nogil=True)
+def _join_greedily(
+    a: NDArray[np.int64], b: NDArray[np.int64], boxes: NDArray[np.float64], limit: float
+) -> NDArray[np.int64]:
+    """(P,) a representative of each piece's group: the pairs (a[e], b[e]) are joined in that order when the
+    union of the two groups' boxes ((P, 6): min xyz, max xyz) stays within ``limit`` on every axis."""
+    parent = np.arange(boxes.shape[0])
+    box = boxes.copy()
+    for e in range(a.shape[0]):
+        ra, rb = _root64(parent, a[e]), _root64(parent, b[e])
+        if ra == rb:
+            continue
+        fits = True
+        for axis in range(3):
+            if max(box[ra, 3 + axis], box[rb, 3 + axis]) - min(box[ra, axis], box[rb, axis]) > limit:
+                fits = False
+        if not fits:
+            continue
+        keep, other = min(ra, rb), max(ra, rb)
+        for axis in range(3):
+            box[keep, axis] = min(box[keep, axis], box[other, axis])
+            box[keep, 3 + axis] = max(box[keep, 3 + axis], box[other, 3 + axis])
+        parent[other] = keep
+    roots = np.empty(boxes.shape[0], np.int64)
+    for p in range(boxes.shape[0]):
+        roots[p] = _root64(parent, p)
+    return roots
+
+
+@njit(cache=True, inline="always")
+def _root64(parent: NDArray[np.int64], i: int | np.integer[Any]) -> int:
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return int(i)
 
 
 # --- compiled kernels ----------------------------------------------------------------------------------------------
@@ -846,10 +1432,11 @@ def _components(
     masks: NDArray[np.uint64],
     base: NDArray[np.int64],
     near: NDArray[np.int32],
+    tiles: NDArray[np.int32],
 ) -> NDArray[np.int32]:
     """(2, N) union-find parents of the candidates (compact indices (K,), ascending; the other entries are left
-    unset) for the uncertain and the sparse bit, joined over the 26-neighbourhood; a root is the lowest cell of
-    its component."""
+    unset) for the uncertain and the sparse bit, joined over the 26-neighbourhood within a cube (``tiles`` (N,):
+    the cube of each compact cell); a root is the lowest cell of its component."""
     parent = np.empty((2, flags.shape[0]), np.int32)
     for c in candidates:
         parent[0, c] = c
@@ -869,7 +1456,7 @@ def _components(
         f = flags[c]
         for m in range(14, 27):  # the 13 neighbours after the cell in (dx, dy, dz) order: each pair once
             j = _neighbour(r, x + m // 9 - 1, y + (m // 3) % 3 - 1, z + m % 3 - 1, masks, base, near)
-            if j < 0:
+            if j < 0 or tiles[j] != tiles[c]:
                 continue
             common = f & flags[j]
             for bit in range(2):

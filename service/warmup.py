@@ -6,13 +6,17 @@ minute to compile on a 2-core machine, which a session's first refresh (and the 
 ``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
 a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, a live
 and a full snapshot, tracking frames without poses, the seen-empty layers and the next views, the maps and the
-regions) and prints how long that took.
+regions, first and updated) and prints how long that took.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from fusion import CloudSnapshot
 
 
 def warm_up() -> float:
@@ -35,7 +39,21 @@ def warm_up() -> float:
         centre = snapshot.positions.mean(axis=0)
         cloud_maps_on_plane(snapshot, origin=centre, normal=[0, 0, 1], extent=0.2, resolution=(8, 8))
         low_confidence_regions(snapshot)
+        _warm_region_updates(snapshot)
     return time.perf_counter() - start
+
+
+def _warm_region_updates(snapshot: CloudSnapshot) -> None:
+    """``update_regions`` as a session calls it: a first query, then one where a single cell moved, which relabels
+    the cubes around it only (cubes of 5 cells here, so that there are several)."""
+    import dataclasses
+
+    from fusion import update_regions
+
+    state = update_regions(snapshot, max_extent_m=5 * snapshot.voxel_size)
+    positions = snapshot.positions.copy()
+    positions[0] += 0.1 * snapshot.voxel_size
+    update_regions(dataclasses.replace(snapshot, positions=positions), state, max_extent_m=5 * snapshot.voxel_size)
 
 
 def _warm_tracking() -> None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fusion import CloudSnapshot, Region, low_confidence_regions
+from fusion import CloudSnapshot, Region, RegionState, update_regions
 from fusion.next_views import NextView
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.pipeline import ScanSession
@@ -78,7 +78,8 @@ class Session:
     disconnects: int = 0  # a live camera that went away mid-stream (then reconnected or still "reconnecting")
     _queue: queue.Queue[Any] = field(init=False)
     _worker: threading.Thread | None = field(default=None, init=False)
-    _regions: list[Region] = field(default_factory=list, init=False)
+    _regions: list[Region] = field(default_factory=list, init=False)  # the last query's, with the planner's views
+    _region_state: RegionState | None = field(default=None, init=False)  # what the next query reuses
     _regions_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     listeners: list[Callable[[dict[str, Any]], None]] = field(default_factory=list, init=False)
     parameters: dict[str, Any] = field(default_factory=dict)  # the fusion parameters, saved with the session
@@ -405,10 +406,13 @@ class Session:
         return mean, coverage, stale
 
     def regions(self) -> list[Region]:
-        """Current low-confidence regions; ids persist across calls while a region persists."""
+        """Current low-confidence regions; ids persist across calls while a region persists. Each call relabels only
+        the cubes of the grid along which regions are cut where the cloud changed since the last
+        (``fusion.update_regions``)."""
         snapshot = self.snapshot()
         with self._regions_lock:
-            found = low_confidence_regions(snapshot, previous=self._regions, **self.region_options)
+            self._region_state = update_regions(snapshot, self._region_state, **self.region_options)
+            found = list(self._region_state.regions)
             standoff = float(self.region_options.get("standoff_m", 0.5))
             self._regions = region_views(self.scan, snapshot, found, options=self.planner_options, standoff_m=standoff)
             return list(self._regions)
