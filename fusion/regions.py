@@ -335,9 +335,10 @@ def _query(snapshot: CloudSnapshot, state: RegionState | None, params: _Paramete
             pairs = pairs[~np.isin(pairs, np.asarray(removed, np.int64)).any(axis=1)]
             scan = np.arange(n, dtype=np.int64) if subset is None else subset
             pairs = np.unique(np.concatenate([pairs, _touching_pieces(keys, piece_of, tile_of, border, scan)]), axis=0)
-    found, identities = _join(snapshot, pieces, columns, pairs, params, joined_before)
-    lowest = [min(pieces[p].min_key for p in key) for key in identities]
-    order = sorted(range(len(found)), key=lambda k: (-found[k].gain, KINDS.index(found[k].kind), lowest[k]))
+    found, identities, lowest = _join(snapshot, pieces, columns, pairs, params, joined_before)
+    gains = np.array([region.gain for region in found])
+    kinds = np.array([region.kind == KINDS[1] for region in found])
+    order = np.lexsort((lowest, kinds, -gains)).tolist()  # best gain first, then uncertain, then lowest key
     found, identities = [found[k] for k in order], [identities[k] for k in order]
     named = state._named if reuse and state is not None else {}
     kept = {k: named[key] for k, key in enumerate(identities) if key in named}
@@ -453,10 +454,10 @@ def _join(
     pairs: NDArray[np.int64],
     params: _Parameters,
     joined_before: dict[frozenset[int], Region],
-) -> tuple[list[Region], list[frozenset[int]]]:
-    """The regions (ids -1) and the pieces each is made of: pieces of one kind that touch across a cube's face
-    (26-neighbourhood; ``pairs`` (E, 2) of ids) are joined, the pairs whose union is least wide first, while the
-    union stays within ``max_extent_m`` on every axis (module docstring: "Cubes")."""
+) -> tuple[list[Region], list[frozenset[int]], IntArray]:
+    """The regions (ids -1), the pieces each is made of and its lowest voxel key: pieces of one kind that touch
+    across a cube's face (26-neighbourhood; ``pairs`` (E, 2) of ids) are joined, the pairs whose union is least
+    wide first, while the union stays within ``max_extent_m`` on every axis (module docstring: "Cubes")."""
     pids, boxes, min_keys = columns.ids, columns.boxes, columns.min_keys
     roots = np.arange(len(pids))
     if len(pids) and len(pairs) and params.tile is not None:
@@ -472,7 +473,9 @@ def _join(
     found: list[Region] = []
     identities: list[frozenset[int]] = []
     alone = order[starts[sizes == 1]]
-    for pid in pids[alone[columns.whole[alone]]].tolist():
+    alone = alone[columns.whole[alone]]
+    lowest = [min_keys[alone]]
+    for pid in pids[alone].tolist():
         found.append(pieces[pid].region)  # type: ignore[arg-type]  # whole: it has one
         identities.append(frozenset((pid,)))
     fresh: list[tuple[frozenset[int], list[int]]] = []
@@ -482,6 +485,7 @@ def _join(
         if key in joined_before:
             found.append(joined_before[key])
             identities.append(key)
+            lowest.append(min_keys[order[start : start + size]].min(keepdims=True))
         elif sum(len(pieces[p].members) for p in members) >= params.min_cells:
             fresh.append((key, members))
     if fresh:  # the joined regions not seen before: their statistics over all their cells at once
@@ -497,7 +501,8 @@ def _join(
             cells_of = _readonly(members_all[offsets[label] : offsets[label + 1]])
             found.append(_region(kind, stats[label], cells_of, params.standoff, snapshot.keys))
             identities.append(key)
-    return found, identities
+            lowest.append(np.array([min(pieces[p].min_key for p in group)], np.int64))
+    return found, identities, np.concatenate(lowest) if lowest else np.empty(0, np.int64)
 
 
 # --- validation ----------------------------------------------------------------------------------------------------
