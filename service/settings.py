@@ -87,7 +87,9 @@ class RegionSettings(BaseModel):
     min_count: int = Field(3, ge=0, description="cells with fewer observations are 'sparse'")
     min_cells: int = Field(3, ge=1, description="smaller regions are dropped")
     standoff_m: float = Field(0.5, gt=0, description="distance of the suggested viewpoint from the region")
-    max_extent_m: float = Field(0.5, gt=0, description="larger low-confidence areas are cut into regions this size")
+    max_extent_m: float = Field(
+        0.5, gt=0, description="wider low-confidence areas are cut along a fixed grid of cubes this size"
+    )
 
 
 class PlannerSettings(BaseModel):
