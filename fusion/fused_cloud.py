@@ -642,9 +642,10 @@ class FusedCloud:
             stale = self._frames - self._epoch_frame
         # outside the lock (integration goes on): from the copies, the cells' moments and sums as they were
         local = _cells.local_covariances(n, sums, w, s1, omega, self.kernel_sigma_m, self.noise_aware)
-        positions = self._positions(snap_keys, s1, w)
-        effective = (w2 / (w * w)).astype(np.float32)
-        covariance6 = ((omega / w[:, None]) * effective[:, None]).astype(np.float32)
+        # positions and noise covariances as surface() computes them (one formula for both)
+        positions, normals, covariance6 = _cells.surface_arrays(
+            n, snap_keys, s1, w, w2, omega, normals, self.voxel_size
+        )
         arrays: list[NDArray[Any]] = [positions, normals, local, covariance6, w, variation, count, last, snap_keys]
         for array in arrays:
             array.setflags(write=False)
