@@ -150,7 +150,10 @@ class NextView:
 
 
 @dataclass(frozen=True, eq=False)
-class _Grid:
+class OccupancyGrid:
+    """What ``occupancy_grid`` gives: the surface seen and the space around it on a grid of coarse voxels; build
+    it once and pass it as ``grid=`` to several queries of the same cloud (planning copies what it changes)."""
+
     state: NDArray[np.int8]  # (X, Y, Z)
     surface: NDArray[np.int32]  # (X, Y, Z) index into the surface arrays where the state is SURFACE, else unset
     variance: FloatArray  # (S,) harmonic mean of the positional variances of the voxel's cells along the normal, m^2
@@ -204,7 +207,7 @@ def occupancy_grid(
     seen_voxel_m: float,
     center: ArrayLike | None = None,
     object_radius_m: float | None = None,
-) -> _Grid:
+) -> OccupancyGrid:
     """The surface seen and the space around it on a grid of ``seen_voxel_m`` voxels: surface voxels (the fused
     cells in them, their positional variance along the mean normal), seen-empty voxels (seen_empty_keys: packed
     keys, or several arrays of them such as ``SeenSpace.slots()``; entries -1 are skipped) and the unobserved rest;
@@ -240,7 +243,7 @@ def occupancy_grid(
         np.where(length[:, None] > 1e-9, normal / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0]), np.float64
     )
     radius = farthest if object_radius_m is None else object_radius_m
-    return _Grid(
+    return OccupancyGrid(
         state.reshape(shape),
         surface.reshape(shape),
         variance,
@@ -313,6 +316,7 @@ def next_best_views(
     candidates: FloatArray | None = None,
     shortlist: int | None = SHORTLIST,
     seed: int = 0,
+    grid: OccupancyGrid | None = None,
 ) -> list[NextView]:
     """The ``k`` best next views, best first (see the module's docstring).
 
@@ -323,7 +327,9 @@ def next_best_views(
     rays: columns x rows of rays cast per view; candidates: (N, 4, 4) poses to rank
     instead of the workspace's; shortlist: with more candidates than that, each choice first scores every
     candidate left with ``COARSE_RAYS`` times fewer rays each way and casts only that many of the best in full
-    (None: every candidate in full, lazily). Raises ValueError on an empty cloud or a bad argument.
+    (None: every candidate in full, lazily); grid: ``occupancy_grid`` of this snapshot and these seen-empty keys
+    with the workspace's centre and object radius, built once for several queries (None: built here). Raises
+    ValueError on an empty cloud or a bad argument.
     """
     k = as_positive_int(k, name="k", at_most=64)
     keep = None if shortlist is None else as_positive_int(shortlist, name="shortlist")
@@ -331,7 +337,7 @@ def next_best_views(
         snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m, camera=camera,
         observation_variance=observation_variance, workspace=workspace, current_pose=current_pose,
         taken_poses=taken_poses, objective=objective, travel_per_m=travel_per_m, rays=rays, candidates=candidates,
-        seed=seed,
+        seed=seed, grid=grid,
     )  # fmt: skip
     chosen: list[NextView] = []
     if keep is not None and len(plan.poses) > keep:
@@ -370,10 +376,11 @@ def best_view_of_each(
     current_pose: ArrayLike | None = None,
     travel_per_m: float = 0.25,
     rays: tuple[int, int] = (64, 48),
+    grid: OccupancyGrid | None = None,
 ) -> dict[int, NextView]:
     """The best of the candidate views (N, 4, 4) of each group (groups (N,) ints, e.g. the views aimed at one
     region), each scored alone as ``next_best_views`` scores them; groups whose views all stand inside the
-    surface have none."""
+    surface have none. grid: as ``next_best_views``'s (built without a centre or object radius)."""
     labels = np.asarray(groups, dtype=np.int64).reshape(-1)
     poses = np.asarray(candidates, dtype=np.float64).reshape(-1, 4, 4)
     if len(labels) != len(poses):
@@ -381,7 +388,7 @@ def best_view_of_each(
     plan = _Plan.build(
         snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m, camera=camera,
         observation_variance=observation_variance, workspace=None, current_pose=current_pose, taken_poses=None,
-        objective="information", travel_per_m=travel_per_m, rays=rays, candidates=poses, seed=0,
+        objective="information", travel_per_m=travel_per_m, rays=rays, candidates=poses, seed=0, grid=grid,
     )  # fmt: skip
     first = plan.score(np.arange(len(plan.poses)))
     best: dict[int, tuple[float, int]] = {}
@@ -398,7 +405,7 @@ class _Plan:
 
     poses: FloatArray  # (N, 4, 4) the candidates that do not stand inside the surface
     kept: NDArray[np.bool_]  # which of the candidates given (or generated) those are
-    grid: _Grid
+    grid: OccupancyGrid
     arguments: tuple[Any, ...]  # the grid and camera arguments of _cast, after the pose
     coarse_rays: tuple[FloatArray, FloatArray]  # directions and footprints of COARSE_RAYS fewer rays each way
     taken: NDArray[np.bool_]  # (N,) the candidates near a view taken: no frontier gain
@@ -423,14 +430,18 @@ class _Plan:
         rays: tuple[int, int],
         candidates: FloatArray | None,
         seed: int,
+        grid: OccupancyGrid | None,
     ) -> _Plan:
         if objective not in OBJECTIVES:
             raise ValueError(f"unknown objective {objective!r}; known: {', '.join(OBJECTIVES)}")
         if not (math.isfinite(travel_per_m) and travel_per_m >= 0):
             raise ValueError(f"travel_per_m must be finite and >= 0, got {travel_per_m}")
         workspace = Workspace() if workspace is None else workspace
-        grid = occupancy_grid(snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m,
-                              center=workspace.center, object_radius_m=workspace.object_radius_m)  # fmt: skip
+        if grid is None:
+            grid = occupancy_grid(snapshot, seen_empty_keys=seen_empty_keys, seen_voxel_m=seen_voxel_m,
+                                  center=workspace.center, object_radius_m=workspace.object_radius_m)  # fmt: skip
+        elif not isinstance(grid, OccupancyGrid):
+            raise ValueError(f"grid must be an OccupancyGrid (fusion.next_views.occupancy_grid), got {type(grid)}")
         if candidates is None:
             poses = candidate_poses(workspace=workspace, camera=camera, center=grid.center,
                                     object_radius_m=grid.radius, seed=seed)  # fmt: skip
@@ -520,7 +531,7 @@ def _near_taken(poses: FloatArray, taken_poses: ArrayLike | None) -> NDArray[np.
     return near
 
 
-def _inside_surface(grid: _Grid, positions: FloatArray) -> NDArray[np.bool_]:
+def _inside_surface(grid: OccupancyGrid, positions: FloatArray) -> NDArray[np.bool_]:
     """(N,) whether each position (N, 3) lies in a surface voxel of the grid."""
     index = np.floor((positions - grid.origin) / grid.voxel).astype(np.int64)
     inside = np.all((index >= 0) & (index < np.array(grid.state.shape)), axis=1)

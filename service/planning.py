@@ -16,10 +16,12 @@ from fusion.next_views import (
     Camera,
     NextView,
     ObservationVariance,
+    OccupancyGrid,
     Workspace,
     best_view_of_each,
     look_at,
     next_best_views,
+    occupancy_grid,
 )
 from service.pipeline import CameraView, ScanSession
 
@@ -69,10 +71,12 @@ def plan_next_views(
     k: int,
     options: dict[str, Any],
     objective: Literal["information", "unobserved"] = "information",
+    grid: OccupancyGrid | None = None,
 ) -> list[NextView]:
     """The ``k`` best next views of ``scan`` (its cloud as ``snapshot``, or its ``FusedCloud.surface``), best first,
-    the views it has taken already expected to reveal nothing new. ``options``: the fields of ``PlannerSettings``.
-    Raises NoViewYet before a posed depth frame was fused, ValueError for bad options."""
+    the views it has taken already expected to reveal nothing new. ``options``: the fields of ``PlannerSettings``;
+    grid: ``shared_grid``'s for this snapshot (None: built here). Raises NoViewYet before a posed depth frame was
+    fused, ValueError for bad options."""
     view = scan.camera
     if view is None or scan.seen is None or scan.missed is None or len(snapshot) == 0:
         raise NoViewYet("no depth frame has been fused yet: the next views are planned for its camera")
@@ -88,6 +92,22 @@ def plan_next_views(
         k=k,
         objective=objective,
         travel_per_m=float(options.get("travel_per_m", 0.25)),
+        grid=grid,
+    )
+
+
+def shared_grid(
+    scan: ScanSession, snapshot: CloudSnapshot | SurfaceView, options: dict[str, Any]
+) -> OccupancyGrid | None:
+    """The occupancy grid that ``plan_next_views`` and ``region_views`` would each build for this snapshot, built
+    once for both (a live cycle asks for both); None when there is nothing to plan for yet, or when the workspace
+    sets a centre or an object radius (the regions' views are planned without them, so their grids differ)."""
+    if scan.camera is None or scan.seen is None or scan.missed is None or len(snapshot) == 0:
+        return None
+    if options.get("center") is not None or options.get("object_radius_m") is not None:
+        return None
+    return occupancy_grid(
+        snapshot, seen_empty_keys=[scan.seen.slots(), scan.missed.slots()], seen_voxel_m=scan.seen.voxel_size
     )
 
 
@@ -96,11 +116,11 @@ REGION_VIEW_TILT_DEG = 30.0  # candidate views of a region: along its normal and
 
 
 def region_views(scan: ScanSession, snapshot: CloudSnapshot, regions: list[Region], *, options: dict[str, Any],
-                 standoff_m: float) -> list[Region]:  # fmt: skip
+                 standoff_m: float, grid: OccupancyGrid | None = None) -> list[Region]:  # fmt: skip
     """``regions`` with the suggested views of the first ``REGION_VIEWS`` chosen by the planner: of the views
     ``standoff_m`` (within the sensor's range) from each region's centroid, along its normal or tilted
     ``REGION_VIEW_TILT_DEG`` from it, looking at the centroid, the one expected to bring the most (the region's own
-    heuristic view is among them). Unchanged before a depth frame was fused."""
+    heuristic view is among them). Unchanged before a depth frame was fused. grid: ``shared_grid``'s."""
     view = scan.camera
     if view is None or scan.seen is None or scan.missed is None or not regions or len(snapshot) == 0:
         return regions
@@ -123,7 +143,7 @@ def region_views(scan: ScanSession, snapshot: CloudSnapshot, regions: list[Regio
             seen_voxel_m=scan.seen.voxel_size, camera=camera,
             observation_variance=observation_variance(view.noise, focal_px=float(view.K[0, 0])),
             candidates=np.asarray(poses), groups=groups, current_pose=view.pose,
-            travel_per_m=float(options.get("travel_per_m", 0.25)),
+            travel_per_m=float(options.get("travel_per_m", 0.25)), grid=grid,
         )  # fmt: skip
     except ValueError:  # e.g. every candidate inside the surface: keep the heuristic views
         return regions

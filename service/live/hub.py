@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from fusion import Region
+from fusion import CloudSnapshot, Region
+from fusion.next_views import OccupancyGrid
 from service.live.protocol import ENDED_STATES, HubState, LiveOptions, LiveView
 from service.planning import NoViewYet, view_to_dict
 from service.sessions import Session
@@ -210,12 +211,14 @@ class LiveHub:
             self._regions_stale = False
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
-        try:
-            regions = tuple(self.session.regions())
+        try:  # one snapshot and one occupancy grid for the regions' views and the best next view
+            snapshot = self.session.snapshot()
+            grid = self.session.planning_grid(snapshot)
+            regions = tuple(self.session.regions(snapshot=snapshot, grid=grid))
         except Exception:
             logger.exception("session %s: live regions failed", self.session.id)
             return
-        best = self._best_next_view()
+        best = self._best_next_view(snapshot, grid)
         with self._lock:
             self._regions = regions
             self._regions_frames = frames
@@ -225,9 +228,9 @@ class LiveHub:
                 self._best_view_version += 1
         self._notify()
 
-    def _best_next_view(self) -> dict[str, Any] | None:
+    def _best_next_view(self, snapshot: CloudSnapshot, grid: OccupancyGrid | None) -> dict[str, Any] | None:
         try:
-            views = self.session.next_views(1)
+            views = self.session.next_views(1, snapshot=snapshot, grid=grid)
         except NoViewYet:
             return None
         except Exception:  # a failing plan must not end the live view

@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from fusion import CloudSnapshot, Region, RegionState, update_regions
-from fusion.next_views import NextView
+from fusion.next_views import NextView, OccupancyGrid
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
 from service.pipeline import ScanSession
-from service.planning import plan_next_views, region_views
+from service.planning import plan_next_views, region_views, shared_grid
 from service.sessions.limits import (
     QuotaExceeded,
     SessionLimits,
@@ -405,22 +405,36 @@ class Session:
         mean, coverage, _cells, stale = cloud.confidence_summary(threshold)
         return mean, coverage, stale
 
-    def regions(self) -> list[Region]:
+    def regions(self, *, snapshot: CloudSnapshot | None = None, grid: OccupancyGrid | None = None) -> list[Region]:
         """Current low-confidence regions; ids persist across calls while a region persists. Each call relabels only
         the cubes of the grid along which regions are cut where the cloud changed since the last
-        (``fusion.update_regions``)."""
-        snapshot = self.snapshot()
+        (``fusion.update_regions``). snapshot, grid: this session's ``snapshot()`` and its ``planning_grid``, when
+        the caller plans next views from them too (None: taken here)."""
+        snapshot = self.snapshot() if snapshot is None else snapshot
         with self._regions_lock:
             self._region_state = update_regions(snapshot, self._region_state, **self.region_options)
             found = list(self._region_state.regions)
             standoff = float(self.region_options.get("standoff_m", 0.5))
-            self._regions = region_views(self.scan, snapshot, found, options=self.planner_options, standoff_m=standoff)
+            self._regions = region_views(
+                self.scan, snapshot, found, options=self.planner_options, standoff_m=standoff, grid=grid
+            )
             return list(self._regions)
 
-    def next_views(self, k: int) -> list[NextView]:
-        """The ``k`` best next views, best first (``service.planning``); NoViewYet before a depth frame was fused."""
-        surface = self.scan.cloud.surface(refresh=not self._more_coming())  # what snapshot() holds, and no more
-        return plan_next_views(self.scan, surface, k=k, options=self.planner_options)
+    def next_views(
+        self, k: int, *, snapshot: CloudSnapshot | None = None, grid: OccupancyGrid | None = None
+    ) -> list[NextView]:
+        """The ``k`` best next views, best first (``service.planning``); NoViewYet before a depth frame was fused.
+        snapshot, grid: as ``regions``' (None: the cloud's ``surface``, which holds what ``snapshot()`` holds)."""
+        cloud = snapshot if snapshot is not None else self.scan.cloud.surface(refresh=not self._more_coming())
+        return plan_next_views(self.scan, cloud, k=k, options=self.planner_options, grid=grid)
+
+    def planning_grid(self, snapshot: CloudSnapshot) -> OccupancyGrid | None:
+        """The occupancy grid that ``regions`` and ``next_views`` plan on, built once for both (``service.planning.
+        shared_grid``); None when they would build different ones or none can be built (they then say why)."""
+        try:
+            return shared_grid(self.scan, snapshot, self.planner_options)
+        except ValueError:
+            return None
 
     def status(self) -> dict[str, Any]:
         summary = self.scan.summary

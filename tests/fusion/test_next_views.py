@@ -17,6 +17,7 @@ from fusion.next_views import (
     Camera,
     NextView,
     Workspace,
+    best_view_of_each,
     candidate_poses,
     look_at,
     look_at_many,
@@ -248,6 +249,27 @@ def test_the_shortlist_keeps_the_views_casting_every_candidate_finds(
     assert sum(v.gain for v in shortlisted) >= 0.9 * sum(v.gain for v in every)
     with pytest.raises(ValueError, match="shortlist"):
         plan(scan, camera, workspace=workspace, shortlist=0)
+
+
+def test_a_grid_built_once_plans_as_the_grid_each_query_builds(half_seen_sphere: tuple[Scan, SimulatedCamera]) -> None:
+    scan, camera = half_seen_sphere
+    snapshot = scan.cloud.snapshot()
+    keys = np.concatenate([scan.seen.keys(), scan.missed.keys()])
+    grid = occupancy_grid(snapshot, seen_empty_keys=keys, seen_voxel_m=scan.seen.voxel_size)
+    state, variance = grid.state.copy(), grid.variance.copy()
+    own, shared = plan(scan, camera, k=3), plan(scan, camera, k=3, grid=grid)
+    assert [(v.pose.tobytes(), v.gain, v.components) for v in shared] == [
+        (v.pose.tobytes(), v.gain, v.components) for v in own
+    ]
+    np.testing.assert_array_equal(grid.state, state)  # planning took views on copies: the grid serves again
+    np.testing.assert_array_equal(grid.variance, variance)
+    poses = np.stack([look_at([-0.6, 0.0, 0.1], [0, 0, 0]), look_at([0.0, -0.6, 0.1], [0, 0, 0])])
+    options = dict(seen_empty_keys=keys, seen_voxel_m=scan.seen.voxel_size, camera=planner_camera(camera),
+                   observation_variance=constant_variance(1e-6), candidates=poses, groups=[0, 1])  # fmt: skip
+    alone, together = best_view_of_each(snapshot, **options), best_view_of_each(snapshot, grid=grid, **options)
+    assert {g: v.gain for g, v in together.items()} == {g: v.gain for g, v in alone.items()}
+    with pytest.raises(ValueError, match="grid"):
+        plan(scan, camera, grid=grid.state)
 
 
 def test_look_at_gives_rotations_towards_the_target_with_the_image_up_along_up() -> None:
