@@ -263,7 +263,9 @@ class RegionState:
     regions: tuple[Region, ...]
     relabelled_cells: int
     cells: int
-    _snapshot: CloudSnapshot | None = field(repr=False)
+    _keys: NDArray[np.int64] = field(repr=False)  # the snapshot's cell keys (read-only, shared with it)
+    _fingerprints: NDArray[np.uint64] = field(repr=False)  # (N,) a hash of what each cell's kinds read
+    _voxel_size: float = field(repr=False)
     _params: _Parameters | None = field(repr=False)
     _pieces: dict[int, _Piece] = field(repr=False)
     _tile_pieces: dict[int, tuple[int, ...]] = field(repr=False)
@@ -285,27 +287,25 @@ def _query(snapshot: CloudSnapshot, state: RegionState | None, params: _Paramete
     if n:
         _check_key_layout(keys)
     edge = 0 if params.tile is None else max(1, int(np.floor(params.tile / h + 1e-9)))  # cube edge, cells
-    previous = state._snapshot if state is not None else None
+    fingerprints = _fingerprints(*_bits(snapshot))
+    before = state._keys if state is not None else None
     reuse = (
         state is not None
-        and previous is not None
+        and before is not None
         and state._params == params
-        and float(previous.voxel_size) == h
-        and len(previous) <= n
-        and np.array_equal(previous.keys, keys[: len(previous)])
+        and state._voxel_size == h
+        and len(before) <= n
+        and np.array_equal(before, keys[: len(before)])
     )
     known = state._cubes if reuse and state is not None else _NO_CUBES
     tile_of, tile_keys, border, table = _tile_layout(keys, edge, *known)
-    if reuse and state is not None and previous is not None:
-        dirty = _dirty_tiles(
-            len(previous), tile_of, border, len(tile_keys), tile_keys, table,
-            *_inputs(previous), *_inputs(snapshot),
-        )  # fmt: skip
+    if reuse and state is not None and before is not None:
+        dirty = _dirty_tiles(state._fingerprints, fingerprints, tile_of, border, len(tile_keys), tile_keys, table)
         if not dirty.any():  # nothing changed (then no cell was added either): the same regions
-            return replace(state, relabelled_cells=0, _snapshot=snapshot)
+            return replace(state, relabelled_cells=0)
         pieces, tile_pieces, columns = dict(state._pieces), dict(state._tile_pieces), state._columns
         piece_of = np.full((2, n), -1, np.int32)
-        piece_of[:, : len(previous)] = state._piece_of
+        piece_of[:, : len(before)] = state._piece_of
         next_piece, joined_before = state._next_piece, state._joined
     else:
         dirty = np.ones(len(tile_keys), np.bool_)
@@ -349,7 +349,9 @@ def _query(snapshot: CloudSnapshot, state: RegionState | None, params: _Paramete
         regions=tuple(regions),
         relabelled_cells=relabelled,
         cells=n,
-        _snapshot=snapshot,
+        _keys=keys,
+        _fingerprints=fingerprints,
+        _voxel_size=h,
         _params=params,
         _pieces=pieces,
         _tile_pieces=tile_pieces,
@@ -373,6 +375,15 @@ def _inputs(snapshot: CloudSnapshot) -> tuple[NDArray[Any], ...]:
         np.ascontiguousarray(snapshot.variation),
         np.ascontiguousarray(snapshot.fidelity),
     )
+
+
+def _bits(snapshot: CloudSnapshot) -> tuple[NDArray[Any], ...]:
+    """``_inputs`` as their bit patterns, for ``_fingerprints``."""
+    count, positions, normals, variation, fidelity = _inputs(snapshot)
+    return (
+        count.view(np.uint32), positions.view(np.uint64), normals.view(np.uint32), variation.view(np.uint32),
+        fidelity.view(np.uint64),
+    )  # fmt: skip
 
 
 def _label_pieces(
@@ -789,42 +800,56 @@ def _near_dirty(bits: int, tile_key: np.int64, dirty: NDArray[np.bool_], table: 
 
 
 @njit(cache=True, inline="always")
-def _differs(a: float, b: float) -> bool:
-    return a != b and not (a != a and b != b)  # NaN equals NaN here: an unchanged cell without statistics
+def _mix(h: np.uint64, value: np.uint64) -> np.uint64:
+    """splitmix64's finaliser of h ^ value."""
+    z = h ^ value
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True, nogil=True)
+def _fingerprints(
+    count: NDArray[np.uint32],
+    positions: NDArray[np.uint64],
+    normals: NDArray[np.uint32],
+    variation: NDArray[np.uint32],
+    fidelity: NDArray[np.uint64],
+) -> NDArray[np.uint64]:
+    """(N,) a 64-bit hash of the bits of what a cell's kinds and its region's statistics read (``_inputs``): two
+    snapshots' cells with equal fingerprints are taken as unchanged. Each step is a bijection of the hash so far,
+    so a change of one value always changes it; changes of several collide with odds of about 2^-64. A state keeps
+    these (8 bytes a cell) instead of the snapshot (~180)."""
+    n = count.shape[0]
+    out = np.empty(n, np.uint64)
+    prime = np.uint64(0x100000001B3)  # FNV-1a's, over 64-bit words, then one splitmix64 finaliser
+    for i in range(n):
+        h = (np.uint64(0xCBF29CE484222325) ^ np.uint64(count[i])) * prime
+        for a in range(3):
+            h = (h ^ positions[i, a]) * prime
+            h = (h ^ np.uint64(normals[i, a])) * prime
+        h = (h ^ np.uint64(variation[i])) * prime
+        out[i] = _mix(h, fidelity[i])
+    return out
 
 
 @njit(cache=True, nogil=True)
 def _dirty_tiles(
-    n_before: int,
+    before: NDArray[np.uint64],
+    now: NDArray[np.uint64],
     tile_of: NDArray[np.int32],
     border: NDArray[np.uint8],
     n_tiles: int,
     tile_keys: NDArray[np.int64],
     table: NDArray[np.int64],
-    count0: NDArray[np.int32],
-    positions0: NDArray[np.float64],
-    normals0: NDArray[np.float32],
-    variation0: NDArray[np.float32],
-    fidelity0: NDArray[np.float64],
-    count: NDArray[np.int32],
-    positions: NDArray[np.float64],
-    normals: NDArray[np.float32],
-    variation: NDArray[np.float32],
-    fidelity: NDArray[np.float64],
 ) -> NDArray[np.bool_]:
-    """(T,) the cubes to relabel: those holding a cell added since the earlier snapshot (index >= n_before) or
-    changed in what ``_inputs`` lists (arrays ...0: the earlier snapshot's), and the cubes within one voxel of such
-    a cell (its neighbours' kinds read it)."""
+    """(T,) the cubes to relabel: those holding a cell added since the earlier snapshot (index >= len(before)) or
+    changed (its ``_fingerprints`` differ: ``before``, ``now``), and the cubes within one voxel of such a cell (its
+    neighbours' kinds read it)."""
     dirty = np.zeros(n_tiles, np.bool_)
-    for i in range(tile_of.shape[0]):
-        if i < n_before:
-            changed = count0[i] != count[i] or _differs(variation0[i], variation[i])
-            changed = changed or _differs(fidelity0[i], fidelity[i])
-            for a in range(3):
-                changed = changed or _differs(positions0[i, a], positions[i, a])
-                changed = changed or _differs(normals0[i, a], normals[i, a])
-            if not changed:
-                continue
+    for i in range(now.shape[0]):
+        if i < before.shape[0] and before[i] == now[i]:
+            continue
         dirty[tile_of[i]] = True
         if border[i]:
             for ox in range(-1, 2):

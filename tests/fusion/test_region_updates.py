@@ -67,18 +67,18 @@ def test_updated_regions_are_a_fresh_querys_after_every_frame_of_a_recording(rec
     cloud = FusedCloud(VOXEL)
     state: RegionState | None = None
     previous: list[Region] = []
+    before: CloudSnapshot | None = None
     for k, points in enumerate(recording_points):
         cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint)
         for refresh in (False, True):  # a live read (the cells as of the last refresh), then a full one
             snapshot = cloud.snapshot(refresh=refresh)
-            before = state
             state = update_regions(snapshot, state)
             fresh = low_confidence_regions(snapshot, previous=previous)
             assert _described(state.regions) == _described(fresh), (k, refresh)
             assert len(state.regions) > 10 or len(snapshot) == 0  # a live read before the first refresh: none
-            if before is not None and before._snapshot is not None:
-                assert state.relabelled_cells == _cells_to_relabel(before._snapshot, snapshot, 0.5)
-            previous = list(state.regions)
+            if before is not None:
+                assert state.relabelled_cells == _cells_to_relabel(before, snapshot, 0.5)
+            previous, before = list(state.regions), snapshot
     assert state is not None and state.cells == cloud.cells
 
 
