@@ -782,8 +782,10 @@ def _faces(bits: int, axis: int, offset: int) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _near_dirty(bits: int, tile_key: np.int64, dirty: NDArray[np.bool_], table: NDArray[np.int64]) -> bool:
-    """Whether a cube other than the cell's own, within one voxel of the cell, is marked in ``dirty``."""
+def _near_cubes(bits: int, tile_key: np.int64, table: NDArray[np.int64], out: NDArray[np.int64]) -> int:
+    """The numbers (``table``) of the cubes other than a cell's own within one voxel of it (the cell lies on its
+    cube's faces ``bits``, ``_tile_layout``), written to ``out`` (7,); returns how many."""
+    m = 0
     for ox in range(-1, 2):
         if not _faces(bits, 0, ox):
             continue
@@ -794,9 +796,10 @@ def _near_dirty(bits: int, tile_key: np.int64, dirty: NDArray[np.bool_], table: 
                 if (ox == 0 and oy == 0 and oz == 0) or not _faces(bits, 2, oz):
                     continue
                 j = _find(table, _shifted(tile_key, ox, oy, oz))
-                if j >= 0 and dirty[j]:
-                    return True
-    return False
+                if j >= 0:
+                    out[m] = j
+                    m += 1
+    return m
 
 
 @njit(cache=True, inline="always")
@@ -847,23 +850,14 @@ def _dirty_tiles(
     changed (its ``_fingerprints`` differ: ``before``, ``now``), and the cubes within one voxel of such a cell (its
     neighbours' kinds read it)."""
     dirty = np.zeros(n_tiles, np.bool_)
+    near = np.empty(7, np.int64)
     for i in range(now.shape[0]):
         if i < before.shape[0] and before[i] == now[i]:
             continue
         dirty[tile_of[i]] = True
         if border[i]:
-            for ox in range(-1, 2):
-                if not _faces(border[i], 0, ox):
-                    continue
-                for oy in range(-1, 2):
-                    if not _faces(border[i], 1, oy):
-                        continue
-                    for oz in range(-1, 2):
-                        if (ox == 0 and oy == 0 and oz == 0) or not _faces(border[i], 2, oz):
-                            continue
-                        j = _find(table, _shifted(tile_keys[tile_of[i]], ox, oy, oz))
-                        if j >= 0:
-                            dirty[j] = True
+            for t in range(_near_cubes(border[i], tile_keys[tile_of[i]], table, near)):
+                dirty[near[t]] = True
     return dirty
 
 
@@ -880,15 +874,19 @@ def _subset(
     n = tile_of.shape[0]
     take = np.empty(n, np.int64)
     inner = np.empty(n, np.bool_)
+    near = np.empty(7, np.int64)
     m = 0
     for i in range(n):
         t = tile_of[i]
         if dirty[t]:
             take[m], inner[m] = i, True
             m += 1
-        elif border[i] and _near_dirty(border[i], tile_keys[t], dirty, table):
-            take[m], inner[m] = i, False
-            m += 1
+        elif border[i]:
+            for k in range(_near_cubes(border[i], tile_keys[t], table, near)):
+                if dirty[near[k]]:
+                    take[m], inner[m] = i, False
+                    m += 1
+                    break
     return take[:m].copy(), inner[:m].copy()
 
 

@@ -155,6 +155,7 @@ class LiveHub:
 
     def _run(self) -> None:
         next_stats = next_regions = 0.0
+        first_regions = True
         while True:
             with self._lock:
                 if self._closed:
@@ -172,8 +173,11 @@ class LiveHub:
             if regions_due and now >= next_regions:
                 self._compute_regions()
                 # at least 3x the query's own time apart: on a large cloud (or with many sessions live) the regions
-                # take at most a quarter of a core each, never the time fusion needs
-                spent = time.monotonic() - now
+                # take at most a quarter of a core each, never the time fusion needs. Not after the first: a process's
+                # first query also loads the compiled kernels (0.7 s against 0.07-0.18 s for the next ones, measured
+                # on 3 frames of the recording), which would put off the next by seconds on a small cloud
+                spent = 0.0 if first_regions else time.monotonic() - now
+                first_regions = False
                 next_regions = time.monotonic() + max(self.regions_interval_s, 3.0 * spent)
             elif regions_due:
                 waits.append(next_regions - now)
