@@ -52,8 +52,9 @@ def view_changed(before: dict[str, Any] | None, after: dict[str, Any]) -> bool:
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
     recomputed on a thread of its own, each at most once per interval and only after new frames (the regions at
-    least three times their own query time apart). With the regions, the best next view: its version changes
-    only when the view does (moved ``BEST_VIEW_MOVE_M`` or turned ``BEST_VIEW_TURN_DEG``)."""
+    least three times their own query time apart while frames come; once none came for an interval, at once). With
+    the regions, the best next view: its version changes only when the view does (moved ``BEST_VIEW_MOVE_M`` or
+    turned ``BEST_VIEW_TURN_DEG``)."""
 
     def __init__(
         self,
@@ -85,6 +86,7 @@ class LiveHub:
         self._ended: tuple[str, str] | None = None
         self._stats_stale = True  # compute once for the first subscriber
         self._regions_stale = True
+        self._last_frame_at = time.monotonic()
         self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
 
     def start(self, first: Subscriber) -> int:
@@ -140,6 +142,7 @@ class LiveHub:
         with self._lock:
             self._frame = dict(event)
             self._frame_version += 1
+            self._last_frame_at = time.monotonic()
             if event.get("accepted", True):
                 self._stats_stale = self._regions_stale = True
             subscribers = list(self._subscribers)
@@ -162,6 +165,7 @@ class LiveHub:
                     return
                 stats_due = self._stats_stale
                 regions_due = self._regions_stale and any(s.options.regions_limit for s in self._subscribers)
+                quiet_at = self._last_frame_at + self.regions_interval_s
             now = time.monotonic()
             waits = [self.poll_s]
             if stats_due and now >= next_stats:
@@ -170,7 +174,8 @@ class LiveHub:
             elif stats_due:
                 waits.append(next_stats - now)
             now = time.monotonic()
-            if regions_due and now >= next_regions:
+            # the spacing leaves the cores to fusion: once no frame came for an interval, the regions catch up at once
+            if regions_due and (now >= next_regions or now >= quiet_at):
                 self._compute_regions()
                 # at least 3x the query's own time apart: on a large cloud (or with many sessions live) the regions
                 # take at most a quarter of a core each, never the time fusion needs. Not after the first: a process's
@@ -180,7 +185,7 @@ class LiveHub:
                 first_regions = False
                 next_regions = time.monotonic() + max(self.regions_interval_s, 3.0 * spent)
             elif regions_due:
-                waits.append(next_regions - now)
+                waits.append(min(next_regions, quiet_at) - now)
             self._check_end()
             self._wake.wait(max(0.0, min(waits)))
             self._wake.clear()
