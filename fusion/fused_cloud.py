@@ -604,9 +604,11 @@ class FusedCloud:
         """The cells' positions, normals and noise covariances as ``snapshot(refresh=refresh)`` would give them,
         without the rest (no local covariances, no statistics but the normals: 18 ms on 1 M cells, a snapshot 191 ms;
         docs/BENCHMARKS.md, "Next views")."""
+        if refresh:  # on a copy first: fusion goes on while the kernel runs
+            self.refresh()
         with self._refresh_lock if refresh else contextlib.nullcontext(), self._lock:
             if refresh:
-                self._refresh_locked()
+                self._refresh_locked()  # what was fused meanwhile (usually nothing)
             n = self._n if refresh else self._new_from
             # computed in one pass under the lock: cheaper than copying the moments out first
             positions, normals, covariance6 = _cells.surface_arrays(
@@ -619,14 +621,18 @@ class FusedCloud:
     def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.
 
-        refresh: bring the statistics up to date first (the cost of the cells touched since the last refresh).
-        With False (cheap: what a live view reads while frames keep coming), the statistics are those of the last
-        refresh, ``stale_frames`` frames ago, and the snapshot holds only the cells that existed then (with their
-        current positions, weights and counts): cells created since have no statistics yet.
+        refresh: bring the statistics up to date first (the cost of the cells touched since the last refresh), on a
+        copy of the moments as ``refresh()`` does, so that integration goes on meanwhile; only what was fused during
+        it is refreshed under the lock. With False (cheap: what a live view reads while frames keep coming), the
+        statistics are those of the last refresh, ``stale_frames`` frames ago, and the snapshot holds only the cells
+        that existed then (with their current positions, weights and counts): cells created since have no
+        statistics yet.
         """
+        if refresh:  # on a copy first: fusion goes on while the kernel runs
+            self.refresh()
         with self._refresh_lock if refresh else contextlib.nullcontext(), self._lock:
             if refresh:
-                self._refresh_locked()
+                self._refresh_locked()  # what was fused meanwhile (usually nothing)
             n = self._n if refresh else self._new_from
             w = self._w[:n].copy()
             s1 = self._s1[:n].copy()

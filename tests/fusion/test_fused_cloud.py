@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -264,3 +265,30 @@ def test_the_surface_a_planner_reads_is_the_snapshots(kitchen_frames: list) -> N
     key = tuple(np.asarray(snapshot.voxels[0]))
     inside = np.all(cells == key, axis=1)
     np.testing.assert_allclose(surface.positions[0], points[inside].mean(axis=0), atol=1e-9)
+
+
+def test_a_refreshing_snapshot_lets_integration_go_on_and_is_exact(kitchen_frames: list) -> None:
+    """snapshot() refreshes on a copy first: a frame integrated while that refresh runs is in the snapshot, with
+    statistics equal to those of a cloud that fused the same frames and was refreshed from scratch."""
+    *first, last = kitchen_frames
+    cloud, reference = FusedCloud(0.01), FusedCloud(0.01)
+    for p in kitchen_frames:
+        reference.integrate(p.points, p.covariances, viewpoint=p.viewpoint)
+    for p in first:
+        cloud.integrate(p.points, p.covariances, viewpoint=p.viewpoint)
+    taken: list[CloudSnapshot] = []
+    reader = threading.Thread(target=lambda: taken.append(cloud.snapshot()))
+    reader.start()
+    deadline = time.monotonic() + 30
+    while not cloud._refresh_lock.locked():  # the reader's refresh has begun
+        if time.monotonic() > deadline or not reader.is_alive():
+            pytest.fail("the snapshot's refresh never began")
+    cloud.integrate(last.points, last.covariances, viewpoint=last.viewpoint)  # would wait out the refresh before
+    reader.join()
+    [snap] = taken
+    truth = reference.snapshot()
+    assert snap.frames == len(kitchen_frames)  # the frame integrated during the refresh is in it
+    assert np.array_equal(snap.keys, truth.keys)
+    np.testing.assert_allclose(snap.variation, truth.variation, rtol=0, atol=1e-5)
+    alignment = np.abs(np.sum(snap.normals * truth.normals, axis=1))  # a normal's side follows the refresh history
+    assert alignment.min() > 1 - 1e-4
