@@ -167,9 +167,9 @@ class ServerSettings(BaseModel):
     max_shed_stride: int = Field(
         4,
         ge=1,
-        description="when fusion falls behind (a quarter of queue_size frames waiting), pushed frames are fused at "
-        "twice, then (half the queue) four times the session's pixel stride, up to this one, before any is refused "
-        "(1: never); each frame's stride is journaled",
+        description="when fusion falls behind (a frame waiting), pushed frames are fused at twice, then (a quarter of "
+        "queue_size waiting) four times the session's pixel stride, up to this one, before any is refused (1: never); "
+        "each frame's stride is journaled",
     )
     min_voxel_size_m: float = Field(
         0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"

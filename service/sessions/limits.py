@@ -44,9 +44,11 @@ class SessionLimits:
 
 def shed_stride(waiting: int, queue_size: int, *, base: int, most: int) -> int:
     """The pixel stride a pushed frame is fused at while ``waiting`` frames (of at most ``queue_size``) wait for
-    fusion: the session's ``base`` stride while fusion keeps up, twice it from a quarter of the queue on, four
-    times from half of it on (a 4x stride is ~1/16 of the work), never more than ``most`` (nor less than base)."""
-    factor = 1 if 4 * waiting < queue_size else 2 if 2 * waiting < queue_size else 4
+    fusion: the session's ``base`` stride while none waits, twice it while fewer than a quarter of the queue wait,
+    four times from a quarter on (a 4x stride is ~1/16 of the work), never more than ``most`` (nor less than base).
+    A frame waits for those ahead of it: at 30 frames/s, a queue that fills before the stride coarsens costs its
+    depth times 33 ms of latency (a frame at stride 1 takes ~60 ms on 640x480 at 1 cm, at stride 4 ~6 ms)."""
+    factor = 1 if waiting == 0 else 2 if 4 * waiting < queue_size else 4
     return max(base, min(base * factor, most))
 
 

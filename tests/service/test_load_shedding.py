@@ -23,8 +23,9 @@ pytestmark = pytest.mark.timeout(300)
 
 def test_the_stride_coarsens_with_the_frames_waiting() -> None:
     strides = [shed_stride(waiting, 8, base=1, most=4) for waiting in range(8)]
-    assert strides == [1, 1, 2, 2, 4, 4, 4, 4]
-    assert [shed_stride(waiting, 8, base=2, most=4) for waiting in (0, 2, 4)] == [2, 4, 4]
+    assert strides == [1, 2, 4, 4, 4, 4, 4, 4]
+    assert [shed_stride(waiting, 8, base=2, most=4) for waiting in (0, 1, 2)] == [2, 4, 4]
+    assert [shed_stride(waiting, 16, base=1, most=4) for waiting in (0, 1, 3, 4)] == [1, 2, 2, 4]
     assert [shed_stride(waiting, 8, base=1, most=1) for waiting in (0, 7)] == [1, 1]  # shedding off
     assert shed_stride(7, 8, base=3, most=2) == 3  # never finer than the session's own stride
     with pytest.raises(ValueError, match="max_shed_stride"):
@@ -55,14 +56,14 @@ def test_a_session_behind_sheds_resolution_journals_it_and_restores_the_same_clo
         with pytest.raises(SessionBusy):  # 8 waiting: only now is a frame refused
             session.push(frames[0])
     _wait_until(lambda: session.status()["frames_integrated"] == len(frames))
-    expected = {0: 1, **dict(zip(range(1, 9), [1, 1, 2, 2, 4, 4, 4, 4], strict=True))}
+    expected = {0: 1, **dict(zip(range(1, 9), [1, 2, 4, 4, 4, 4, 4, 4], strict=True))}
     by_seq = {int(f.seq): k for k, f in enumerate(frames)}
     assert {by_seq[seq]: stride for seq, stride in fused.items()} == expected
     status = session.status()
-    assert status["strides"] == {"1": 3, "2": 2, "4": 4} and status["stride"] == 4
+    assert status["strides"] == {"1": 2, "2": 1, "4": 6} and status["stride"] == 4
 
     records = [json.loads(line) for line in (data / "sessions" / session.id / "frames.jsonl").read_text().splitlines()]
-    assert [r.get("stride") for r in records] == [None, None, None, 2, 2, 4, 4, 4, 4]
+    assert [r.get("stride") for r in records] == [None, None, 2, 4, 4, 4, 4, 4, 4]
 
     # the reference: the raw frames fused at the strides the live session used, in one ScanSession
     reference = ScanSession(voxel_size=0.01)
@@ -74,7 +75,7 @@ def test_a_session_behind_sheds_resolution_journals_it_and_restores_the_same_clo
 
     [restored] = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=data).restore()
     _wait_until(lambda: restored.status()["frames_integrated"] == len(frames))
-    assert restored.status()["strides"] == {"1": 3, "2": 2, "4": 4}
+    assert restored.status()["strides"] == {"1": 2, "2": 1, "4": 6}
     again = restored.snapshot()
     assert np.array_equal(again.keys, truth.keys)
     np.testing.assert_allclose(again.fidelity, truth.fidelity, rtol=1e-9)
