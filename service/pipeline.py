@@ -23,6 +23,7 @@ import dataclasses
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -61,9 +62,24 @@ logger = logging.getLogger("scanfuse.pipeline")
 # live refreshes running at once in this process, over all sessions: each uses the cores it can and copies the cells'
 # moments (~150 bytes a cell), so more at once would take the cores fusion needs and add their copies' memory
 LIVE_REFRESH_SLOTS = threading.BoundedSemaphore(max(1, (os.cpu_count() or 2) // 2))
+# a live refresh runs at this niceness (its thread, and the compiled kernel's threads it starts): it takes the cores
+# fusion and the server leave idle, so that frames keep their latency while the statistics catch up (docs/BENCHMARKS.md,
+# "Live at sensor rate")
+LIVE_REFRESH_NICENESS = 10
 GYRO_MAX_GAP_S = 0.05  # gyroscope samples further apart (or from the frames) are not trusted as the prior
 GYRO_KEEP_S = 1.0
 MAX_PRIOR_FRACTION = 3.0  # the motion prior extrapolates at most 3 intervals (a gap beyond: slower, not farther)
+
+
+def lower_thread_priority(niceness: int) -> None:
+    """Run the calling thread, and the threads it starts from now on, at ``niceness`` (Linux: per thread; elsewhere
+    or when refused, nothing changes). A thread runs for one job: it cannot be given its priority back unprivileged."""
+    if not hasattr(os, "setpriority") or sys.platform != "linux":
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+    except OSError:
+        logger.debug("could not lower this thread's priority", exc_info=True)
 
 
 @dataclass(frozen=True)
@@ -230,6 +246,7 @@ class ScanSession:
     def _refresh_live(self, min_change: float) -> None:
         start = time.perf_counter()
         try:
+            lower_thread_priority(LIVE_REFRESH_NICENESS)
             self.cloud.refresh(min_change=min_change)
         except Exception:  # a failed refresh leaves the last statistics; the next one (or the final) tries again
             logger.exception("a live refresh of the statistics failed")

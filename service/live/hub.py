@@ -52,9 +52,10 @@ def view_changed(before: dict[str, Any] | None, after: dict[str, Any]) -> bool:
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
     recomputed on a thread of its own, each at most once per interval and only after new frames (the regions at
-    least three times their own query time apart while frames come; once none came for an interval, at once). With
-    the regions, the best next view: its version changes only when the view does (moved ``BEST_VIEW_MOVE_M`` or
-    turned ``BEST_VIEW_TURN_DEG``)."""
+    least three times their own query time apart while frames come; once none came for an interval, at once). While
+    frames came within that interval, both are read as of the session's last live refresh (``Session.snapshot(live=
+    True)``), and computed once more, up to date, once they stop. With the regions, the best next view: its version
+    changes only when the view does (moved ``BEST_VIEW_MOVE_M`` or turned ``BEST_VIEW_TURN_DEG``)."""
 
     def __init__(
         self,
@@ -86,7 +87,7 @@ class LiveHub:
         self._ended: tuple[str, str] | None = None
         self._stats_stale = True  # compute once for the first subscriber
         self._regions_stale = True
-        self._last_frame_at = time.monotonic()
+        self._last_frame_at = -math.inf
         self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
 
     def start(self, first: Subscriber) -> int:
@@ -167,16 +168,19 @@ class LiveHub:
                 regions_due = self._regions_stale and any(s.options.regions_limit for s in self._subscribers)
                 quiet_at = self._last_frame_at + self.regions_interval_s
             now = time.monotonic()
+            # while frames came within the interval, read the statistics as of the live refresh: bringing them up to
+            # date would take the cores fusion needs (a full refresh) at every gap between two frames
+            live = now < quiet_at and self.session.state not in ENDED_STATES
             waits = [self.poll_s]
             if stats_due and now >= next_stats:
-                self._compute_stats()
+                self._compute_stats(live)
                 next_stats = time.monotonic() + self.stats_interval_s
             elif stats_due:
                 waits.append(next_stats - now)
             now = time.monotonic()
             # the spacing leaves the cores to fusion: once no frame came for an interval, the regions catch up at once
             if regions_due and (now >= next_regions or now >= quiet_at):
-                self._compute_regions()
+                self._compute_regions(live)
                 # at least 3x the query's own time apart: on a large cloud (or with many sessions live) the regions
                 # take at most a quarter of a core each, never the time fusion needs. Not after the first: a process's
                 # first query also loads the compiled kernels (0.7 s against 0.07-0.18 s for the next ones, measured
@@ -190,13 +194,14 @@ class LiveHub:
             self._wake.wait(max(0.0, min(waits)))
             self._wake.clear()
 
-    def _compute_stats(self) -> None:
+    def _compute_stats(self, live: bool) -> None:
+        """live: as of the last live refresh, and computed again once frames stop."""
         with self._lock:
-            self._stats_stale = False  # frames fused from now on make it stale again
+            self._stats_stale = live  # frames fused from now on make it stale again
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
         try:  # from the cells' statistics in place: no snapshot (while frames keep coming: as of the last refresh)
-            mean, coverage, stale = self.session.confidence_summary(self.coverage_threshold)
+            mean, coverage, stale = self.session.confidence_summary(self.coverage_threshold, live=live)
         except Exception:  # a failing read must not end the live view
             logger.exception("session %s: live statistics failed", self.session.id)
             return
@@ -215,13 +220,14 @@ class LiveHub:
             self._stats_version += 1
         self._notify()
 
-    def _compute_regions(self) -> None:
+    def _compute_regions(self, live: bool) -> None:
+        """live: from the statistics as of the last live refresh, and computed again once frames stop."""
         with self._lock:
-            self._regions_stale = False
+            self._regions_stale = live
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
         try:  # one snapshot and one occupancy grid for the regions' views and the best next view
-            snapshot = self.session.snapshot()
+            snapshot = self.session.snapshot(live=live)
             grid = self.session.planning_grid(snapshot)
             regions = tuple(self.session.regions(snapshot=snapshot, grid=grid))
         except Exception:

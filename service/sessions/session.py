@@ -8,6 +8,7 @@ routes translate these errors into status codes.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -35,6 +36,9 @@ from service.storage.records import save_session
 
 _STOP = object()
 RECONNECT_DELAY_S = 3.0
+# a push session whose last frame came less than this ago is still streaming, even with nothing queued at the moment
+# (at 30 frames/s fusion that keeps up empties the queue between frames): its live refreshes go on deferring
+PUSH_QUIET_S = 0.5
 logger = logging.getLogger("scanfuse.sessions")
 
 
@@ -102,6 +106,7 @@ class Session:
     _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames fused at it
     last_stride: int | None = field(default=None, init=False)
+    _last_push_at: float = field(default=-math.inf, init=False)  # time.monotonic() of the last frame queued
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
@@ -144,7 +149,8 @@ class Session:
             except BaseException:
                 self._release(nbytes)
                 raise
-            self._queue.put_nowait((frame, time.monotonic(), nbytes, stride))
+            self._last_push_at = time.monotonic()
+            self._queue.put_nowait((frame, self._last_push_at, nbytes, stride))
             self.frames_received += 1
             return stride
 
@@ -356,7 +362,7 @@ class Session:
             outcome = self.scan.add_frame(frame, stride=stride)
             accepted, reason = outcome.accepted, outcome.reason
             pose_sigma = (outcome.pose_sigma_m, outcome.pose_sigma_deg)
-            self.scan.start_refresh_if_due(more_coming=self._more_coming())  # on its own thread: fusion goes on
+            self.scan.start_refresh_if_due(more_coming=self.streaming())  # on its own thread: fusion goes on
         except ValueError as exc:  # a frame that cannot be fused is rejected; the session goes on
             self.scan.summary.frames += 1
             self.scan.summary.frames_rejected += 1
@@ -389,18 +395,27 @@ class Session:
         running = self.state in ("running", "reconnecting", "stopping")
         return running and (self.source.get("kind") != "push" or self.queue_depth > 0)
 
-    def snapshot(self) -> CloudSnapshot:
-        """The fused cloud. While frames keep coming, as of the last refresh of its statistics (refreshed on a
-        thread of their own at most every ``LIVE_REFRESH_S``, while fusion goes on: ``ScanSession.
-        start_refresh_if_due``); once they stop, brought up to date."""
-        return self.scan.cloud.snapshot(refresh=not self._more_coming())
+    def streaming(self) -> bool:
+        """Whether frames keep coming, counting a push session as streaming for ``PUSH_QUIET_S`` after its last
+        frame: what live views go by (a REST read goes by ``_more_coming``: nothing queued, so up to date)."""
+        if self._more_coming():
+            return True
+        pushed = self.source.get("kind") == "push" and self.state == "running"
+        return pushed and time.monotonic() - self._last_push_at < PUSH_QUIET_S
 
-    def confidence_summary(self, threshold: float) -> tuple[float | None, float | None, int]:
+    def snapshot(self, *, live: bool = False) -> CloudSnapshot:
+        """The fused cloud. While frames keep coming (or with ``live``: a live view's read while frames came
+        recently), as of the last refresh of its statistics (refreshed on a thread of their own at most every
+        ``LIVE_REFRESH_S``, while fusion goes on: ``ScanSession.start_refresh_if_due``); once they stop, brought
+        up to date."""
+        return self.scan.cloud.snapshot(refresh=not (live or self._more_coming()))
+
+    def confidence_summary(self, threshold: float, *, live: bool = False) -> tuple[float | None, float | None, int]:
         """(mean confidence, share of cells at or above ``threshold``, stale frames) of the cloud's statistics,
-        read in place (``FusedCloud.confidence_summary``): as of the last refresh while frames keep coming, else
-        brought up to date first."""
+        read in place (``FusedCloud.confidence_summary``): as of the last refresh while frames keep coming (or
+        with ``live``), else brought up to date first."""
         cloud = self.scan.cloud
-        if not self._more_coming():
+        if not (live or self._more_coming()):
             cloud.refresh()
         mean, coverage, _cells, stale = cloud.confidence_summary(threshold)
         return mean, coverage, stale

@@ -117,6 +117,10 @@ def test_one_frame_message_per_fused_frame_regions_metrics_and_end(server: str, 
         stats = [m for m in messages if m["type"] == "stats"]
         assert stats[-1]["frames_integrated"] == 5 and 0 < stats[-1]["mean_confidence"] < 1
         assert 0 <= stats[-1]["coverage"] <= 1 and stats[-1]["cells"] > 10_000
+        # once frames stopped, the statistics are told once more, up to date: what a REST read says
+        info = call("GET", f"{server}/sessions/{session}", token=ALPHA)[1]
+        assert stats[-1]["stale_frames"] == 0 and info["stale_frames"] == 0
+        assert stats[-1]["mean_confidence"] == pytest.approx(info["mean_confidence"], abs=1e-6)
         regions = [m for m in messages if m["type"] == "regions"]
         assert regions[0]["new"] and not regions[0]["resolved"]
         assert all(0 < len(m["new"]) + len(m["changed"]) + len(m["resolved"]) for m in regions)

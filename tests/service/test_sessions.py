@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import service.sessions.session
-from ingest import DepthFrame, DeviceDisconnectedError, register_source
+from ingest import DepthFrame, DeviceDisconnectedError, open_source, register_source
+from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from ingest.sources.synthetic import open_synthetic
 from service.sessions import SessionBusy, SessionClosed, SessionLimits, SessionManager, StationBusy
 
@@ -156,3 +157,53 @@ def test_pushes_racing_a_delete_are_journaled_whole_or_refused(tmp_path: Path) -
         thread.join(30)
     assert set(outcomes) <= {"accepted", "busy", "closed"}, sorted(set(outcomes))
     assert "closed" in outcomes and outcomes.count("accepted") == session.frames_received
+
+
+def _niceness(native_id: int) -> int:
+    """A thread's niceness as Linux reports it (/proc/self/task/<tid>/stat, field 19)."""
+    stat = Path(f"/proc/self/task/{native_id}/stat").read_text()
+    return int(stat.rsplit(")", 1)[1].split()[16])
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="per-thread niceness is read from Linux's /proc")
+def test_a_push_session_streams_until_its_frames_stop_and_refreshes_at_a_lower_priority(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Between two frames nothing is queued, yet the station is still streaming: the live refresh defers while
+    frames came within PUSH_QUIET_S; it runs at LIVE_REFRESH_NICENESS, and fusion's thread stays where it was."""
+    from service.pipeline import LIVE_REFRESH_NICENESS
+    from tests.utils.server import as_the_server_sees_it
+
+    monkeypatch.setattr(service.sessions.session, "PUSH_QUIET_S", 3.0)
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:12]
+    session = SessionManager(queue_size=16, region_options={}, points_options={}, data_dir=None).create(
+        station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True
+    )
+    seen: dict[str, int] = {}  # thread name -> niceness, sampled while the threads run
+
+    def sample() -> None:
+        for thread in threading.enumerate():
+            if thread.name in ("stats", f"session-{session.id}") and thread.native_id is not None:
+                try:
+                    seen[thread.name] = _niceness(thread.native_id)
+                except FileNotFoundError:  # it ended meanwhile
+                    pass
+
+    start = time.monotonic()
+    for frame in frames:
+        session.push(frame)
+    while session.scan.summary.frames < len(frames) or "stats" not in seen:
+        sample()
+        if time.monotonic() - start > 60:
+            pytest.fail(f"not fused with a live refresh seen in time: {seen}")
+    assert session.queue_depth == 0 and time.monotonic() - start < 3.0  # the test's premise: within the window
+    assert session.streaming()  # nothing queued, but the last frame came less than PUSH_QUIET_S ago
+    assert seen["stats"] == LIVE_REFRESH_NICENESS
+    assert seen[f"session-{session.id}"] == _niceness(threading.get_native_id())  # fusion's priority is untouched
+    monkeypatch.setattr(service.sessions.session, "PUSH_QUIET_S", 0.0)
+    assert not session.streaming()
+    status = session.status()  # a REST read with nothing queued is exact
+    assert status["stale_frames"] == 0 and session.scan.cloud.deferred_cells == 0
+    session.stop()
+    session.wait(30)
+    assert session.state == "stopped" and not session.streaming()
