@@ -32,6 +32,7 @@ if TYPE_CHECKING:  # the names as mypy sees them; at run time __getattr__ loads 
     from fusion.frame_fits import GridFits as GridFits
     from fusion.frame_fits import grid_fits as grid_fits
     from fusion.fused_cloud import CloudSnapshot as CloudSnapshot
+    from fusion.fused_cloud import ConfidenceEstimate as ConfidenceEstimate
     from fusion.fused_cloud import FusedCloud as FusedCloud
     from fusion.fused_cloud import IntegrationReport as IntegrationReport
     from fusion.fused_cloud import SurfaceView as SurfaceView
@@ -75,7 +76,7 @@ _HOMES: dict[str, tuple[str, ...]] = {
     "fusion.cloud_maps": ("cloud_maps", "cloud_maps_on_grid", "cloud_maps_on_plane", "snapshot_fits"),
     "fusion.comparison": ("surface_likelihood", "surface_quadrature"),
     "fusion.frame_fits": ("GridFits", "grid_fits"),
-    "fusion.fused_cloud": ("CloudSnapshot", "FusedCloud", "IntegrationReport", "SurfaceView"),
+    "fusion.fused_cloud": ("CloudSnapshot", "ConfidenceEstimate", "FusedCloud", "IntegrationReport", "SurfaceView"),
     "fusion.grids": ("SampledMaps", "grid_points", "maps_on_grid", "maps_on_plane", "plane_points"),
     "fusion.local_fits": ("LocalFits", "analyze", "estimate_spacing", "scale_space"),
     "fusion.maps": ("confidence_map", "evaluate_maps", "likelihood_map"),

@@ -509,6 +509,131 @@ def _add(row: NDArray[np.float64], sign: float, qx: float, qy: float, qz: float,
         total[j] += phi * row[3 + j]
 
 
+@njit(cache=True, inline="always")
+def _near_blocks(
+    bx: np.int64,
+    by: np.int64,
+    bz: np.int64,
+    span: int,
+    table_keys: NDArray[np.int64],
+    table_blocks: NDArray[np.int32],
+    near: NDArray[np.int64],
+    corner: NDArray[np.int64],
+) -> int:
+    """The blocks holding cells within ``span`` blocks of block (bx, by, bz): their indices into ``near``, their
+    corners (offset cell coordinates) into ``corner``; returns how many."""
+    n_near = 0
+    for a in range(-span, span + 1):
+        for e in range(-span, span + 1):
+            for c in range(-span, span + 1):
+                found = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + e) << 19) | (bz + c))
+                if found >= 0:
+                    near[n_near] = found
+                    corner[n_near, 0], corner[n_near, 1] = (bx + a) * 4, (by + e) * 4
+                    corner[n_near, 2] = (bz + c) * 4
+                    n_near += 1
+    return n_near
+
+
+@njit(cache=True, inline="always")
+def _gather_senders(
+    bx: np.int64,
+    by: np.int64,
+    bz: np.int64,
+    near: NDArray[np.int64],
+    corner: NDArray[np.int64],
+    n_near: int,
+    block_cells: NDArray[np.int32],
+    limit_cells: float,
+    deferred_row: NDArray[np.int32],
+    deferred_old: NDArray[np.float32],
+    anchor: NDArray[np.int64],
+    cell_keys: NDArray[np.int64],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    m2: NDArray[np.float32],
+    omega: NDArray[np.float32],
+    voxel: float,
+    with_noise: bool,
+    inv_s2: float,
+    rows: NDArray[np.float64],
+    segment: NDArray[np.int64],
+) -> None:
+    """The terms (``_cell_terms``; a deferred sender's as it was queued, ``_old_terms``) of the near blocks' cells
+    whose extent comes within the cutoff of block (bx, by, bz)'s extent: near block k's in rows[segment[k]:
+    segment[k + 1]]. An empty ``deferred_row``: none is deferred."""
+    m = 0
+    any_deferred = deferred_row.shape[0] > 0
+    for k in range(n_near):
+        ox, oy, oz = corner[k, 0] - bx * 4, corner[k, 1] - by * 4, corner[k, 2] - bz * 4
+        for j in range(64):
+            sender = block_cells[near[k], j]
+            if sender < 0:
+                continue
+            gx = _span_gap(ox + (j >> 4))
+            gy = _span_gap(oy + ((j >> 2) & 3))
+            gz = _span_gap(oz + (j & 3))
+            if gx * gx + gy * gy + gz * gz > limit_cells:
+                continue
+            row = deferred_row[sender] if any_deferred else -1
+            if row >= 0:
+                _old_terms(sender, deferred_old[row], anchor, cell_keys, voxel, with_noise, inv_s2, rows[m])
+            else:
+                _cell_terms(sender, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows[m])
+            m += 1
+        segment[k + 1] = m
+
+
+@njit(cache=True, inline="always")
+def _fresh_total(
+    cx: float,
+    cy: float,
+    cz: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    corner: NDArray[np.int64],
+    n_near: int,
+    segment: NDArray[np.int64],
+    rows: NDArray[np.float64],
+    limit_cells: float,
+    limit: float,
+    inv_s2: float,
+    table: NDArray[np.float64],
+    steps: float,
+    total: NDArray[np.float64],
+) -> None:
+    """total = the kernel sums about the anchor, at the cell whose centre is (cx, cy, cz) in cells (q in metres
+    from the anchor), over every gathered sender (``_gather_senders``)."""
+    total[:] = 0.0
+    for k in range(n_near):
+        gx, gy, gz = _gap(cx, corner[k, 0]), _gap(cy, corner[k, 1]), _gap(cz, corner[k, 2])
+        if gx * gx + gy * gy + gz * gz > limit_cells:
+            continue  # no mean in that block can lie within the kernel's cutoff
+        for t in range(segment[k], segment[k + 1]):
+            _add(rows[t], 1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+
+
+@njit(cache=True, inline="always")
+def _about_centre(
+    total: NDArray[np.float64], qx: float, qy: float, qz: float
+) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+    """The sums about the anchor moved to the cell's centre q (metres from the anchor): p - x_i = (p - anchor) - q."""
+    k_w = total[0]
+    return (
+        k_w,
+        total[1] - k_w * qx,
+        total[2] - k_w * qy,
+        total[3] - k_w * qz,
+        total[4] - 2.0 * qx * total[1] + k_w * qx * qx,
+        total[5] - qx * total[2] - qy * total[1] + k_w * qx * qy,
+        total[6] - qx * total[3] - qz * total[1] + k_w * qx * qz,
+        total[7] - 2.0 * qy * total[2] + k_w * qy * qy,
+        total[8] - qy * total[3] - qz * total[2] + k_w * qy * qz,
+        total[9] - 2.0 * qz * total[3] + k_w * qz * qz,
+    )
+
+
 @njit(cache=True, nogil=True, parallel=True, fastmath=True, error_model="numpy")
 def refresh_cells(
     new_from: int,
@@ -582,16 +707,7 @@ def refresh_cells(
         bx, by, bz = _block_coordinates(block_keys[index])
         near = np.full(width**3, -1, np.int64)
         corner = np.empty((width**3, 3), np.int64)
-        n_near = 0
-        for a in range(-span, span + 1):
-            for e in range(-span, span + 1):
-                for c in range(-span, span + 1):
-                    found = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + e) << 19) | (bz + c))
-                    if found >= 0:
-                        near[n_near] = found
-                        corner[n_near, 0], corner[n_near, 1] = (bx + a) * 4, (by + e) * 4
-                        corner[n_near, 2] = (bz + c) * 4
-                        n_near += 1
+        n_near = _near_blocks(bx, by, bz, span, table_keys, table_blocks, near, corner)
         total = np.empty(SUMS)
         # a block with a cell new since the last refresh: every sender's terms, gathered once per neighbour block
         any_fresh = rebuild
@@ -601,26 +717,10 @@ def refresh_cells(
         segment = np.zeros(n_near + 1, np.int64)
         rows = np.empty((64 * n_near if any_fresh else 0, _ROW))
         if any_fresh:
-            m = 0
-            for k in range(n_near):
-                # only the cells whose extent comes within the cutoff of this block's extent
-                ox, oy, oz = corner[k, 0] - bx * 4, corner[k, 1] - by * 4, corner[k, 2] - bz * 4
-                for j in range(64):
-                    sender = block_cells[near[k], j]
-                    if sender < 0:
-                        continue
-                    gx = _span_gap(ox + (j >> 4))
-                    gy = _span_gap(oy + ((j >> 2) & 3))
-                    gz = _span_gap(oz + (j & 3))
-                    if gx * gx + gy * gy + gz * gz > limit_cells:
-                        continue
-                    row = deferred_row[sender]
-                    if row >= 0:
-                        _old_terms(sender, deferred_old[row], anchor, cell_keys, voxel, with_noise, inv_s2, rows[m])
-                    else:
-                        _cell_terms(sender, anchor, cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows[m])
-                    m += 1
-                segment[k + 1] = m
+            _gather_senders(
+                bx, by, bz, near, corner, n_near, block_cells, limit_cells, deferred_row, deferred_old, anchor,
+                cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows, segment,
+            )  # fmt: skip
         for local in range(64):
             slot = block_cells[index, local]
             if slot < 0:
@@ -630,38 +730,25 @@ def refresh_cells(
             # the cell's centre, in cells from the anchor and in metres
             cx, cy, cz = ix + 0.5, iy + 0.5, iz + 0.5
             qx, qy, qz = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
-            total[:] = 0.0
-            reached = fresh
-            for k in range(n_near):
-                gx, gy, gz = _gap(cx, corner[k, 0]), _gap(cy, corner[k, 1]), _gap(cz, corner[k, 2])
-                if gx * gx + gy * gy + gz * gz > limit_cells:
-                    continue  # no mean in that block can lie within the kernel's cutoff
-                if fresh:
-                    for t in range(segment[k], segment[k + 1]):
-                        _add(rows[t], 1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+            if fresh:
+                _fresh_total(cx, cy, cz, qx, qy, qz, corner, n_near, segment, rows, limit_cells, limit, inv_s2,
+                             table, steps, total)  # fmt: skip
+            else:
+                total[:] = 0.0
+                reached = False
+                for k in range(n_near):
+                    gx, gy, gz = _gap(cx, corner[k, 0]), _gap(cy, corner[k, 1]), _gap(cz, corner[k, 2])
+                    if gx * gx + gy * gy + gz * gz > limit_cells:
+                        continue  # no mean in that block can lie within the kernel's cutoff
+                    other = near[k]
+                    for t in range(pending_starts[other], pending_starts[other + 1]):
+                        reached = True
+                        _add(now[t], 1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+                        _add(before[t], -1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
+                if not reached:
                     continue
-                other = near[k]
-                for t in range(pending_starts[other], pending_starts[other + 1]):
-                    reached = True
-                    _add(now[t], 1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
-                    _add(before[t], -1.0, qx, qy, qz, limit, inv_s2, table, steps, total)
-            if not reached:
-                continue
-            # the sums about the anchor, moved to the cell's centre: p - x_i = (p - anchor) - q
-            k_w = total[0]
+            moved = _about_centre(total, qx, qy, qz)
             s = sums[slot]
-            moved = (
-                k_w,
-                total[1] - k_w * qx,
-                total[2] - k_w * qy,
-                total[3] - k_w * qz,
-                total[4] - 2.0 * qx * total[1] + k_w * qx * qx,
-                total[5] - qx * total[2] - qy * total[1] + k_w * qx * qy,
-                total[6] - qx * total[3] - qz * total[1] + k_w * qx * qz,
-                total[7] - 2.0 * qy * total[2] + k_w * qy * qy,
-                total[8] - qy * total[3] - qz * total[2] + k_w * qy * qz,
-                total[9] - 2.0 * qz * total[3] + k_w * qz * qz,
-            )
             for j in range(SUMS):
                 s[j] = moved[j] if fresh else s[j] + moved[j]
             _statistics(slot, s, w_sum, s1, omega, inv_s2, with_noise, normals, variation)
@@ -717,14 +804,92 @@ def _statistics(
     variation: NDArray[np.float32],
 ) -> None:
     """The cell's normal and lambda_i (Sec. 3.2) from C_i; the normal keeps the side of its previous value."""
-    c0, c1, c2, c3, c4, c5, _ = _local_covariance(slot, s, w_sum, s1, omega, inv_s2, with_noise)
-    l0, l1, l2, nx, ny, nz = _smallest_eigenpair(c0, c1, c2, c3, c4, c5)
-    total = l0 + l1 + l2
+    lam, nx, ny, nz = _variation_and_normal(slot, s, w_sum, s1, omega, inv_s2, with_noise)
     ox, oy, oz = normals[slot, 0], normals[slot, 1], normals[slot, 2]
     if nx * ox + ny * oy + nz * oz < 0:
         nx, ny, nz = -nx, -ny, -nz
     normals[slot, 0], normals[slot, 1], normals[slot, 2] = nx, ny, nz
-    variation[slot] = min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0
+    variation[slot] = lam
+
+
+@njit(cache=True, inline="always")
+def _variation_and_normal(
+    slot: int,
+    s: NDArray[np.float32],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    omega: NDArray[np.float32],
+    inv_s2: float,
+    with_noise: bool,
+) -> tuple[float, float, float, float]:
+    """lambda_i = l0 / (l0 + l1 + l2) of C_i (Sec. 3.2; at most 1/3) and the unit eigenvector of l0 (either side)."""
+    c0, c1, c2, c3, c4, c5, _ = _local_covariance(slot, s, w_sum, s1, omega, inv_s2, with_noise)
+    l0, l1, l2, nx, ny, nz = _smallest_eigenpair(c0, c1, c2, c3, c4, c5)
+    total = l0 + l1 + l2
+    return (min(max(l0, 0.0) / total, 1.0 / 3.0) if total > 0 else 1.0 / 3.0), nx, ny, nz
+
+
+@njit(cache=True, nogil=True, parallel=True, fastmath=True, error_model="numpy")
+def sample_variation(
+    blocks: NDArray[np.int32],
+    table_keys: NDArray[np.int64],
+    table_blocks: NDArray[np.int32],
+    block_keys: NDArray[np.int64],
+    block_cells: NDArray[np.int32],
+    cell_keys: NDArray[np.int64],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    m2: NDArray[np.float32],
+    omega: NDArray[np.float32],
+    voxel: float,
+    sigma: float,
+    cutoff: float,
+    with_noise: bool,
+) -> NDArray[np.float32]:
+    """(B, 64) lambda_i (Sec. 3.2; of C-bar_i, Eq. 8, when with_noise) of the cells of the given blocks, from every
+    cell's moments as they are now: each cell's kernel sums are taken afresh over the cells within the cutoff, as
+    ``refresh_cells`` takes those of a cell new since the last refresh (about the block's own corner here); NaN
+    where a block has no cell. Nothing is written: the cells' own statistics stay as their last refresh left them.
+    """
+    span = int((cutoff * sigma / voxel + 3.5) // 4)
+    width = 2 * span + 1
+    inv_s2 = 1.0 / (sigma * sigma)
+    limit = cutoff * cutoff * sigma * sigma
+    limit_cells = limit / (voxel * voxel)
+    table = phi_table(cutoff)
+    steps = _PHI_STEPS / (cutoff * cutoff)
+    out = np.full((blocks.shape[0], 64), np.nan, np.float32)
+    no_deferred_row = np.empty(0, np.int32)
+    no_deferred_old = np.empty((0, 16), np.float32)
+    for g in prange(blocks.shape[0]):
+        index = blocks[g]
+        bx, by, bz = _block_coordinates(block_keys[index])
+        anchor = np.empty(3, np.int64)
+        anchor[0], anchor[1], anchor[2] = bx * 4, by * 4, bz * 4
+        near = np.full(width**3, -1, np.int64)
+        corner = np.empty((width**3, 3), np.int64)
+        n_near = _near_blocks(bx, by, bz, span, table_keys, table_blocks, near, corner)
+        segment = np.zeros(n_near + 1, np.int64)
+        rows = np.empty((64 * n_near, _ROW))
+        _gather_senders(
+            bx, by, bz, near, corner, n_near, block_cells, limit_cells, no_deferred_row, no_deferred_old, anchor,
+            cell_keys, w_sum, s1, m2, omega, voxel, with_noise, inv_s2, rows, segment,
+        )  # fmt: skip
+        total = np.empty(SUMS)
+        row = np.empty(SUMS, np.float32)  # the sums as a refresh stores them
+        for local in range(64):
+            slot = block_cells[index, local]
+            if slot < 0:
+                continue
+            ix, iy, iz = _cell_coordinates(cell_keys[slot])
+            qx, qy, qz = (ix - anchor[0]) * voxel, (iy - anchor[1]) * voxel, (iz - anchor[2]) * voxel
+            _fresh_total(ix + 0.5, iy + 0.5, iz + 0.5, qx, qy, qz, corner, n_near, segment, rows, limit_cells, limit,
+                         inv_s2, table, steps, total)  # fmt: skip
+            moved = _about_centre(total, qx, qy, qz)
+            for j in range(SUMS):
+                row[j] = moved[j]
+            out[g, local] = _variation_and_normal(slot, row, w_sum, s1, omega, inv_s2, with_noise)[0]
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -149,6 +149,23 @@ class SurfaceView:
         return len(self.positions)
 
 
+@dataclass(frozen=True)
+class ConfidenceEstimate:
+    """The cells' mean confidence (1 - 3 lambda_i) and the share of cells at or above a threshold, estimated from a
+    random sample of the cloud's 4x4x4 blocks with every cell's statistics computed from its moments as they are
+    (``FusedCloud.estimate_confidence``), so as of ``frames`` frames fused, whatever the last refresh. The standard
+    errors are those of the ratio estimator of cluster sampling (a block's cells are one cluster, without
+    replacement): 0 when every block was sampled, the values then being the exact ones."""
+
+    mean_confidence: float
+    mean_confidence_se: float
+    coverage: float
+    coverage_se: float
+    sampled_cells: int
+    cells: int
+    frames: int
+
+
 T = TypeVar("T", bound=np.generic)
 
 
@@ -583,6 +600,62 @@ class FusedCloud:
             share = float(np.count_nonzero(confidence >= threshold)) / len(confidence)
             return float(confidence.mean()), share, len(confidence), stale
 
+    def estimate_confidence(
+        self, threshold: float, *, blocks: int = 256, seed: int | None = None
+    ) -> ConfidenceEstimate | None:
+        """What ``confidence_summary(threshold)`` would say after an exact refresh now, estimated from ``blocks``
+        of the cloud's blocks drawn at random (all of them when it has no more), without refreshing: their cells'
+        kernel sums are taken afresh from the current moments (``_cells.sample_variation``) under the lock, and
+        nothing is written. None for an empty cloud.
+
+        A difference estimator: the exact total as of the last refresh (every cell's confidence then; for a cell new
+        since, the mean then) plus the sampled cells' change from it, scaled to the cloud (ratio estimator over the
+        blocks). A cell's confidence changes less than it varies from cell to cell, so the standard errors are
+        smaller than a plain sample mean's; the coverage likewise, with each cell's indicator. A live view reads it
+        while the refresh lags (~11 ms for 128 blocks on 2 cores, against seconds for a refresh that has most of the
+        cells to redo)."""
+        if not np.isfinite(threshold):
+            raise ValueError(f"threshold must be finite, got {threshold}")
+        if blocks < 2:
+            raise ValueError(f"blocks must be >= 2 (a standard error needs two), got {blocks}")
+        rng = np.random.default_rng(seed)
+        with self._lock:
+            population, cells, frames, refreshed = self._n_blocks, self._n, self._frames, self._new_from
+            if cells == 0:
+                return None
+            chosen = np.sort(np.arange(population) if population <= blocks else rng.choice(population, blocks, False))
+            variation = _cells.sample_variation(
+                chosen.astype(np.int32), self._table_keys, self._table_blocks, self._block_keys, self._block_cells,
+                self._keys, self._w, self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m,
+                self.cutoff, self.noise_aware,
+            )  # fmt: skip
+            slots = self._block_cells[chosen]
+            before = 1.0 - 3.0 * self._variation[:refreshed].astype(np.float64)
+            sampled_before = np.where((slots >= 0) & (slots < refreshed), 1.0 - 3.0 * self._variation[slots], np.nan)
+        held = slots >= 0
+        counts = held.sum(axis=1).astype(np.float64)
+        now = 1.0 - 3.0 * variation.astype(np.float64)
+        new = np.isnan(sampled_before)  # cells new since the last refresh (and empty slots)
+        mean_then = float(before.mean()) if refreshed else 0.0  # what a cell new since is taken to have had
+        share_then = float(np.mean(before >= threshold)) if refreshed else 0.0
+
+        def difference(value_now: FloatArray, value_then: FloatArray, total_then: float) -> tuple[float, float]:
+            change, se = _ratio_estimate(np.where(held, value_now - value_then, 0.0).sum(axis=1), counts, population)
+            return total_then / cells + change, se
+
+        mean, mean_se = difference(
+            now, np.where(new, mean_then, sampled_before), float(before.sum()) + mean_then * (cells - refreshed)
+        )
+        share, share_se = difference(
+            (now >= threshold).astype(np.float64),
+            np.where(new, share_then, sampled_before >= threshold),
+            float(np.count_nonzero(before >= threshold)) + share_then * (cells - refreshed),
+        )
+        return ConfidenceEstimate(
+            mean_confidence=mean, mean_confidence_se=mean_se, coverage=share, coverage_se=share_se,
+            sampled_cells=int(counts.sum()), cells=cells, frames=frames,
+        )  # fmt: skip
+
     @property
     def stale_frames(self) -> int:
         """Frames fused since the statistics (C_i, normals, lambda_i) were last refreshed."""
@@ -682,6 +755,18 @@ _PENDING_MOST = 1 << 19  # 32 MB of old sums at most; beyond, a refresh sums eve
 # defers (min_change) needs the deferred cells' old sums kept, and a rebuild would take in every change
 _PENDING_SHARE = 1.0
 _FILL = {"_last_frame": -1, "_variation": 1.0 / 3.0}
+
+
+def _ratio_estimate(totals: ArrayLike, counts: FloatArray, population: int) -> tuple[float, float]:
+    """(r, se): r = sum(totals) / sum(counts) over m clusters drawn without replacement from ``population``, and its
+    standard error sqrt((1 - m / M) / (m mean(counts)^2) * sum((t_k - r c_k)^2) / (m - 1)) (Cochran, Sampling
+    Techniques, 3rd ed., Eq. 6.9 with the cluster totals)."""
+    t = np.asarray(totals, dtype=np.float64)
+    m = len(counts)
+    r = float(t.sum() / counts.sum())
+    spread = float(np.sum((t - r * counts) ** 2)) / (m - 1)
+    variance = max(0.0, 1.0 - m / population) / (m * float(counts.mean()) ** 2) * spread
+    return r, float(np.sqrt(variance))
 
 
 def statistics_reach(kernel_sigma_m: float, *, voxel_size: float, cutoff: float) -> int:

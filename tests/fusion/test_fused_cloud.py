@@ -292,3 +292,42 @@ def test_a_refreshing_snapshot_lets_integration_go_on_and_is_exact(kitchen_frame
     np.testing.assert_allclose(snap.variation, truth.variation, rtol=0, atol=1e-5)
     alignment = np.abs(np.sum(snap.normals * truth.normals, axis=1))  # a normal's side follows the refresh history
     assert alignment.min() > 1 - 1e-4
+
+
+def test_the_confidence_estimate_is_the_statistic_of_the_cloud_as_it_is_now(kitchen_frames: list) -> None:
+    """estimate_confidence computes sampled cells' lambda_i afresh from the current moments: with every block it is
+    exactly what a refresh would say now, though the cloud's own statistics lag; a sample lands within its
+    standard errors; nothing of the cloud changes."""
+    cloud, reference = FusedCloud(0.01), FusedCloud(0.01)
+    for p in kitchen_frames:
+        reference.integrate(p.points, p.covariances, viewpoint=p.viewpoint)
+    for k, p in enumerate(kitchen_frames):
+        cloud.integrate(p.points, p.covariances, viewpoint=p.viewpoint)
+        if k == 2:
+            cloud.refresh()  # the last two frames are in no statistic of the cloud's
+    reference.refresh()
+    exact_mean, exact_share, exact_cells, _ = reference.confidence_summary(0.7)
+    lagging_mean, _, lagging_cells, stale = cloud.confidence_summary(0.7)
+    assert stale == 2 and lagging_cells < exact_cells and abs(lagging_mean - exact_mean) > 1e-3
+    before = cloud._variation[: cloud.cells].copy()
+
+    whole = cloud.estimate_confidence(0.7, blocks=10**9)
+    assert whole is not None and whole.sampled_cells == whole.cells == exact_cells and whole.frames == 5
+    assert whole.mean_confidence == pytest.approx(exact_mean, abs=1e-6) and whole.mean_confidence_se == 0
+    assert whole.coverage == pytest.approx(exact_share, abs=1e-9) and whole.coverage_se == 0
+
+    inside = 0
+    for seed in range(20):
+        sample = cloud.estimate_confidence(0.7, blocks=64, seed=seed)
+        assert sample is not None and 0 < sample.sampled_cells < exact_cells
+        assert 0 < sample.mean_confidence_se < 0.05 and 0 < sample.coverage_se < 0.1
+        assert abs(sample.mean_confidence - exact_mean) < 4 * sample.mean_confidence_se
+        inside += abs(sample.coverage - exact_share) < 2 * sample.coverage_se
+    assert inside >= 14  # ~95 % of 2-sigma intervals hold the truth; 14 of 20 allows for estimated errors
+
+    assert np.array_equal(cloud._variation[: cloud.cells], before) and cloud.stale_frames == 2
+    assert FusedCloud(0.01).estimate_confidence(0.7) is None
+    with pytest.raises(ValueError, match="threshold"):
+        cloud.estimate_confidence(float("nan"))
+    with pytest.raises(ValueError, match="blocks"):
+        cloud.estimate_confidence(0.7, blocks=1)
