@@ -8,18 +8,25 @@ still accepted). The server sends JSON text messages:
   "tracking", "ack", "regions_limit"}`` once, when subscribed: frames fused from then on are reported.
 - ``{"type": "frame", "seq", "accepted", "reason", "latency_s", "frames_integrated", "frames_rejected",
   "points", "queue_depth", "stride", "tracking", "pose_sigma_m", "pose_sigma_deg", "mean_confidence", "coverage",
-  "cells"}`` after a frame is fused (or rejected). stride: the pixel stride it was fused at (coarser than the
-  session's while fusion falls behind: shedding resolution before refusing frames). tracking: for frames
-  without poses, "tracking", "lost" or "relocalizing" after this frame (the session status's ``tracking``),
+  "cells", "stale_frames"}`` after a frame is fused (or rejected). stride: the pixel stride it was fused at
+  (coarser than the session's while fusion falls behind: shedding resolution before refusing frames). tracking:
+  for frames without poses, "tracking", "lost" or "relocalizing" after this frame (the session status's ``tracking``),
   else null; pose_sigma_m / _deg: the largest translation (m) and rotation (degrees) sigma of a tracked
   frame's pose covariance, else null.
-  The last three are the latest statistics, computed from a snapshot at most every ``stats_interval_s``
-  (they may lag the frame by that much; null before the first computation).
-- ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated", "stale_frames"}`` when fresh
-  statistics were computed after the last frame message (so the final values arrive too). coverage: the share
-  of cells at or above the regions' confidence threshold. cells: all of the cloud's; mean_confidence and
-  coverage are over the cells whose statistics were refreshed, ``stale_frames`` frames before (0 once no
-  frame waits; while frames keep coming they are refreshed on a thread of their own at most every 0.5 s).
+  mean_confidence, coverage and cells are the latest statistics (the "stats" message's), computed at most every
+  0.2 s (``stats_interval_s``; null before the first computation); stale_frames: how many frames they lag this
+  one.
+- ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated", "stale_frames",
+  "refresh_stale_frames", "estimate"}`` when fresh statistics were computed after the last frame message (so the
+  final values arrive too). coverage: the share of cells at or above the regions' confidence threshold. cells:
+  all of the cloud's. refresh_stale_frames: how many frames the cells' own statistics (C_i, lambda_i: the
+  cloud, maps and regions) lag; while frames keep coming they are refreshed on a thread of their own at most
+  every 0.5 s, and once none came for a second they are brought up to date and told once more. While they lag,
+  mean_confidence and coverage are estimates for the cloud as it is, from the cells of a random sample of its
+  4x4x4 blocks whose statistics are computed afresh (``FusedCloud.estimate_confidence``), and ``estimate`` is
+  ``{"sampled_cells", "mean_confidence_se", "coverage_se"}`` (standard errors); otherwise ``estimate`` is null
+  and they are exact over the cells refreshed. stale_frames: how many frames the values lag (0 for a fresh
+  estimate).
 - ``{"type": "regions", "new": [region...], "changed": [region...], "resolved": [id...], "frames_integrated"}``
   when the best ``regions`` (default 50) low-confidence regions changed; computed at most every
   ``regions_interval_s`` (1 s) and at least three times the query's own time apart. Regions are diffed by

@@ -51,11 +51,13 @@ def view_changed(before: dict[str, Any] | None, after: dict[str, Any]) -> bool:
 
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
-    recomputed on a thread of its own, each at most once per interval and only after new frames (the regions at
-    least three times their own query time apart while frames come; once none came for an interval, at once). While
-    frames came within that interval, both are read as of the session's last live refresh (``Session.snapshot(live=
-    True)``), and computed once more, up to date, once they stop. With the regions, the best next view: its version
-    changes only when the view does (moved ``BEST_VIEW_MOVE_M`` or turned ``BEST_VIEW_TURN_DEG``)."""
+    recomputed on two threads of their own, each at most once per interval and only after new frames (the regions
+    at least three times their own query time apart while frames come; once none came for an interval, at once).
+    While frames came within that interval, both are read as of the session's last live refresh (``Session.snapshot(
+    live=True)``; the mean confidence and coverage then estimated for the cloud as it is, ``Session.
+    estimate_confidence``), and computed once more, up to date, once they stop. With the regions, the best next
+    view: its version changes only when the view does (moved ``BEST_VIEW_MOVE_M`` or turned ``BEST_VIEW_TURN_DEG``).
+    """
 
     def __init__(
         self,
@@ -73,6 +75,8 @@ class LiveHub:
         self.poll_s = poll_s
         self._lock = threading.Lock()
         self._wake = threading.Event()
+        self._stats_wake = threading.Event()
+        self._busy = 0  # computations in progress (statistics, regions)
         self._subscribers: set[Subscriber] = set()
         self._closed = False
         self._frame: dict[str, Any] | None = None
@@ -89,6 +93,7 @@ class LiveHub:
         self._regions_stale = True
         self._last_frame_at = -math.inf
         self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
+        self._stats_thread = threading.Thread(target=self._run_stats, name=f"live-stats-{session.id}", daemon=True)
 
     def start(self, first: Subscriber) -> int:
         """Listen to the session's frames, register the first subscriber, then start computing (in this order:
@@ -97,6 +102,7 @@ class LiveHub:
         self.session.listeners.append(self._on_frame)
         version = self.add(first)
         self._thread.start()
+        self._stats_thread.start()
         return version
 
     def close(self) -> None:
@@ -108,15 +114,18 @@ class LiveHub:
         with self._lock:
             self._closed = True
         self._wake.set()
+        self._stats_wake.set()
 
     def join(self, timeout: float) -> None:
         self._thread.join(timeout)
+        self._stats_thread.join(timeout)
 
     def add(self, subscriber: Subscriber) -> int:
         """Register a subscriber; returns the frame version it starts after."""
         with self._lock:
             self._subscribers.add(subscriber)
             self._wake.set()
+            self._stats_wake.set()
             return self._frame_version
 
     def remove(self, subscriber: Subscriber) -> int:
@@ -148,6 +157,7 @@ class LiveHub:
                 self._stats_stale = self._regions_stale = True
             subscribers = list(self._subscribers)
         self._wake.set()
+        self._stats_wake.set()
         for subscriber in subscribers:
             subscriber.wake()
 
@@ -157,30 +167,57 @@ class LiveHub:
         for subscriber in subscribers:
             subscriber.wake()
 
+    def _live(self) -> bool:
+        """Whether a frame came within the regions' interval (and the session goes on): the statistics are then read
+        as of the live refresh, since bringing them up to date would take the cores fusion needs (a full refresh)
+        at every gap between two frames."""
+        with self._lock:
+            quiet_at = self._last_frame_at + self.regions_interval_s
+        return time.monotonic() < quiet_at and self.session.state not in ENDED_STATES
+
+    def _computing(self, compute: Any) -> None:
+        """Run ``compute(live)``, counted as busy: the end is told only once neither thread is computing."""
+        with self._lock:
+            self._busy += 1
+        try:
+            compute(self._live())
+        finally:
+            with self._lock:
+                self._busy -= 1
+
+    def _run_stats(self) -> None:
+        """The statistics, on a thread of their own: a regions computation (up to seconds) never holds them up."""
+        next_stats = 0.0
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                due = self._stats_stale
+            now = time.monotonic()
+            wait = self.poll_s
+            if due and now >= next_stats:
+                self._computing(self._compute_stats)
+                next_stats = time.monotonic() + self.stats_interval_s
+            elif due:
+                wait = min(wait, next_stats - now)
+            self._check_end()
+            self._stats_wake.wait(max(0.0, wait))
+            self._stats_wake.clear()
+
     def _run(self) -> None:
-        next_stats = next_regions = 0.0
+        next_regions = 0.0
         first_regions = True
         while True:
             with self._lock:
                 if self._closed:
                     return
-                stats_due = self._stats_stale
                 regions_due = self._regions_stale and any(s.options.regions_limit for s in self._subscribers)
                 quiet_at = self._last_frame_at + self.regions_interval_s
             now = time.monotonic()
-            # while frames came within the interval, read the statistics as of the live refresh: bringing them up to
-            # date would take the cores fusion needs (a full refresh) at every gap between two frames
-            live = now < quiet_at and self.session.state not in ENDED_STATES
             waits = [self.poll_s]
-            if stats_due and now >= next_stats:
-                self._compute_stats(live)
-                next_stats = time.monotonic() + self.stats_interval_s
-            elif stats_due:
-                waits.append(next_stats - now)
-            now = time.monotonic()
             # the spacing leaves the cores to fusion: once no frame came for an interval, the regions catch up at once
             if regions_due and (now >= next_regions or now >= quiet_at):
-                self._compute_regions(live)
+                self._computing(self._compute_regions)
                 # at least 3x the query's own time apart: on a large cloud (or with many sessions live) the regions
                 # take at most a quarter of a core each, never the time fusion needs. Not after the first: a process's
                 # first query also loads the compiled kernels (0.7 s against 0.07-0.18 s for the next ones, measured
@@ -195,26 +232,43 @@ class LiveHub:
             self._wake.clear()
 
     def _compute_stats(self, live: bool) -> None:
-        """live: as of the last live refresh, and computed again once frames stop."""
+        """live: the mean confidence and coverage estimated from the cloud as it is now, while the cells' own
+        statistics are as of the last live refresh (``refresh_stale_frames`` behind); computed again, exactly, once
+        frames stop."""
         with self._lock:
             self._stats_stale = live  # frames fused from now on make it stale again
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
+        cloud = self.session.scan.cloud
         try:  # from the cells' statistics in place: no snapshot (while frames keep coming: as of the last refresh)
             mean, coverage, stale = self.session.confidence_summary(self.coverage_threshold, live=live)
+            estimate = self.session.estimate_confidence(self.coverage_threshold) if live and stale > 0 else None
         except Exception:  # a failing read must not end the live view
             logger.exception("session %s: live statistics failed", self.session.id)
             return
-        cells = self.session.scan.cloud.cells
+        cells = cloud.cells
         if not cells and self._stats is None:
             return  # nothing fused yet: nothing to tell
-        stats = {
+        stats: dict[str, Any] = {
             "mean_confidence": None if mean is None else round(mean, 6),
             "coverage": None if coverage is None else round(coverage, 6),
             "cells": cells,
             "frames_integrated": frames,
             "stale_frames": stale,
+            "refresh_stale_frames": stale,
+            "estimate": None,
         }
+        if estimate is not None:
+            stats.update(
+                mean_confidence=round(estimate.mean_confidence, 6),
+                coverage=round(estimate.coverage, 6),
+                stale_frames=max(0, cloud.frames - estimate.frames),
+                estimate={
+                    "sampled_cells": estimate.sampled_cells,
+                    "mean_confidence_se": round(estimate.mean_confidence_se, 6),
+                    "coverage_se": round(estimate.coverage_se, 6),
+                },
+            )
         with self._lock:
             self._stats = stats
             self._stats_version += 1
@@ -258,7 +312,12 @@ class LiveHub:
         if state not in ENDED_STATES:
             return
         with self._lock:
-            if self._ended is not None or self._stats_stale or (self._regions_stale and self._wants_regions()):
+            if (
+                self._ended is not None
+                or self._busy
+                or self._stats_stale
+                or (self._regions_stale and self._wants_regions())
+            ):
                 return
             self._ended = (state, self.session.error)
         self._notify()
@@ -271,7 +330,9 @@ class LiveHub:
 class LiveHubs:
     """The hubs of one app, one per session with subscribers; a hub stops when its last subscriber leaves."""
 
-    stats_interval_s: float = 0.5
+    # the live statistics at most this often: a client's figure is never older than this plus one computation (an
+    # estimate while the refresh lags, ~30 ms: LIVE_SAMPLE_BLOCKS)
+    stats_interval_s: float = 0.2
     regions_interval_s: float = 1.0
     coverage_threshold: float = 0.7
     _hubs: dict[str, LiveHub] = field(default_factory=dict, init=False)

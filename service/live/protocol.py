@@ -131,4 +131,8 @@ def frame_message(event: Mapping[str, Any], stats: Mapping[str, Any] | None) -> 
         "mean_confidence": None if stats is None else stats["mean_confidence"],
         "coverage": None if stats is None else stats["coverage"],
         "cells": None if stats is None else stats["cells"],
+        # how many frames those figures lag this one: they are current as of the stats' frames less their stale ones
+        "stale_frames": None
+        if stats is None
+        else max(0, int(event["frames_integrated"]) - int(stats["frames_integrated"]) + int(stats["stale_frames"])),
     }

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fusion import CloudSnapshot, Region, RegionState, update_regions
+from fusion import CloudSnapshot, ConfidenceEstimate, Region, RegionState, update_regions
 from fusion.next_views import NextView, OccupancyGrid
 from ingest import DepthFrame, DeviceError, Frame, IngestError, open_source
-from service.pipeline import ScanSession
+from service.pipeline import LIVE_SAMPLE_BLOCKS, ScanSession
 from service.planning import plan_next_views, region_views, shared_grid
 from service.sessions.limits import (
     QuotaExceeded,
@@ -419,6 +419,11 @@ class Session:
             cloud.refresh()
         mean, coverage, _cells, stale = cloud.confidence_summary(threshold)
         return mean, coverage, stale
+
+    def estimate_confidence(self, threshold: float) -> ConfidenceEstimate | None:
+        """The current mean confidence and coverage, estimated from ``LIVE_SAMPLE_BLOCKS`` blocks of the cloud as
+        it is now (``FusedCloud.estimate_confidence``): what a live view says while the refresh lags."""
+        return self.scan.cloud.estimate_confidence(threshold, blocks=LIVE_SAMPLE_BLOCKS)
 
     def regions(self, *, snapshot: CloudSnapshot | None = None, grid: OccupancyGrid | None = None) -> list[Region]:
         """Current low-confidence regions; ids persist across calls while a region persists. Each call relabels only

@@ -340,3 +340,54 @@ def test_frames_without_poses_report_their_tracking_state_in_messages_status_and
         if s.name == "scanfuse_tracking" and s.labels.get("session") == session
     }
     assert states == {"tracking": 0.0, "lost": 1.0, "relocalizing": 0.0}
+
+
+def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(frames: list[Any]) -> None:
+    """With the cells' statistics held back (no refresh can finish), the live stats are an estimate of the cloud as
+    it is, within their standard errors of the exact statistic; once frames stop they are the exact one."""
+    from service.live.hub import LiveHub, Subscriber
+    from service.pipeline import ScanSession
+    from tests.utils.server import as_the_server_sees_it
+
+    pushed = [as_the_server_sees_it(f) for f in frames[:3]]
+    reference = ScanSession(voxel_size=0.01)
+    for frame in pushed:
+        reference.add_frame(frame)
+    reference.cloud.refresh()
+    exact_mean, exact_share, exact_cells, _ = reference.cloud.confidence_summary(0.7)
+
+    session = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=None).create(
+        station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True
+    )
+    loop = asyncio.new_event_loop()
+    hub = LiveHub(session, stats_interval_s=0.05, regions_interval_s=1.0, coverage_threshold=0.7)
+    hub.start(Subscriber(loop, LiveOptions(regions_limit=0)))
+
+    def stats_when(ok: Any) -> dict[str, Any]:
+        deadline = time.monotonic() + 30
+        while not ((stats := hub.state().stats) is not None and ok(stats)):
+            assert time.monotonic() < deadline, stats
+            time.sleep(0.01)
+        return stats
+
+    try:
+        with session.scan.cloud._refresh_lock:  # every refresh waits: the cells' statistics stay as they were
+            for k, frame in enumerate(pushed):
+                session.push(frame)
+                while session.scan.summary.frames < k + 1:
+                    time.sleep(0.005)
+            live = stats_when(lambda s: s["frames_integrated"] == 3 and s["estimate"] is not None)
+        assert session.scan.summary.points == reference.summary.points  # the same frames, at the same stride
+        assert live["refresh_stale_frames"] == 3 and live["stale_frames"] == 0 and live["cells"] == exact_cells
+        estimate = live["estimate"]
+        assert 0 < estimate["sampled_cells"] < exact_cells
+        assert abs(live["mean_confidence"] - exact_mean) < 4 * estimate["mean_confidence_se"] + 1e-6
+        assert abs(live["coverage"] - exact_share) < 4 * estimate["coverage_se"] + 1e-6
+        final = stats_when(lambda s: s["estimate"] is None and s["stale_frames"] == 0)  # a second after the last
+        assert final["mean_confidence"] == pytest.approx(exact_mean, abs=1e-6)
+        assert final["coverage"] == pytest.approx(exact_share, abs=1e-6) and final["refresh_stale_frames"] == 0
+    finally:
+        hub.close()
+        hub.join(5)
+        session.stop()
+        loop.close()

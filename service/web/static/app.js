@@ -68,7 +68,7 @@ const state = {
   sessionId: null,
   sessionState: null,
   tracking: null, // frames without poses: 'tracking', 'lost' or 'relocalizing'; null otherwise
-  counters: { frames: 0, rejected: 0, points: 0, cells: 0, meanConfidence: null },
+  counters: { frames: 0, rejected: 0, points: 0, cells: 0, meanConfidence: null, confidenceSe: null },
   fpsSamples: [],
   regions: new Map(),
   nextViews: [], // the best next views, best first (GET /sessions/{id}/next_views), drawn as camera frusta
@@ -581,7 +581,9 @@ function writeCounters(now) {
   $('count-fps').textContent = framesPerSecond(now).toFixed(1);
   $('count-points').textContent = c.points.toLocaleString();
   $('count-cells').textContent = c.cells.toLocaleString();
-  $('count-confidence').textContent = c.meanConfidence == null ? '–' : c.meanConfidence.toFixed(3);
+  // while the cells' statistics lag, the live figure is an estimate: shown with its standard error
+  const se = c.confidenceSe == null ? '' : ` ± ${c.confidenceSe.toFixed(3)}`;
+  $('count-confidence').textContent = c.meanConfidence == null ? '–' : c.meanConfidence.toFixed(3) + se;
   $('count-regions').textContent = String(state.regions.size);
   $('count-rejected').textContent = c.rejected.toLocaleString();
   const tracking = $('count-tracking');
@@ -642,6 +644,7 @@ function onMessage(message) {
     case 'stats':
       c.cells = message.cells;
       c.meanConfidence = message.mean_confidence;
+      c.confidenceSe = message.estimate ? message.estimate.mean_confidence_se : null;
       break;
     case 'regions':
       for (const region of [...message.new, ...message.changed]) state.regions.set(region.id, region);
@@ -717,6 +720,7 @@ function selectSession(id, status) {
     points: status ? status.points : 0,
     cells: status ? status.cells : 0,
     meanConfidence: status ? status.mean_confidence : null,
+    confidenceSe: null,
   };
   if (status && status.voxel_size_m) state.voxel = status.voxel_size_m;
   state.regions.clear();
