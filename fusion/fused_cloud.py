@@ -34,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -473,7 +474,7 @@ class FusedCloud:
             cloud._frames = int(table.last_frame.max()) + 1
         return cloud
 
-    def refresh(self, *, min_change: float = 0.0) -> int:
+    def refresh(self, *, min_change: float = 0.0, run_kernel: Callable[[Callable[[], int]], int] | None = None) -> int:
         """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of the cells
         within the kernel's reach of them; returns how many cells were recomputed.
 
@@ -486,6 +487,10 @@ class FusedCloud:
         cell's statistics yet and they stay queued, so a later refresh takes in all of it. 0 (the default)
         takes in every change: the statistics are then exactly those of the cells' moments. A live view uses a
         small value (``service.pipeline.LIVE_MIN_CHANGE``): a cell seen in many frames changes little with each.
+
+        run_kernel: how the kernel (the part without the lock) is run, given the call that runs it: None runs it
+        on this thread; a live refresh runs it on a thread of lower priority, so that taking and putting back the
+        statistics, under the lock, keep this thread's.
         """
         if not min_change >= 0:
             raise ValueError(f"min_change must be >= 0, got {min_change}")
@@ -494,7 +499,7 @@ class FusedCloud:
                 job = self._begin_refresh(min_change=float(min_change), copy=True)
             if job is None:
                 return 0
-            done = job.run()
+            done = job.run() if run_kernel is None else run_kernel(job.run)
             with self._lock:
                 self._finish_refresh(job)
             return done

@@ -28,7 +28,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -63,12 +63,14 @@ GLOBAL_INTERVAL_S = 1.0  # while lost, a global registration at most this often 
 # a relocalised frame must explain this share of the model's view from its pose (fusion.tracking.TrackingBounds)
 RELOCALISED_MODEL_COVERAGE = 0.85
 logger = logging.getLogger("scanfuse.pipeline")
+T = TypeVar("T")
 # live refreshes running at once in this process, over all sessions: each uses the cores it can and copies the cells'
 # moments (~150 bytes a cell), so more at once would take the cores fusion needs and add their copies' memory
 LIVE_REFRESH_SLOTS = threading.BoundedSemaphore(max(1, (os.cpu_count() or 2) // 2))
-# a live refresh runs at this niceness (its thread, and the compiled kernel's threads it starts): it takes the cores
-# fusion and the server leave idle, so that frames keep their latency while the statistics catch up (docs/BENCHMARKS.md,
-# "Live at sensor rate")
+# a live refresh's kernel runs at this niceness (on a thread of its own, with the compiled kernel's threads it starts;
+# taking the moments and putting the statistics back, under the cloud's lock, keep normal priority): it takes the
+# cores fusion and the server leave idle, so that frames keep their latency while the statistics catch up
+# (docs/BENCHMARKS.md, "Live at sensor rate")
 LIVE_REFRESH_NICENESS = 10
 GYRO_MAX_GAP_S = 0.05  # gyroscope samples further apart (or from the frames) are not trusted as the prior
 GYRO_KEEP_S = 1.0
@@ -76,14 +78,41 @@ MAX_PRIOR_FRACTION = 3.0  # the motion prior extrapolates at most 3 intervals (a
 
 
 def lower_thread_priority(niceness: int) -> None:
-    """Run the calling thread, and the threads it starts from now on, at ``niceness`` (Linux: per thread; elsewhere
-    or when refused, nothing changes). A thread runs for one job: it cannot be given its priority back unprivileged."""
+    """Run the calling thread, and the threads it starts from now on, at ``niceness`` at least (Linux: per thread;
+    elsewhere or when refused, nothing changes). Unprivileged, a thread cannot get its priority back: lower it only
+    on a thread of its own for the work (``run_at_lower_priority``)."""
     if not hasattr(os, "setpriority") or sys.platform != "linux":
         return
+    thread = threading.get_native_id()
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+        os.setpriority(os.PRIO_PROCESS, thread, max(niceness, os.getpriority(os.PRIO_PROCESS, thread)))
     except OSError:
         logger.debug("could not lower this thread's priority", exc_info=True)
+
+
+def run_at_lower_priority(work: Callable[[], T], *, niceness: int, name: str) -> T:
+    """``work()`` on a thread of its own at ``niceness`` (``lower_thread_priority``), waited for: its result, or
+    its exception raised here."""
+    outcome: list[Any] = []
+
+    def target() -> None:
+        lower_thread_priority(niceness)
+        try:
+            outcome.append((True, work()))
+        except BaseException as exc:  # handed to the caller
+            outcome.append((False, exc))
+
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    thread.start()
+    thread.join()
+    ok, value = outcome[0]
+    if not ok:
+        raise value
+    return value  # type: ignore[no-any-return]
+
+
+def _kernel_at_lower_priority(kernel: Callable[[], int]) -> int:
+    return run_at_lower_priority(kernel, niceness=LIVE_REFRESH_NICENESS, name="stats-kernel")
 
 
 @dataclass(frozen=True)
@@ -250,8 +279,7 @@ class ScanSession:
     def _refresh_live(self, min_change: float) -> None:
         start = time.perf_counter()
         try:
-            lower_thread_priority(LIVE_REFRESH_NICENESS)
-            self.cloud.refresh(min_change=min_change)
+            self.cloud.refresh(min_change=min_change, run_kernel=_kernel_at_lower_priority)
         except Exception:  # a failed refresh leaves the last statistics; the next one (or the final) tries again
             logger.exception("a live refresh of the statistics failed")
         finally:

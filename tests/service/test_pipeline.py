@@ -1,15 +1,19 @@
-"""ScanSession: frames without poses are tracked against the fused cloud; failures are rejected."""
+"""ScanSession: frames without poses are tracked against the fused cloud; failures are rejected. Work run at a
+lower priority."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
+import threading
 
 import numpy as np
 import pytest
 
 from ingest import DepthFrame, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
-from service.pipeline import ScanSession
+from service.pipeline import ScanSession, run_at_lower_priority
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -37,3 +41,15 @@ def test_frames_without_poses_are_tracked_and_a_frame_that_cannot_register_is_re
     assert session.summary.frames == 5 and session.summary.frames_rejected == 1
     assert session.summary.rejected[0].seq == 400
     assert int(session.snapshot().count.sum()) == observations and session.cloud.cells == cells  # never fused
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="per-thread niceness is Linux's")
+def test_work_at_lower_priority_runs_niced_on_its_own_thread_and_hands_back_its_result_or_error() -> None:
+    def niceness() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    before = niceness()
+    assert run_at_lower_priority(niceness, niceness=7, name="niced") == max(7, before)
+    assert niceness() == before  # the caller's own priority is untouched
+    with pytest.raises(ZeroDivisionError):
+        run_at_lower_priority(lambda: 1 / 0, niceness=7, name="niced")

@@ -170,7 +170,8 @@ def test_a_push_session_streams_until_its_frames_stop_and_refreshes_at_a_lower_p
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """Between two frames nothing is queued, yet the station is still streaming: the live refresh defers while
-    frames came within PUSH_QUIET_S; it runs at LIVE_REFRESH_NICENESS, and fusion's thread stays where it was."""
+    frames came within PUSH_QUIET_S; its kernel runs at LIVE_REFRESH_NICENESS, while fusion's thread, and the
+    refresh's own (which holds the cloud's lock to take and put back the statistics), stay where they were."""
     from service.pipeline import LIVE_REFRESH_NICENESS
     from tests.utils.server import as_the_server_sees_it
 
@@ -183,7 +184,7 @@ def test_a_push_session_streams_until_its_frames_stop_and_refreshes_at_a_lower_p
 
     def sample() -> None:
         for thread in threading.enumerate():
-            if thread.name in ("stats", f"session-{session.id}") and thread.native_id is not None:
+            if thread.name in ("stats", "stats-kernel", f"session-{session.id}") and thread.native_id is not None:
                 try:
                     seen[thread.name] = _niceness(thread.native_id)
                 except FileNotFoundError:  # it ended meanwhile
@@ -192,14 +193,15 @@ def test_a_push_session_streams_until_its_frames_stop_and_refreshes_at_a_lower_p
     start = time.monotonic()
     for frame in frames:
         session.push(frame)
-    while session.scan.summary.frames < len(frames) or "stats" not in seen:
+    while session.scan.summary.frames < len(frames) or not {"stats", "stats-kernel"} <= seen.keys():
         sample()
         if time.monotonic() - start > 60:
             pytest.fail(f"not fused with a live refresh seen in time: {seen}")
     assert session.queue_depth == 0 and time.monotonic() - start < 3.0  # the test's premise: within the window
     assert session.streaming()  # nothing queued, but the last frame came less than PUSH_QUIET_S ago
-    assert seen["stats"] == LIVE_REFRESH_NICENESS
-    assert seen[f"session-{session.id}"] == _niceness(threading.get_native_id())  # fusion's priority is untouched
+    normal = _niceness(threading.get_native_id())
+    assert seen["stats-kernel"] == max(LIVE_REFRESH_NICENESS, normal)
+    assert seen["stats"] == seen[f"session-{session.id}"] == normal
     monkeypatch.setattr(service.sessions.session, "PUSH_QUIET_S", 0.0)
     assert not session.streaming()
     status = session.status()  # a REST read with nothing queued is exact
