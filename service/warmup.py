@@ -4,8 +4,8 @@ numba compiles a kernel at its first call and caches the machine code beside its
 ``NUMBA_CACHE_DIR``); later processes load it in milliseconds. Cold, the fused cloud's refresh alone takes about a
 minute to compile on a 2-core machine, which a session's first refresh (and the reads waiting on it) would pay.
 ``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
-a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, a live
-and a full snapshot, tracking frames without poses, the seen-empty layers and the next views, the maps and the
+a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, the live
+estimate of the confidence, a live and a full snapshot, tracking frames without poses, the seen-empty layers and the next views, the maps and the
 regions, first and updated) and prints how long that took.
 """
 
@@ -32,6 +32,7 @@ def warm_up() -> float:
         cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
         cloud.snapshot(refresh=False)
         cloud.refresh()  # the first: new cells summed afresh; the second: old ones updated incrementally
+        cloud.estimate_confidence(0.7, blocks=2)  # what a live view says while the refresh lags (under the lock)
     _warm_tracking()
     _warm_planning()
     snapshot = cloud.snapshot()
