@@ -71,8 +71,13 @@ def live(browser: Browser, replaying_server: str) -> Iterator[tuple[Page, Consol
 
 
 def counter(page: Page, name: str) -> float:
+    """A counter's value; for a live estimate shown as "value ± standard error", the value (the error is checked
+    to be a number in [0, 1))."""
     text = page.inner_text(f"#count-{name}").replace(",", "").replace("\N{EN DASH}", "nan")
-    return float(text)
+    value, _, error = text.partition(" \N{PLUS-MINUS SIGN} ")
+    if error:
+        assert 0 <= float(error) < 1, text
+    return float(value)
 
 
 def wait_for(page: Page, expression: str, timeout_s: float = 120) -> Any:
