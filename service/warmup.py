@@ -5,8 +5,8 @@ numba compiles a kernel at its first call and caches the machine code beside its
 minute to compile on a 2-core machine, which a session's first refresh (and the reads waiting on it) would pay.
 ``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
 a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, the live
-estimate of the confidence, a live and a full snapshot, tracking frames without poses, the seen-empty layers and the next views, the maps and the
-regions, first and updated) and prints how long that took.
+estimate of the confidence, a live and a full snapshot, tracking frames without poses, the seen-empty layers and
+the next views, the maps and the regions, first and updated) and prints how long that took.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ still accepted). The server sends JSON text messages:
   else null; pose_sigma_m / _deg: the largest translation (m) and rotation (degrees) sigma of a tracked
   frame's pose covariance, else null.
   mean_confidence, coverage and cells are the latest statistics (the "stats" message's), computed at most every
-  0.2 s (``stats_interval_s``; null before the first computation); stale_frames: how many frames they lag this
+  0.15 s (``stats_interval_s``; null before the first computation); stale_frames: how many frames they lag this
   one.
 - ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated", "stale_frames",
   "refresh_stale_frames", "estimate"}`` when fresh statistics were computed after the last frame message (so the

@@ -259,10 +259,11 @@ class LiveHub:
             "estimate": None,
         }
         if estimate is not None:
-            stats.update(
+            stats.update(  # current as of the frames fused when it was taken (after those read above)
                 mean_confidence=round(estimate.mean_confidence, 6),
                 coverage=round(estimate.coverage, 6),
-                stale_frames=max(0, cloud.frames - estimate.frames),
+                frames_integrated=max(frames, estimate.frames),
+                stale_frames=0,
                 estimate={
                     "sampled_cells": estimate.sampled_cells,
                     "mean_confidence_se": round(estimate.mean_confidence_se, 6),
@@ -332,7 +333,7 @@ class LiveHubs:
 
     # the live statistics at most this often: a client's figure is never older than this plus one computation (an
     # estimate while the refresh lags, ~11 ms: LIVE_SAMPLE_BLOCKS)
-    stats_interval_s: float = 0.2
+    stats_interval_s: float = 0.15
     regions_interval_s: float = 1.0
     coverage_threshold: float = 0.7
     _hubs: dict[str, LiveHub] = field(default_factory=dict, init=False)
