@@ -617,8 +617,8 @@ class FusedCloud:
         since, the mean then) plus the sampled cells' change from it, scaled to the cloud (ratio estimator over the
         blocks). A cell's confidence changes less than it varies from cell to cell, so the standard errors are
         smaller than a plain sample mean's; the coverage likewise, with each cell's indicator. A live view reads it
-        while the refresh lags (~11 ms for 128 blocks on 2 cores, against seconds for a refresh that has most of the
-        cells to redo)."""
+        while the refresh lags (13 ms for 128 blocks on 2 cores, against 2.2 s to bring 500 k cells 15 frames behind
+        up to date: docs/BENCHMARKS.md, "Live confidence estimate")."""
         if not np.isfinite(threshold):
             raise ValueError(f"threshold must be finite, got {threshold}")
         if blocks < 2:

@@ -51,8 +51,9 @@ TAKEN_VIEWS = 4096  # poses of the frames carved that a session keeps (the last 
 # (benchmarks/bench_live_refresh.py)
 LIVE_MIN_CHANGE = 0.25
 # while the live refresh lags, a live view estimates the current mean confidence and coverage from this many of the
-# cloud's 4x4x4 blocks (FusedCloud.estimate_confidence): ~12 ms under the cloud's lock on 2 cores; on 40 frames of the
-# shipped recording at 1 cm, 15 of them not refreshed, standard errors ~0.01 (mean) and ~0.01-0.03 (coverage)
+# cloud's 4x4x4 blocks (FusedCloud.estimate_confidence): 13 ms under the cloud's lock on 2 cores, standard errors
+# 0.011 (mean) and 0.016 (coverage) on 40 frames of the shipped recording at 1 cm with the statistics 15 frames behind,
+# where bringing them up to date took 2.2 s (benchmarks/bench_live_estimate.py, docs/BENCHMARKS.md)
 LIVE_SAMPLE_BLOCKS = 128
 DEFAULT_FRAME_INTERVAL_S = 1 / 30  # for the speed bound when a frame's timestamp does not advance
 TRACKING, LOST, RELOCALIZING = "tracking", "lost", "relocalizing"

@@ -332,7 +332,7 @@ class LiveHubs:
     """The hubs of one app, one per session with subscribers; a hub stops when its last subscriber leaves."""
 
     # the live statistics at most this often: a client's figure is never older than this plus one computation (an
-    # estimate while the refresh lags, ~11 ms: LIVE_SAMPLE_BLOCKS)
+    # estimate while the refresh lags, ~13 ms: LIVE_SAMPLE_BLOCKS)
     stats_interval_s: float = 0.15
     regions_interval_s: float = 1.0
     coverage_threshold: float = 0.7
