@@ -769,6 +769,8 @@ def _ratio_estimate(totals: ArrayLike, counts: FloatArray, population: int) -> t
     t = np.asarray(totals, dtype=np.float64)
     m = len(counts)
     r = float(t.sum() / counts.sum())
+    if m >= population:  # every cluster drawn: r is exact
+        return r, 0.0
     spread = float(np.sum((t - r * counts) ** 2)) / (m - 1)
     variance = max(0.0, 1.0 - m / population) / (m * float(counts.mean()) ** 2) * spread
     return r, float(np.sqrt(variance))

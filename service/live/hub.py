@@ -238,8 +238,8 @@ class LiveHub:
         with self._lock:
             self._stats_stale = live  # frames fused from now on make it stale again
         summary = self.session.scan.summary
-        frames = summary.frames - summary.frames_rejected
         cloud = self.session.scan.cloud
+        frames, integrated = summary.frames - summary.frames_rejected, cloud.frames
         try:  # from the cells' statistics in place: no snapshot (while frames keep coming: as of the last refresh)
             mean, coverage, stale = self.session.confidence_summary(self.coverage_threshold, live=live)
             estimate = self.session.estimate_confidence(self.coverage_threshold) if live and stale > 0 else None
@@ -259,10 +259,10 @@ class LiveHub:
             "estimate": None,
         }
         if estimate is not None:
-            stats.update(  # current as of the frames fused when it was taken (after those read above)
+            stats.update(  # current as of the frames fused when it was taken (the cloud counts those since the read)
                 mean_confidence=round(estimate.mean_confidence, 6),
                 coverage=round(estimate.coverage, 6),
-                frames_integrated=max(frames, estimate.frames),
+                frames_integrated=frames + max(0, estimate.frames - integrated),
                 stale_frames=0,
                 estimate={
                     "sampled_cells": estimate.sampled_cells,

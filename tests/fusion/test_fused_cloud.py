@@ -327,6 +327,12 @@ def test_the_confidence_estimate_is_the_statistic_of_the_cloud_as_it_is_now(kitc
 
     assert np.array_equal(cloud._variation[: cloud.cells], before) and cloud.stale_frames == 2
     assert FusedCloud(0.01).estimate_confidence(0.7) is None
+    tiny = FusedCloud(0.01)  # one block, so every block is drawn: the exact values, no error
+    tiny.integrate(np.array([[0.001, 0.001, 0.001], [0.011, 0.001, 0.002]]), np.tile(np.eye(3) * 1e-6, (2, 1, 1)))
+    one = tiny.estimate_confidence(0.7)
+    tiny.refresh()
+    assert one is not None and one.sampled_cells == 2 and one.mean_confidence_se == one.coverage_se == 0
+    assert one.mean_confidence == pytest.approx(tiny.confidence_summary(0.7)[0], abs=1e-6)
     with pytest.raises(ValueError, match="threshold"):
         cloud.estimate_confidence(float("nan"))
     with pytest.raises(ValueError, match="blocks"):
