@@ -131,6 +131,10 @@ def frame_message(event: Mapping[str, Any], stats: Mapping[str, Any] | None) -> 
         "mean_confidence": None if stats is None else stats["mean_confidence"],
         "coverage": None if stats is None else stats["coverage"],
         "cells": None if stats is None else stats["cells"],
+        # the standard error of mean_confidence while it is a live estimate (the stats' "estimate"), else null
+        "mean_confidence_se": None
+        if not (stats and stats.get("estimate"))
+        else stats["estimate"]["mean_confidence_se"],
         # how many frames those figures lag this one: they are current as of the stats' frames less their stale ones
         "stale_frames": None
         if stats is None

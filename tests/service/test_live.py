@@ -346,6 +346,7 @@ def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(fram
     """With the cells' statistics held back (no refresh can finish), the live stats are an estimate of the cloud as
     it is, within their standard errors of the exact statistic; once frames stop they are the exact one."""
     from service.live.hub import LiveHub, Subscriber
+    from service.live.protocol import frame_message
     from service.pipeline import ScanSession
     from tests.utils.server import as_the_server_sees_it
 
@@ -383,9 +384,15 @@ def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(fram
         assert 0 < estimate["sampled_cells"] < exact_cells
         assert abs(live["mean_confidence"] - exact_mean) < 4 * estimate["mean_confidence_se"] + 1e-6
         assert abs(live["coverage"] - exact_share) < 4 * estimate["coverage_se"] + 1e-6
+        last_frame = hub.state().frame  # a frame message carries the estimate's figures and its standard error
+        assert last_frame is not None
+        message = frame_message(last_frame, live)
+        assert message["mean_confidence"] == live["mean_confidence"] and message["stale_frames"] == 0
+        assert message["mean_confidence_se"] == estimate["mean_confidence_se"]
         final = stats_when(lambda s: s["estimate"] is None and s["stale_frames"] == 0)  # a second after the last
         assert final["mean_confidence"] == pytest.approx(exact_mean, abs=1e-6)
         assert final["coverage"] == pytest.approx(exact_share, abs=1e-6) and final["refresh_stale_frames"] == 0
+        assert frame_message(last_frame, final)["mean_confidence_se"] is None  # exact: no error to tell
     finally:
         hub.close()
         hub.join(5)

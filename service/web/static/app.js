@@ -637,7 +637,11 @@ function onMessage(message) {
       c.frames = message.frames_integrated;
       c.rejected = message.frames_rejected;
       c.points = message.points;
-      if (message.cells != null) { c.cells = message.cells; c.meanConfidence = message.mean_confidence; }
+      if (message.cells != null) {
+        c.cells = message.cells;
+        c.meanConfidence = message.mean_confidence;
+        c.confidenceSe = message.mean_confidence_se ?? null;
+      }
       state.fpsSamples.push([now, c.frames]);
       if (message.accepted) { state.cloudDirty = true; state.sliceDirty = true; }
       break;
