@@ -238,8 +238,8 @@ def test_start_and_stop_a_capture_from_the_page(live: tuple[Page, ConsoleLog], r
     wait_for(page, "() => window.scanfuse.debug.cloudPointsDrawn > 100 && window.scanfuse.state.counters.frames > 0")
     assert page.url.split("?")[0].endswith(f"/view/{session_id}")
     wait_for(page, f"() => document.getElementById('session-picker').value === '{session_id}'")
-    if page.inner_text("#session-state") == "running":
-        page.click("#stop-capture")
+    # the synthetic source may end on its own meanwhile (the button is then disabled): check and click in one step
+    page.evaluate("() => { const b = document.getElementById('stop-capture'); if (!b.disabled) b.click(); }")
     wait_for(page, "() => ['stopped', 'stopping'].includes(document.getElementById('session-state').textContent)")
     status = call("GET", f"{replaying_server}/sessions/{session_id}", token=ALPHA)[1]
     assert status["state"] in ("stopped", "stopping")
