@@ -461,16 +461,15 @@ def _dirty_blocks(
 ) -> NDArray[np.int32]:
     """Indices of the blocks within ``span`` blocks of a block holding a pending cell, each once."""
     mark = np.zeros(n_blocks, np.bool_)
+    width = 2 * span + 1
+    near = np.empty(width**3, np.int64)
+    corner = np.empty((width**3, 3), np.int64)
     for b in range(n_blocks):
         if pending_starts[b + 1] == pending_starts[b]:
             continue
         bx, by, bz = _block_coordinates(block_keys[b])
-        for a in range(-span, span + 1):
-            for e in range(-span, span + 1):
-                for c in range(-span, span + 1):
-                    index = find_block(table_keys, table_blocks, ((bx + a) << 38) | ((by + e) << 19) | (bz + c))
-                    if index >= 0:
-                        mark[index] = True
+        for k in range(_near_blocks(bx, by, bz, span, table_keys, table_blocks, near, corner)):
+            mark[near[k]] = True
     return np.flatnonzero(mark).astype(np.int32)
 
 
