@@ -170,7 +170,7 @@ class ConfidenceEstimate:
 T = TypeVar("T", bound=np.generic)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class _RefreshJob:
     """One refresh's work: the kernel's inputs and outputs (copies, or the cloud's own arrays in place)."""
 
@@ -201,7 +201,10 @@ class _RefreshJob:
     noise_aware: bool
 
     def run(self) -> int:
-        """The refresh kernel (``_cells.refresh_cells``, compiled, without the GIL); how many cells it recomputed."""
+        """The refresh kernel (``_cells.refresh_cells``, compiled, without the GIL); how many cells it recomputed.
+        A copied job first copies the statistics it rewrites (its views of the cloud's until then)."""
+        if self.copied:
+            self.sums, self.normals, self.variation = self.sums.copy(), self.normals.copy(), self.variation.copy()
         done = _cells.refresh_cells(
             self.new_from, self.rebuild, self.pending, self.old, self.deferred_row, self.deferred_old,
             self.table_keys, self.table_blocks, self.block_keys, self.block_cells, len(self.block_keys),
@@ -244,6 +247,8 @@ class FusedCloud:
         self._n_blocks = 0
         self._frames = 0
         self._epoch_frame = 0  # the frames from this one on are not refreshed yet
+        self._refreshes = 0  # refreshes finished
+        self._refresh_buffers: dict[str, NDArray[Any]] = {}  # what refreshes copy the moments into (keep_buffers)
         self._n_pending = 0
         self._pending = np.zeros(1 << 12, np.int32)
         self._old = np.zeros((1 << 12, 16), np.float32)
@@ -474,7 +479,13 @@ class FusedCloud:
             cloud._frames = int(table.last_frame.max()) + 1
         return cloud
 
-    def refresh(self, *, min_change: float = 0.0, run_kernel: Callable[[Callable[[], int]], int] | None = None) -> int:
+    def refresh(
+        self,
+        *,
+        min_change: float = 0.0,
+        run_kernel: Callable[[Callable[[], int]], int] | None = None,
+        keep_buffers: bool = False,
+    ) -> int:
         """Recompute C_i, normals and lambda_i of the cells touched since the last refresh and of the cells
         within the kernel's reach of them; returns how many cells were recomputed.
 
@@ -491,6 +502,10 @@ class FusedCloud:
         run_kernel: how the kernel (the part without the lock) is run, given the call that runs it: None runs it
         on this thread; a live refresh runs it on a thread of lower priority, so that taking and putting back the
         statistics, under the lock, keep this thread's.
+
+        keep_buffers: keep the buffers the moments were copied into for the next refresh (a live one, while frames
+        keep coming: ~80 bytes a cell), so that the copy under the lock writes to pages already mapped; without,
+        they are let go.
         """
         if not min_change >= 0:
             raise ValueError(f"min_change must be >= 0, got {min_change}")
@@ -502,6 +517,8 @@ class FusedCloud:
             done = job.run() if run_kernel is None else run_kernel(job.run)
             with self._lock:
                 self._finish_refresh(job)
+            if not keep_buffers:
+                self._refresh_buffers.clear()
             return done
 
     def _refresh_locked(self) -> int:
@@ -546,16 +563,39 @@ class FusedCloud:
         def take(array: NDArray[T]) -> NDArray[T]:
             return array.copy() if copy else array
 
+        def moments(name: str, array: NDArray[T]) -> NDArray[T]:  # the large ones, into the kept buffers
+            return self._copy_for_refresh(name, array) if copy else array
+
+        # copied under the lock: only what fusion writes meanwhile (the moments, the hash and the blocks). The cells'
+        # keys, sums, normals and lambda (rows below n) change only when a refresh puts its statistics back, and one
+        # refresh runs at a time: the job copies them outside the lock (``run``), from views of the arrays now
         return _RefreshJob(
             n=n, frames=self._frames, new_from=self._new_from, rebuild=rebuild, pending=pending, old=old,
             deferred_row=deferred_row, deferred_old=kept_old, table_keys=take(self._table_keys),
             table_blocks=take(self._table_blocks), block_keys=take(self._block_keys[:blocks]),
-            block_cells=take(self._block_cells[:blocks]), keys=take(self._keys[:n]), w=take(self._w[:n]),
-            s1=take(self._s1[:n]), m2=take(self._m2[:n]), omega=take(self._omega[:n]), sums=take(self._sums[:n]),
-            normals=take(self._normals[:n]), variation=take(self._variation[:n]), copied=copy,
+            block_cells=moments("block_cells", self._block_cells[:blocks]), keys=self._keys[:n],
+            w=moments("w", self._w[:n]), s1=moments("s1", self._s1[:n]), m2=moments("m2", self._m2[:n]),
+            omega=moments("omega", self._omega[:n]), sums=self._sums[:n],
+            normals=self._normals[:n], variation=self._variation[:n], copied=copy,
             voxel_size=self.voxel_size, kernel_sigma_m=self.kernel_sigma_m, cutoff=self.cutoff,
             noise_aware=self.noise_aware,
         )  # fmt: skip
+
+    def _copy_for_refresh(self, name: str, array: NDArray[T]) -> NDArray[T]:
+        """A copy of ``array`` in the refresh's buffer ``name`` (grown by a quarter when too small): pages written
+        before cost no faults, which on a large cloud take as long as the copy itself (under the lock)."""
+        buffer = self._refresh_buffers.get(name)
+        if (
+            buffer is None
+            or len(buffer) < len(array)
+            or buffer.shape[1:] != array.shape[1:]
+            or buffer.dtype != array.dtype
+        ):
+            buffer = np.empty((int(len(array) * 1.25) + 1024, *array.shape[1:]), array.dtype)
+            self._refresh_buffers[name] = buffer
+        copied: NDArray[T] = buffer[: len(array)]
+        np.copyto(copied, array)
+        return copied
 
     def _finish_refresh(self, job: _RefreshJob) -> None:
         """Put a refresh's statistics in place (under the cloud's lock): the cells that existed when it began."""
@@ -564,6 +604,7 @@ class FusedCloud:
             self._sums[:n], self._normals[:n], self._variation[:n] = job.sums, job.normals, job.variation
         self._epoch_frame = job.frames
         self._new_from = job.n
+        self._refreshes += 1
         self._mean_confidence = float(np.mean(1.0 - 3.0 * self._variation[: job.n]))
 
     def _moment_change(self, slots: NDArray[np.int32], old: NDArray[np.float32]) -> FloatArray:
@@ -605,6 +646,47 @@ class FusedCloud:
             share = float(np.count_nonzero(confidence >= threshold)) / len(confidence)
             return float(confidence.mean()), share, len(confidence), stale
 
+    def _sample_blocks(self, rng: np.random.Generator, blocks: int, *, whole: bool) -> tuple[Any, ...] | None:
+        """The cells of ``blocks`` blocks drawn at random, their lambda now (``_cells.sample_variation``) and their
+        confidence as of the last refresh, plus that refresh's confidences: (cells, blocks in the cloud, frames,
+        cells refreshed, (R,) confidences then, (B, 64) lambda now, (B, 64) slots, (B, 64) confidence then or NaN).
+        The blocks are taken ``_ESTIMATE_CHUNK`` at a time, each under the lock, so that fusion waits for one chunk
+        at most, never for the whole sample (with ``whole``: all under the lock at once). None when a refresh
+        finished meanwhile (the confidences then would mix two refreshes); () for an empty cloud."""
+        # with ``whole`` the lock is held throughout (outer), else taken for the counts and for each chunk (inner)
+        outer, inner = (self._lock, contextlib.nullcontext()) if whole else (contextlib.nullcontext(), self._lock)
+        with outer:
+            with inner:
+                population, cells, frames, refreshed = self._n_blocks, self._n, self._frames, self._new_from
+                generation = self._refreshes
+            if cells == 0:
+                return ()
+            drawn = np.arange(population) if population <= blocks else np.sort(rng.choice(population, blocks, False))
+            chosen = drawn.astype(np.int32)
+            step = len(chosen) if whole else _ESTIMATE_CHUNK
+            parts: list[tuple[NDArray[np.float32], NDArray[np.int32], FloatArray]] = []
+            for start in range(0, len(chosen), step):
+                part = chosen[start : start + step]
+                with inner:
+                    if self._refreshes != generation:
+                        return None
+                    variation = _cells.sample_variation(
+                        part, self._table_keys, self._table_blocks, self._block_keys, self._block_cells,
+                        self._keys, self._w, self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m,
+                        self.cutoff, self.noise_aware,
+                    )  # fmt: skip
+                    slots = self._block_cells[part]
+                    then = 1.0 - 3.0 * self._variation[slots].astype(np.float64)
+                parts.append((variation, slots, np.where((slots >= 0) & (slots < refreshed), then, np.nan)))
+            # rows below ``refreshed`` change only when a refresh finishes: read outside the lock, then checked
+            before = 1.0 - 3.0 * self._variation[:refreshed].astype(np.float64)
+            if self._refreshes != generation:
+                return None
+        return (
+            cells, population, frames, refreshed, before, np.concatenate([v for v, _, _ in parts]),
+            np.concatenate([k for _, k, _ in parts]), np.concatenate([b for _, _, b in parts]),
+        )  # fmt: skip
+
     def estimate_confidence(
         self, threshold: float, *, blocks: int = 256, seed: int | None = None
     ) -> ConfidenceEstimate | None:
@@ -624,19 +706,13 @@ class FusedCloud:
         if blocks < 2:
             raise ValueError(f"blocks must be >= 2 (a standard error needs two), got {blocks}")
         rng = np.random.default_rng(seed)
-        with self._lock:
-            population, cells, frames, refreshed = self._n_blocks, self._n, self._frames, self._new_from
-            if cells == 0:
-                return None
-            chosen = np.sort(np.arange(population) if population <= blocks else rng.choice(population, blocks, False))
-            variation = _cells.sample_variation(
-                chosen.astype(np.int32), self._table_keys, self._table_blocks, self._block_keys, self._block_cells,
-                self._keys, self._w, self._s1, self._m2, self._omega, self.voxel_size, self.kernel_sigma_m,
-                self.cutoff, self.noise_aware,
-            )  # fmt: skip
-            slots = self._block_cells[chosen]
-            before = 1.0 - 3.0 * self._variation[:refreshed].astype(np.float64)
-            sampled_before = np.where((slots >= 0) & (slots < refreshed), 1.0 - 3.0 * self._variation[slots], np.nan)
+        for attempt in range(_ESTIMATE_ATTEMPTS):
+            taken = self._sample_blocks(rng, blocks, whole=attempt == _ESTIMATE_ATTEMPTS - 1)
+            if taken is not None:
+                break
+        if not taken:  # an empty cloud (the last try, under the lock throughout, is never None)
+            return None
+        cells, population, frames, refreshed, before, variation, slots, sampled_before = taken
         held = slots >= 0
         counts = held.sum(axis=1).astype(np.float64)
         now = 1.0 - 3.0 * variation.astype(np.float64)
@@ -660,6 +736,12 @@ class FusedCloud:
             mean_confidence=mean, mean_confidence_se=mean_se, coverage=share, coverage_se=share_se,
             sampled_cells=int(counts.sum()), cells=cells, frames=frames,
         )  # fmt: skip
+
+    @property
+    def refreshes(self) -> int:
+        """How many refreshes of the statistics have finished: a view of them (``snapshot(refresh=False)``) changes
+        only in the cells' positions, weights and counts until this changes."""
+        return self._refreshes
 
     @property
     def stale_frames(self) -> int:
@@ -754,6 +836,10 @@ class FusedCloud:
 _CELL_ARRAYS: tuple[str, ...] = ("_keys", "_count", "_last_frame", "_w", "_w2", "_s1", "_m2", "_omega")
 _CELL_ARRAYS += ("_normals", "_variation", "_sums", "_queued")
 _PENDING_FLOOR = 1 << 16
+# a live estimate takes its blocks this many at a time under the lock (~5 ms each on 2 cores at 1 cm); after as many
+# tries that a refresh finished during, it takes them all at once
+_ESTIMATE_CHUNK = 32
+_ESTIMATE_ATTEMPTS = 3
 _PENDING_MOST = 1 << 19  # 32 MB of old sums at most; beyond, a refresh sums everything afresh
 # beyond this share of the cells queued, the next refresh sums every cell afresh. Without deferring, 0.25 and 0.75
 # cost the same on a live replay at 1 cm (benchmarks/bench_refresh_policy.py, docs/BENCHMARKS.md); a refresh that

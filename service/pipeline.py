@@ -273,14 +273,16 @@ class ScanSession:
                 return False
             self._refresh_started_at = time.monotonic()
             change = LIVE_MIN_CHANGE if more_coming else 0.0
-            self._refresher = threading.Thread(target=self._refresh_live, args=(change,), name="stats", daemon=True)
+            self._refresher = threading.Thread(
+                target=self._refresh_live, args=(change, more_coming), name="stats", daemon=True
+            )
             self._refresher.start()
             return True
 
-    def _refresh_live(self, min_change: float) -> None:
+    def _refresh_live(self, min_change: float, more_coming: bool) -> None:
         start = time.perf_counter()
-        try:
-            self.cloud.refresh(min_change=min_change, run_kernel=_kernel_at_lower_priority)
+        try:  # while frames keep coming, the next one copies into the same buffers
+            self.cloud.refresh(min_change=min_change, run_kernel=_kernel_at_lower_priority, keep_buffers=more_coming)
         except Exception:  # a failed refresh leaves the last statistics; the next one (or the final) tries again
             logger.exception("a live refresh of the statistics failed")
         finally:

@@ -244,6 +244,22 @@ def test_the_confidence_summary_read_in_place_matches_a_snapshot(kitchen_frames:
     assert 0.0 < share < 1.0
 
 
+def test_refreshes_count_the_refreshes_that_finished(kitchen_frames: list) -> None:
+    """What a live view goes by to know whether the statistics changed: one more for each refresh that took in
+    something (a refreshing snapshot's included), none for one that found nothing to do or for fusion alone."""
+    cloud = FusedCloud(0.01)
+    first, second = kitchen_frames[0], kitchen_frames[1]
+    assert cloud.refreshes == 0
+    cloud.integrate(first.points, first.covariances, viewpoint=first.viewpoint)
+    assert cloud.refreshes == 0 and cloud.refresh() > 0 and cloud.refreshes == 1
+    assert cloud.refresh() == 0 and cloud.refreshes == 1  # nothing touched since
+    cloud.snapshot(refresh=True)
+    assert cloud.refreshes == 1
+    cloud.integrate(second.points, second.covariances, viewpoint=second.viewpoint)
+    assert cloud.refreshes == 1 and cloud.snapshot(refresh=False).stale_frames == 1
+    assert cloud.snapshot(refresh=True).stale_frames == 0 and cloud.refreshes == 2
+
+
 def test_the_surface_a_planner_reads_is_the_snapshots(kitchen_frames: list) -> None:
     """``surface`` copies the positions, normals and noise covariances a snapshot holds (the cells refreshed last
     while frames are pending), and nothing else; they follow the raw observations: each position is its cell's
