@@ -52,7 +52,8 @@ def view_changed(before: dict[str, Any] | None, after: dict[str, Any]) -> bool:
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
     recomputed on two threads of their own, each at most once per interval and only after new frames (the regions
-    at least three times their own query time apart while frames come; once none came for an interval, at once).
+    at least three times their own query time apart while frames come, and only once a refresh of the statistics
+    has finished since the last; once none came for an interval, at once).
     While frames came within that interval, both are read as of the session's last live refresh (``Session.snapshot(
     live=True)``; the mean confidence and coverage then estimated for the cloud as it is, ``Session.
     estimate_confidence``), and computed once more, up to date, once they stop. With the regions, the best next
@@ -92,6 +93,7 @@ class LiveHub:
         self._stats_stale = True  # compute once for the first subscriber
         self._regions_stale = True
         self._last_frame_at = -math.inf
+        self._regions_refreshes = -1  # the cloud's refreshes when the last regions were computed
         self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
         self._stats_thread = threading.Thread(target=self._run_stats, name=f"live-stats-{session.id}", daemon=True)
 
@@ -215,6 +217,9 @@ class LiveHub:
                 quiet_at = self._last_frame_at + self.regions_interval_s
             now = time.monotonic()
             waits = [self.poll_s]
+            if regions_due and now < quiet_at and self.session.scan.cloud.refreshes == self._regions_refreshes:
+                regions_due = False  # live, they would come from the same statistics: only positions and weights moved
+                waits.append(quiet_at - now)  # then up to date once frames stop
             # the spacing leaves the cores to fusion: once no frame came for an interval, the regions catch up at once
             if regions_due and (now >= next_regions or now >= quiet_at):
                 self._computing(self._compute_regions)
@@ -281,6 +286,7 @@ class LiveHub:
             self._regions_stale = live
         summary = self.session.scan.summary
         frames = summary.frames - summary.frames_rejected
+        refreshes = self.session.scan.cloud.refreshes
         try:  # one snapshot and one occupancy grid for the regions' views and the best next view
             snapshot = self.session.snapshot(live=live)
             grid = self.session.planning_grid(snapshot)
@@ -291,6 +297,7 @@ class LiveHub:
         best = self._best_next_view(snapshot, grid)
         with self._lock:
             self._regions = regions
+            self._regions_refreshes = refreshes
             self._regions_frames = frames
             self._regions_version += 1
             if best is not None and view_changed(self._best_view, best):

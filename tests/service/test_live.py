@@ -398,3 +398,59 @@ def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(fram
         hub.join(5)
         session.stop()
         loop.close()
+
+
+def test_live_regions_follow_the_refreshes_while_frames_come(frames: list[Any]) -> None:
+    """While frames come, the live regions are those of the statistics as of the last refresh, so they are computed
+    again only once a refresh has finished (positions and weights alone move between two): with every refresh
+    held back, seconds of frames bring no new regions; once one finishes they follow, and once frames stop they are
+    up to date (what a REST read says)."""
+    from service.live.hub import LiveHub, Subscriber
+    from tests.utils.server import as_the_server_sees_it
+
+    pushed = [as_the_server_sees_it(f) for f in frames[:8]]
+    session = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=None).create(
+        station="s", source={"kind": "push"}, voxel_size=0.02, fidelity=True
+    )
+    loop = asyncio.new_event_loop()
+    hub = LiveHub(session, stats_interval_s=0.05, regions_interval_s=1.0, coverage_threshold=0.7)
+    hub.start(Subscriber(loop, LiveOptions(regions_limit=5)))
+
+    def stream_for(seconds: float) -> None:
+        """Push frames one after the other (each once fused) for ``seconds``: never a second without one."""
+        end = time.monotonic() + seconds
+        for frame in itertools.cycle(pushed):
+            count = session.scan.summary.frames
+            session.push(frame)
+            while session.scan.summary.frames == count:
+                time.sleep(0.005)
+            if time.monotonic() > end:
+                return
+
+    def regions_version() -> int:
+        return hub.state().regions_version
+
+    try:
+        deadline = time.monotonic() + 30
+        while regions_version() < 1:  # the first subscriber's regions, at once (an empty cloud)
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        first = regions_version()
+        with session.scan.cloud._refresh_lock:  # every refresh waits: the statistics stay as they were
+            stream_for(2.5)  # a regions interval would have let 2 computations through
+            assert regions_version() == first and session.scan.cloud.refreshes == 0
+        stream_for(2.0)  # the live refresh held back finishes now, and the regions follow it
+        assert session.scan.cloud.refreshes >= 1 and regions_version() > first
+        fused = session.scan.summary.frames - session.scan.summary.frames_rejected
+        deadline = time.monotonic() + 30
+        # a second after the last frame: computed once more, up to date (no longer stale, nothing computing)
+        while hub._regions_stale or hub._busy or (state := hub.state()).regions_frames != fused:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        rest = session.regions()  # the statistics up to date (nothing queued), as a REST read takes them
+        assert [(r.id, r.cell_count) for r in state.regions] == [(r.id, r.cell_count) for r in rest] and rest
+    finally:
+        hub.close()
+        hub.join(5)
+        session.stop()
+        loop.close()
