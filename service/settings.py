@@ -171,6 +171,13 @@ class ServerSettings(BaseModel):
         "queue_size waiting) four times the session's pixel stride, up to this one, before any is refused (1: never); "
         "each frame's stride is journaled",
     )
+    shed_latency_s: float = Field(
+        0.15,
+        gt=0,
+        description="a pushed frame with frames ahead of it is also fused at a coarser stride (up to max_shed_stride) "
+        "when at the finer one it would be fused later than this after it came, by the time the session's recent "
+        "frames took at their strides",
+    )
     min_voxel_size_m: float = Field(
         0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"
     )

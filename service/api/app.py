@@ -59,6 +59,7 @@ def session_limits(settings: Settings) -> SessionLimits:
         max_source_passes=server.max_source_passes,
         reconnect_timeout_s=server.reconnect_timeout_s,
         max_shed_stride=server.max_shed_stride,
+        shed_latency_s=server.shed_latency_s,
     )
 
 

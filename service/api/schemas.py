@@ -224,6 +224,11 @@ class SessionStatus(BaseModel):
         "SCANFUSE_SERVER__MAX_SHED_STRIDE); null before any",
     )
     strides: dict[str, int] = Field(default_factory=dict, description="frames fused at each pixel stride")
+    fuse_ms: dict[str, float] = Field(
+        default_factory=dict,
+        description="a moving average of how long this session's frames took to fuse at each pixel stride, ms (what "
+        "shedding goes by: SCANFUSE_SERVER__SHED_LATENCY_S)",
+    )
     journal_damage: JournalDamage | None = Field(
         None, description="what a restart found damaged in the session's journal (null: nothing)"
     )

@@ -7,7 +7,9 @@ A refusal names its setting. A quota that frees up by itself (frames waiting for
 
 from __future__ import annotations
 
+import math
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,24 +34,60 @@ class SessionLimits:
     max_source_passes: int = 100
     reconnect_timeout_s: float = 300.0
     max_shed_stride: int = 4
+    shed_latency_s: float = 0.15
 
     def __post_init__(self) -> None:
         names = ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes")
         for name in (*names, "max_shed_stride"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not self.reconnect_timeout_s > 0:
-            raise ValueError(f"reconnect_timeout_s must be positive, got {self.reconnect_timeout_s}")
+        for name in ("reconnect_timeout_s", "shed_latency_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
 
-def shed_stride(waiting: int, queue_size: int, *, base: int, most: int) -> int:
+def shed_stride(
+    waiting: int,
+    queue_size: int,
+    *,
+    base: int,
+    most: int,
+    fusing: bool = False,
+    backlog_s: float = 0.0,
+    seconds: Mapping[int, float] | None = None,
+    latency_s: float = math.inf,
+) -> int:
     """The pixel stride a pushed frame is fused at while ``waiting`` frames (of at most ``queue_size``) wait for
     fusion: the session's ``base`` stride while none waits, twice it while fewer than a quarter of the queue wait,
     four times from a quarter on (a 4x stride is ~1/16 of the work), never more than ``most`` (nor less than base).
-    A frame waits for those ahead of it: at 30 frames/s, a queue that fills before the stride coarsens costs its
-    depth times 33 ms of latency (a frame at stride 1 takes ~60 ms on 640x480 at 1 cm, at stride 4 ~6 ms)."""
+
+    With ``seconds`` (stride -> how long this session's recent frames took to fuse at it) and ``backlog_s`` (how
+    long the frames ahead of this one, waiting or being fused (``fusing``), are expected to take still, from those
+    times): the finest of those strides,
+    no finer than the above, at which the frame is expected to be fused within ``latency_s`` from now; the coarsest
+    when none is. A frame with nothing ahead of it is fused at ``base``. A frame waits for those ahead of it: at
+    30 frames/s, one fused at stride 1 (~70 ms on 640x480 at 1 cm alone, 100-170 ms beside a live view) holds up
+    the next three to five, which the queue alone would fuse at stride 1 and 2 as well."""
     factor = 1 if waiting == 0 else 2 if 4 * waiting < queue_size else 4
-    return max(base, min(base * factor, most))
+    stride = max(base, min(base * factor, most))
+    if not seconds or (waiting == 0 and not fusing):
+        return stride
+    candidates = [c for c in sorted({max(base, min(base * f, most)) for f in (1, 2, 4)}) if c >= stride]
+    for candidate in candidates:
+        if backlog_s + expected_seconds(candidate, seconds) <= latency_s:
+            return candidate
+    return candidates[-1]
+
+
+def expected_seconds(stride: int, seconds: Mapping[int, float]) -> float:
+    """How long a frame at ``stride`` is expected to take to fuse, from ``seconds`` (stride -> recent frames'
+    time): its own figure, else the nearest stride's scaled by the pixels (1 / stride^2); 0 with none."""
+    if stride in seconds:
+        return float(seconds[stride])
+    if not seconds:
+        return 0.0
+    known = min(seconds, key=lambda k: abs(math.log(k / stride)))
+    return float(seconds[known]) * (known / stride) ** 2
 
 
 def frame_bytes(frame: DepthFrame) -> int:

@@ -54,6 +54,8 @@ class SessionManager(StationRegistry[Session]):
         self.points_options = points_options
         self.root = None if data_dir is None else data_dir / "sessions"
         self.trash = None if data_dir is None else data_dir / "trash"  # deleted session folders on their way out
+        # (station, voxel size) -> the fusion times of its last push session (``Session.fuse_seconds``, live)
+        self._fuse_seconds: dict[tuple[str, float], dict[int, float]] = {}
 
     def create(
         self,
@@ -110,7 +112,10 @@ class SessionManager(StationRegistry[Session]):
             station_disk_bytes=lambda: sum(s.disk_bytes() for s in self.list(station=station)),
             passes=passes,
             failed_before=failed,
+            fuse_seconds=dict(self._fuse_seconds.get((station, voxel_size), {})) if kind == "push" else {},
         )
+        if kind == "push":
+            self._fuse_seconds[(station, voxel_size)] = session.fuse_seconds
         if source_passes is not None and replay_frames is None:  # a replay only rebuilds: its passes are counted
             source_passes.on_pass = session.pass_read
         if stopped:  # before the first save, so that no crash ever finds "running" on disk

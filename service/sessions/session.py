@@ -26,6 +26,7 @@ from service.sessions.limits import (
     QuotaExceeded,
     SessionLimits,
     StationLoad,
+    expected_seconds,
     folder_bytes,
     frame_bytes,
     shed_stride,
@@ -39,6 +40,7 @@ RECONNECT_DELAY_S = 3.0
 # a push session whose last frame came less than this ago is still streaming, even with nothing queued at the moment
 # (at 30 frames/s fusion that keeps up empties the queue between frames): its live refreshes go on deferring
 PUSH_QUIET_S = 0.5
+FUSE_SECONDS_WEIGHT = 0.2  # of the newest frame in the moving average of a stride's fusion time
 logger = logging.getLogger("scanfuse.sessions")
 
 
@@ -64,7 +66,9 @@ class Session:
     another thread or loop).
 
     A push session sheds load before it refuses frames: while frames wait for fusion, each new one is fused at
-    a coarser pixel stride (``shed_stride``, up to ``limits.max_shed_stride``), journaled with it, so that a
+    a coarser pixel stride (``shed_stride``, up to ``limits.max_shed_stride``): by the frames waiting, and by when
+    it would be fused (the frames ahead of it at the time this session's recent frames took at their strides,
+    ``fuse_seconds``, against ``limits.shed_latency_s``). Each frame's stride is journaled with it, so that a
     restart fuses every frame as it was fused. ``strides`` counts the frames fused at each stride.
     """
 
@@ -107,6 +111,12 @@ class Session:
     strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames fused at it
     last_stride: int | None = field(default=None, init=False)
     _last_push_at: float = field(default=-math.inf, init=False)  # time.monotonic() of the last frame queued
+    # stride -> a moving average of how long this session's frames took to fuse at it, s (the live load included);
+    # a new session starts from its station's last one's (at the same voxel size), so that its first frames shed too
+    fuse_seconds: dict[int, float] = field(default_factory=dict)
+    _queued_strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames queued at it
+    _fusing: tuple[int, float] | None = field(default=None, init=False)  # (stride, time.monotonic() it began)
+    _backlog_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
@@ -150,6 +160,8 @@ class Session:
                 self._release(nbytes)
                 raise
             self._last_push_at = time.monotonic()
+            with self._backlog_lock:
+                self._queued_strides[stride] = self._queued_strides.get(stride, 0) + 1
             self._queue.put_nowait((frame, self._last_push_at, nbytes, stride))
             self.frames_received += 1
             return stride
@@ -160,8 +172,21 @@ class Session:
         return int(self.scan.points_options.get("stride") or 1)
 
     def _stride_for_push(self) -> int:
+        seconds = dict(self.fuse_seconds)
+        with self._backlog_lock:  # the frames ahead: waiting, and the one being fused (handed over under this lock)
+            queued, fusing = dict(self._queued_strides), self._fusing
+        backlog = sum(n * expected_seconds(stride, seconds) for stride, n in queued.items())
+        if fusing is not None:  # what it has left, by its stride's time
+            backlog += max(0.0, expected_seconds(fusing[0], seconds) - (time.monotonic() - fusing[1]))
         return shed_stride(
-            self._queue.qsize(), self.queue_size, base=self.base_stride, most=self.limits.max_shed_stride
+            sum(queued.values()),
+            self.queue_size,
+            base=self.base_stride,
+            most=self.limits.max_shed_stride,
+            fusing=fusing is not None,
+            backlog_s=backlog,
+            seconds=seconds,
+            latency_s=self.limits.shed_latency_s,
         )
 
     def _check_quotas(self) -> None:
@@ -263,9 +288,13 @@ class Session:
                 self._release(0 if item is _STOP else item[2])
                 break
             frame, received, nbytes, stride = item
+            with self._backlog_lock:
+                self._queued_strides[stride] -= 1
+                self._fusing = (stride, time.monotonic())
             try:
                 self._fuse(frame, received, stride)
             finally:
+                self._fusing = None
                 self._release(nbytes)
             if self.state == "stopping" and self._queue.empty():
                 break
@@ -360,6 +389,10 @@ class Session:
         self.strides[stride] = self.strides.get(stride, 0) + 1
         try:
             outcome = self.scan.add_frame(frame, stride=stride)
+            before = self.fuse_seconds.get(stride)
+            self.fuse_seconds[stride] = (
+                outcome.seconds if before is None else before + FUSE_SECONDS_WEIGHT * (outcome.seconds - before)
+            )
             accepted, reason = outcome.accepted, outcome.reason
             pose_sigma = (outcome.pose_sigma_m, outcome.pose_sigma_deg)
             self.scan.start_refresh_if_due(more_coming=self.streaming())  # on its own thread: fusion goes on
@@ -485,6 +518,7 @@ class Session:
             "queue_depth": self.queue_depth,
             "stride": self.last_stride,
             "strides": {str(k): v for k, v in sorted(dict(self.strides).items())},
+            "fuse_ms": {str(k): round(v * 1000, 1) for k, v in sorted(dict(self.fuse_seconds).items())},
             "journal_damage": self.journal_damage,
             "passes": self.passes if loops(self.source) else None,
             "max_passes": self.limits.max_source_passes if loops(self.source) else None,

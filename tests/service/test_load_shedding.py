@@ -15,7 +15,7 @@ from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
 from service.sessions import SessionBusy, SessionManager
-from service.sessions.limits import SessionLimits, shed_stride
+from service.sessions.limits import SessionLimits, expected_seconds, shed_stride
 from tests.utils.server import as_the_server_sees_it
 
 pytestmark = pytest.mark.timeout(300)
@@ -30,6 +30,34 @@ def test_the_stride_coarsens_with_the_frames_waiting() -> None:
     assert shed_stride(7, 8, base=3, most=2) == 3  # never finer than the session's own stride
     with pytest.raises(ValueError, match="max_shed_stride"):
         SessionLimits(max_shed_stride=0)
+
+
+def test_the_stride_coarsens_when_a_frame_would_be_fused_late() -> None:
+    """Given how long the session's frames took at each stride, a frame with frames ahead of it is fused at the
+    finest stride at which it is expected fused within the latency (the queue's rule is the floor)."""
+    seconds = {1: 0.07, 2: 0.02, 4: 0.006}
+
+    def stride(waiting: int, backlog_s: float, *, fusing: bool = True, most: int = 4, base: int = 1) -> int:
+        return shed_stride(waiting, 8, base=base, most=most, fusing=fusing, backlog_s=backlog_s, seconds=seconds,
+                           latency_s=0.15)  # fmt: skip
+
+    assert stride(0, 0.0, fusing=False) == 1  # nothing ahead: the session's own stride, whatever the times
+    assert stride(0, 0.05) == 1  # 0.05 + 0.07 <= 0.15
+    assert stride(0, 0.10) == 2  # 0.10 + 0.07 > 0.15 >= 0.10 + 0.02
+    assert stride(0, 0.14) == 4  # 0.14 + 0.02 > 0.15 >= 0.14 + 0.006
+    assert stride(0, 0.0) == 1  # the frame ahead overran its time: it may end any moment
+    assert stride(0, 0.30) == 4  # none in time: the coarsest
+    assert stride(1, 0.0) == 2  # never finer than the queue's rule (a frame waiting)
+    assert stride(0, 0.30, most=2) == 2 and stride(0, 0.30, most=1) == 1  # never coarser than most
+    assert stride(0, 0.10, base=2) == 2 and stride(0, 0.14, base=2) == 4  # multiples of the session's stride
+    assert shed_stride(0, 8, base=1, most=4, fusing=True, backlog_s=0.3, seconds={}, latency_s=0.15) == 1  # no times
+    # a stride not timed yet is expected to take the nearest timed one's time, scaled by its pixels (1 / stride^2)
+    assert expected_seconds(2, {1: 0.08}) == pytest.approx(0.02)
+    assert expected_seconds(1, {4: 0.006, 8: 0.002}) == pytest.approx(0.096)
+    assert expected_seconds(4, {1: 0.08, 2: 0.03}) == pytest.approx(0.0075)  # from 2, the nearer
+    assert expected_seconds(2, {}) == 0.0
+    with pytest.raises(ValueError, match="shed_latency_s"):
+        SessionLimits(shed_latency_s=0)
 
 
 def _wait_until(predicate: Any, timeout_s: float = 120.0) -> None:
@@ -50,7 +78,7 @@ def test_a_session_behind_sheds_resolution_journals_it_and_restores_the_same_clo
     cloud_lock = session.scan.cloud._lock
     with cloud_lock:  # fusion stalls in the first frame's integration: the frames pushed meanwhile wait
         session.push(frames[0])
-        _wait_until(lambda: session.queue_depth == 0)
+        _wait_until(lambda: session._fusing is not None)  # taken by the worker: being fused
         for frame in frames[1:]:
             session.push(frame)
         with pytest.raises(SessionBusy):  # 8 waiting: only now is a frame refused
@@ -80,3 +108,42 @@ def test_a_session_behind_sheds_resolution_journals_it_and_restores_the_same_clo
     assert np.array_equal(again.keys, truth.keys)
     np.testing.assert_allclose(again.fidelity, truth.fidelity, rtol=1e-9)
     np.testing.assert_allclose(again.positions, truth.positions, rtol=0, atol=1e-9)
+
+
+def test_frames_behind_a_slow_one_shed_by_the_sessions_own_times_which_its_next_session_starts_from() -> None:
+    """A session times its frames at each stride (status ``fuse_ms``); a frame pushed while one is being fused is
+    coarsened when, by those times, it would be fused later than ``shed_latency_s`` (here: any frame behind
+    another), where the queue alone would fuse it at full resolution. The station's next session starts from
+    these times, so its first frames shed too; another station's does not."""
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:8]
+    limits = SessionLimits(shed_latency_s=1e-6)
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, limits=limits)
+    first = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    assert first.fuse_seconds == {}
+    for count, frame in enumerate(frames[:2], start=1):  # one at a time: nothing ahead, full resolution
+        assert first.push(frame) == 1
+        _wait_until(lambda count=count: first.status()["frames_integrated"] == count)
+    timed = first.status()["fuse_ms"]
+    assert list(timed) == ["1"] and timed["1"] > 0
+
+    def behind_a_stalled_frame(session: Any) -> list[int]:
+        """The strides of 3 frames pushed while the first of 4 is held in its integration."""
+        with session.scan.cloud._lock:
+            strides = [session.push(frames[2])]
+            _wait_until(lambda: session._fusing is not None)  # taken by the worker: being fused
+            strides += [session.push(frame) for frame in frames[3:6]]
+        return strides
+
+    assert behind_a_stalled_frame(first) == [1, 4, 4, 4]  # the queue's rule alone: [1, 1, 2, 4]
+    _wait_until(lambda: first.status()["frames_integrated"] == 6)
+    assert first.status()["strides"] == {"1": 3, "4": 3}
+    assert set(first.status()["fuse_ms"]) == {"1", "4"}
+
+    again = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    assert again.fuse_seconds == first.fuse_seconds and again.fuse_seconds is not first.fuse_seconds
+    assert behind_a_stalled_frame(again) == [1, 4, 4, 4]  # from its first frames on
+    other = manager.create(station="t", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    assert other.fuse_seconds == {} and behind_a_stalled_frame(other) == [1, 1, 2, 4]  # untimed: the queue's rule
+    for session in (first, again, other):
+        session.stop()
+        session.wait(60)
