@@ -121,7 +121,7 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     while transport == "post" and time.monotonic() - start < seconds:
         due = start + seq / 30.0
         if due > time.monotonic():
-            time.sleep(due - time.monotonic())
+            time.sleep(max(0.0, due - time.monotonic()))
         body, query, content_type = frames[seq % len(frames)]
         sent[seq] = time.monotonic()
         status, _ = request(
@@ -186,7 +186,7 @@ def stream_frames(
         while time.monotonic() - start < seconds:
             due = start + seq / 30.0
             if due > time.monotonic():
-                time.sleep(due - time.monotonic())
+                time.sleep(max(0.0, due - time.monotonic()))
             offered = seq
             seq += 1
             if not window.acquire(blocking=False):
