@@ -990,3 +990,41 @@ def surface_arrays(
         for a in range(6):
             covariance6[i, a] = np.float32((np.float64(omega[i, a]) / w[i]) * effective)
     return positions, unit, covariance6
+
+
+@njit(cache=True, nogil=True)
+def moment_change(
+    slots: NDArray[np.int32],
+    old: NDArray[np.float32],
+    w_sum: NDArray[np.float64],
+    s1: NDArray[np.float64],
+    m2: NDArray[np.float32],
+    omega: NDArray[np.float32],
+    sigma: float,
+) -> NDArray[np.float64]:
+    """(P,) how much each queued cell ``slots[i]`` moved since it was queued with ``old[i]`` (W, sum w (p - c) (3),
+    M2 (6), Omega (6)): the largest of its weight's relative growth, its mean's shift over sigma, and the changes of
+    its spread (tr M2 / W) and of its mean noise (tr Omega / W) over sigma^2; 1 for a cell new since (W then 0)."""
+    out = np.empty(slots.shape[0])
+    s2 = sigma * sigma
+    for i in range(slots.shape[0]):
+        cell = slots[i]
+        w_then = np.float64(old[i, 0])
+        if not w_then > 0:
+            out[i] = 1.0
+            continue
+        w_now = w_sum[cell]
+        growth = (w_now - w_then) / w_now if w_now > 0 else 1.0
+        w_safe = w_now if w_now > 0 else 1.0
+        shift2 = 0.0
+        for a in range(3):
+            d = s1[cell, a] / w_safe - np.float64(old[i, 1 + a]) / w_then
+            shift2 += d * d
+        spread_now = (np.float64(m2[cell, 0]) + m2[cell, 3] + m2[cell, 5]) / w_safe
+        spread_then = (np.float64(old[i, 4]) + old[i, 7] + old[i, 9]) / w_then
+        noise_now = (np.float64(omega[cell, 0]) + omega[cell, 3] + omega[cell, 5]) / w_safe
+        noise_then = (np.float64(old[i, 10]) + old[i, 13] + old[i, 15]) / w_then
+        out[i] = max(
+            growth, np.sqrt(shift2) / sigma, abs(spread_now - spread_then) / s2, abs(noise_now - noise_then) / s2
+        )
+    return out

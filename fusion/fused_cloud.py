@@ -608,21 +608,11 @@ class FusedCloud:
         self._mean_confidence = float(np.mean(1.0 - 3.0 * self._variation[: job.n]))
 
     def _moment_change(self, slots: NDArray[np.int32], old: NDArray[np.float32]) -> FloatArray:
-        """(P,) how much each queued cell's moments moved since it was queued (``old``: W, sum w (p - c), M2, noise
-        sum): the largest of its weight's relative growth, its mean's shift over the kernel sigma, and the change
-        of its spread (tr M2 / W) and of its mean noise (tr Omega / W) over sigma^2. A cell new since: 1."""
-        w_now, w_then = self._w[slots], old[:, 0].astype(np.float64)
-        growth = np.divide(w_now - w_then, w_now, out=np.ones_like(w_now), where=w_now > 0)
-        seen = w_then > 0
-        w_then = np.where(seen, w_then, 1.0)
-        w_safe = np.where(w_now > 0, w_now, 1.0)
-        shift = np.linalg.norm(self._s1[slots] / w_safe[:, None] - old[:, 1:4] / w_then[:, None], axis=1)
-        s2 = self.kernel_sigma_m**2
-        trace = (0, 3, 5)
-        spread = np.abs(self._m2[slots][:, trace].sum(1) / w_safe - old[:, [4 + k for k in trace]].sum(1) / w_then)
-        noise = np.abs(self._omega[slots][:, trace].sum(1) / w_safe - old[:, [10 + k for k in trace]].sum(1) / w_then)
-        change = np.maximum.reduce([growth, shift / self.kernel_sigma_m, spread / s2, noise / s2])
-        return np.where(seen, change, 1.0)
+        """(P,) how much each queued cell's moments moved since it was queued (``_cells.moment_change``: the largest
+        of its weight's relative growth, its mean's shift over the kernel sigma, and the change of its spread and of
+        its mean noise over sigma^2; 1 for a cell new since). Compiled: it runs under the lock, at a refresh's start
+        (numpy took 16 ms for 96 k queued cells)."""
+        return _cells.moment_change(slots, old, self._w, self._s1, self._m2, self._omega, self.kernel_sigma_m)
 
     @property
     def deferred_cells(self) -> int:
@@ -778,6 +768,10 @@ class FusedCloud:
             array.setflags(write=False)
         return SurfaceView(positions=positions, normals=normals, covariance6=covariance6, voxel_size=self.voxel_size)
 
+    def _statistics_rows(self, n: int) -> tuple[NDArray[np.int64], tuple[NDArray[np.float32], ...]]:
+        """Copies of the first ``n`` cells' keys, and of their normals, kernel sums and lambda."""
+        return self._keys[:n].copy(), (self._normals[:n].copy(), self._sums[:n].copy(), self._variation[:n].copy())
+
     def snapshot(self, *, refresh: bool = True) -> CloudSnapshot:
         """An immutable copy of the current cells (O(cells)); integration may go on meanwhile.
 
@@ -790,22 +784,35 @@ class FusedCloud:
         """
         if refresh:  # on a copy first: fusion goes on while the kernel runs
             self.refresh()
-        with self._refresh_lock if refresh else contextlib.nullcontext(), self._lock:
-            if refresh:
-                self._refresh_locked()  # what was fused meanwhile (usually nothing)
-            n = self._n if refresh else self._new_from
-            w = self._w[:n].copy()
-            s1 = self._s1[:n].copy()
-            omega = self._omega[:n].copy()
-            w2 = self._w2[:n].copy()
-            snap_keys = self._keys[:n].copy()
-            normals = self._normals[:n].copy()
-            sums = self._sums[:n].copy()
-            variation = self._variation[:n].copy()
-            count = self._count[:n].copy()
-            last = self._last_frame[:n].copy()
-            frames = self._frames
-            stale = self._frames - self._epoch_frame
+        for attempt in range(_SNAPSHOT_ATTEMPTS):
+            # under the lock only what fusion writes (the moments, counts); the keys and statistics (rows below n)
+            # change only when a refresh puts its statistics back: with the refresh lock held none can, without it
+            # one that did meanwhile shows in the count of refreshes, and the copy is taken again (at the last
+            # try, all under the lock)
+            whole = not refresh and attempt == _SNAPSHOT_ATTEMPTS - 1
+            with self._refresh_lock if refresh else contextlib.nullcontext():
+                with self._lock:
+                    if refresh:
+                        self._refresh_locked()  # what was fused meanwhile (usually nothing)
+                    n = self._n if refresh else self._new_from
+                    w = self._w[:n].copy()
+                    s1 = self._s1[:n].copy()
+                    omega = self._omega[:n].copy()
+                    w2 = self._w2[:n].copy()
+                    count = self._count[:n].copy()
+                    last = self._last_frame[:n].copy()
+                    frames = self._frames
+                    stale = self._frames - self._epoch_frame
+                    generation = self._refreshes
+                    if whole:
+                        snap_keys, (normals, sums, variation) = self._statistics_rows(n)
+                if not whole:
+                    snap_keys, (normals, sums, variation) = self._statistics_rows(n)
+            if refresh or whole:
+                break
+            with self._lock:
+                if self._refreshes == generation:
+                    break
         # outside the lock (integration goes on): from the copies, the cells' moments and sums as they were
         local = _cells.local_covariances(n, sums, w, s1, omega, self.kernel_sigma_m, self.noise_aware)
         # positions and noise covariances as surface() computes them (one formula for both)
@@ -840,6 +847,7 @@ _PENDING_FLOOR = 1 << 16
 # tries that a refresh finished during, it takes them all at once
 _ESTIMATE_CHUNK = 32
 _ESTIMATE_ATTEMPTS = 3
+_SNAPSHOT_ATTEMPTS = 3  # likewise a snapshot without refresh, copying the cells' statistics outside the lock
 _PENDING_MOST = 1 << 19  # 32 MB of old sums at most; beyond, a refresh sums everything afresh
 # beyond this share of the cells queued, the next refresh sums every cell afresh. Without deferring, 0.25 and 0.75
 # cost the same on a live replay at 1 cm (benchmarks/bench_refresh_policy.py, docs/BENCHMARKS.md); a refresh that

@@ -23,6 +23,7 @@ def warm_up() -> float:
     """Run the kernels of a session on small synthetic data; returns the seconds it took."""
     from fusion import FusedCloud, cloud_maps_on_plane, low_confidence_regions
     from ingest import frame_to_points, open_source
+    from service.pipeline import LIVE_MIN_CHANGE
 
     start = time.perf_counter()
     frames = list(open_source("synthetic", frames=2, width=64, height=48, focal_px=60.0, fps=1000.0))
@@ -31,7 +32,8 @@ def warm_up() -> float:
         points = frame_to_points(frame, fit_radius_px=2)
         cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
         cloud.snapshot(refresh=False)
-        cloud.refresh()  # the first: new cells summed afresh; the second: old ones updated incrementally
+        # the first: new cells summed afresh; the second: old ones updated incrementally, as a live refresh does
+        cloud.refresh(min_change=LIVE_MIN_CHANGE)
         cloud.estimate_confidence(0.7, blocks=2)  # what a live view says while the refresh lags (under the lock)
     _warm_tracking()
     _warm_planning()

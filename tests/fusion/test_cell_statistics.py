@@ -275,3 +275,28 @@ def test_refreshes_running_while_frames_are_integrated_leave_the_exact_statistic
     np.testing.assert_allclose(a.variation, b.variation, rtol=0, atol=1e-5)
     trace = b.local_covariance6[:, [0, 3, 5]].sum(axis=1, keepdims=True)
     assert np.all(np.abs(a.local_covariance6 - b.local_covariance6) <= 1e-4 * trace)
+
+
+def test_a_queued_cells_change_is_the_largest_of_its_relative_moves() -> None:
+    """``moment_change`` (what a live refresh defers by), on cells built by hand (sigma 1 cm): the largest of the
+    weight's relative growth, the mean's shift over sigma, and the spread's and mean noise's change over sigma^2."""
+    from fusion import _cells
+
+    sigma = 0.01
+    old = np.zeros((4, 16), np.float32)  # W, sum w (p - c), M2 (xx xy xz yy yz zz), Omega (same order)
+    w = np.array([2.0, 2.0, 2.0, 5.0])
+    s1 = np.zeros((4, 3))
+    m2 = np.zeros((4, 6), np.float32)
+    omega = np.zeros((4, 6), np.float32)
+    old[0, 0] = 0.0  # new since it was queued: 1
+    old[1, 0] = 1.9  # grew by 5%; mean moved 1 mm (0.1 sigma); spread 1.5e-5 m^2 (0.15); noise 2e-5 m^2 (0.2)
+    s1[1] = [0.002, 0.0, 0.0]
+    m2[1, [0, 3, 5]] = 1e-5
+    omega[1, [0, 3, 5]] = [2e-5, 1e-5, 1e-5]
+    old[2, 0] = 2.0  # no growth; mean moved from (0, 0, 0) to (3, 4, 0) mm: 5 mm, 0.5 sigma
+    s1[2] = [0.006, 0.008, 0.0]
+    old[3, 0] = 5.0  # nothing moved but the spread, which shrank from 4e-5 to 1e-5 m^2 (0.3)
+    old[3, [4, 7, 9]] = 5 * np.array([2e-5, 1e-5, 1e-5], np.float32)
+    m2[3, [0, 3, 5]] = 5 * np.array([0.5e-5, 0.25e-5, 0.25e-5], np.float32)
+    change = _cells.moment_change(np.arange(4, dtype=np.int32), old, w, s1, m2, omega, sigma)
+    np.testing.assert_allclose(change, [1.0, 0.2, 0.5, 0.3], rtol=1e-5)

@@ -7,7 +7,14 @@ import subprocess
 import sys
 
 KERNELS = {
-    "fusion._cells": ["accumulate", "prepare_frame", "refresh_cells", "local_covariances", "sample_variation"],
+    "fusion._cells": [
+        "accumulate",
+        "prepare_frame",
+        "refresh_cells",
+        "local_covariances",
+        "sample_variation",
+        "moment_change",
+    ],
     "fusion.frame_fits": ["_grid_variation"],
     "fusion._tracking": ["vertex_map", "normal_map", "render_points", "normal_equations", "point_covariances_of_pose"],
 }
