@@ -489,14 +489,18 @@ class Session:
         except ValueError:
             return None
 
-    def status(self) -> dict[str, Any]:
+    def status(self, *, refresh: bool = True) -> dict[str, Any]:
+        """What ``GET /sessions/{id}`` says. refresh: bring the statistics up to date first when nothing is queued
+        (a read of this session); False reads them as of their last refresh (``stale_frames`` says how many frames
+        ago): a listing of every session, which the live page polls, must not refresh each streaming session's
+        cloud (on a 600 k-cell cloud whose live refreshes defer most cells, one exact refresh takes seconds of CPU)."""
         summary = self.scan.summary
         # the state first: once it says stopped, the counters read after it are final. From counters, never a
         # snapshot; the statistics as of their last refresh while frames keep coming, else brought up to date.
         state = self.state
         frames, rejected, points = summary.frames, summary.frames_rejected, summary.points
         cloud = self.scan.cloud
-        if not self._more_coming():
+        if refresh and not self._more_coming():
             cloud.refresh()
         return {
             "id": self.id,

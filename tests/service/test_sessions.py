@@ -209,3 +209,43 @@ def test_a_push_session_streams_until_its_frames_stop_and_refreshes_at_a_lower_p
     session.stop()
     session.wait(30)
     assert session.state == "stopped" and not session.streaming()
+
+
+def test_a_listing_reads_the_statistics_as_they_are_and_a_sessions_own_read_brings_them_up_to_date() -> None:
+    """``status(refresh=False)`` (each session of ``GET /sessions``, which the live page polls) never refreshes: with
+    every refresh held back it says how many frames its statistics lag, and its mean confidence is the last
+    refresh's; ``status()`` (``GET /sessions/{id}``), with nothing queued, is exact: the same as a reference cloud
+    that fused the same frames and was refreshed."""
+    from service.pipeline import ScanSession
+    from tests.utils.server import as_the_server_sees_it
+
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:3]
+    manager = SessionManager(  # compared with frames fused at full resolution: no shedding
+        queue_size=8, region_options={}, points_options={}, data_dir=None, limits=SessionLimits(max_shed_stride=1)
+    )
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    session.push(frames[0])
+    deadline = time.monotonic() + 60
+    while session.status()["stale_frames"] != 0 or session.scan.summary.frames < 1:  # fused and refreshed
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    first = session.status(refresh=False)["mean_confidence"]
+    with session.scan.cloud._refresh_lock:  # no refresh can finish: a read that refreshed would wait here
+        for frame in frames[1:]:
+            session.push(frame)
+        while session.scan.summary.frames < len(frames):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        listed = session.status(refresh=False)
+        assert listed["stale_frames"] == 2 and listed["mean_confidence"] == first
+        assert listed["frames_integrated"] == 3  # the counters are current
+    reference = ScanSession(voxel_size=0.01)
+    for frame in frames:
+        reference.add_frame(frame)
+    reference.cloud.refresh()
+    own = session.status()
+    assert own["stale_frames"] == 0
+    assert own["mean_confidence"] == pytest.approx(reference.cloud.mean_confidence, abs=1e-6)
+    assert own["mean_confidence"] != first
+    session.stop()
+    session.wait(30)

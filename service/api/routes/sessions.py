@@ -83,8 +83,8 @@ def create_session(body: SessionCreate, state: State, who: Station) -> SessionCr
 
 @router.get("/sessions", response_model=list[SessionStatus], responses=error_responses(401))
 def list_sessions(state: State, who: Station) -> list[SessionStatus]:
-    """The caller's sessions with their status."""
-    return [SessionStatus.model_validate(s.status()) for s in state.manager.list(station=who)]
+    """The caller's sessions with their status, the statistics as of each one's last refresh (``stale_frames``)."""
+    return [SessionStatus.model_validate(s.status(refresh=False)) for s in state.manager.list(station=who)]
 
 
 @router.get("/sessions/{session_id}", response_model=SessionStatus, responses=error_responses(401, 404))
