@@ -63,11 +63,12 @@ def shed_stride(
 
     With ``seconds`` (stride -> how long this session's recent frames took to fuse at it) and ``backlog_s`` (how
     long the frames ahead of this one, waiting or being fused (``fusing``), are expected to take still, from those
-    times): the finest of those strides,
-    no finer than the above, at which the frame is expected to be fused within ``latency_s`` from now; the coarsest
-    when none is. A frame with nothing ahead of it is fused at ``base``. A frame waits for those ahead of it: at
-    30 frames/s, one fused at stride 1 (~70 ms on 640x480 at 1 cm alone, 100-170 ms beside a live view) holds up
-    the next three to five, which the queue alone would fuse at stride 1 and 2 as well."""
+    times): the finest of those strides, no finer than the above, at which the frame is expected to be fused within
+    ``latency_s`` from now; the coarsest when none is. A frame with nothing ahead of it is fused at ``base``.
+
+    A frame waits for those ahead of it: at 30 frames/s, one fused at stride 1 (~70 ms on 640x480 at 1 cm alone,
+    100-170 ms beside a live view) holds up the next three to five, which the queue alone would fuse at stride 1
+    and 2 as well."""
     factor = 1 if waiting == 0 else 2 if 4 * waiting < queue_size else 4
     stride = max(base, min(base * factor, most))
     if not seconds or (waiting == 0 and not fusing):
