@@ -512,14 +512,16 @@ class FusedCloud:
         with self._refresh_lock:
             with self._lock:
                 job = self._begin_refresh(min_change=float(min_change), copy=True)
-            if job is None:
-                return 0
-            done = job.run() if run_kernel is None else run_kernel(job.run)
-            with self._lock:
-                self._finish_refresh(job)
-            if not keep_buffers:
-                self._refresh_buffers.clear()
-            return done
+            try:
+                if job is None:
+                    return 0
+                done = job.run() if run_kernel is None else run_kernel(job.run)
+                with self._lock:
+                    self._finish_refresh(job)
+                return done
+            finally:
+                if not keep_buffers:  # also when there was nothing to refresh, or the kernel failed
+                    self._refresh_buffers.clear()
 
     def _refresh_locked(self) -> int:
         """Refresh in place while holding both locks (a refreshed snapshot): every change taken in."""
