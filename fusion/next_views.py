@@ -27,7 +27,9 @@ The best ``k`` views are chosen greedily by their joint gain: after each choice 
 observed and the cells it sees as measured once more; a ray of a later view stops at a voxel a chosen view reveals
 (what lies there, surface or empty, is that view's gain). With more candidates than ``SHORTLIST``, each choice
 scores them all with ``COARSE_RAYS`` times fewer rays each way and casts the best ``SHORTLIST`` in full (the
-same views as casting all in full on the tests' half-seen sphere, in a third of the time on 1 M cells); else
+same views as casting all in full on the tests' half-seen sphere, in a third of the time on 1 M cells; a view
+the rough scores missed that a later choice finds gaining more than an earlier one is cast in full at every
+choice, and the choice starts again, so that the views still come best first); else
 every candidate is cast in full, lazily (a gain only shrinks as views are chosen, so a view is rescored only when
 it reaches the top). ``objective="unobserved"`` scores instead by the unobserved voxels a view sees (each
 weighted by its visibility, as above): the volumetric information gain of Isler et al. 2016, "An information gain
@@ -339,19 +341,9 @@ def next_best_views(
         taken_poses=taken_poses, objective=objective, travel_per_m=travel_per_m, rays=rays, candidates=candidates,
         seed=seed, grid=grid,
     )  # fmt: skip
-    chosen: list[NextView] = []
     if keep is not None and len(plan.poses) > keep:
-        # the frontier and uncertainty sums of a few rays estimate the same areas as those of many: the best in
-        # full are almost always among the best of the rough scores, made afresh after each choice
-        left = np.ones(len(plan.poses), np.bool_)
-        while len(chosen) < min(k, len(plan.poses)):
-            open_ = np.flatnonzero(left)
-            rough = plan.values(open_, plan.score(open_, coarse=True))
-            top = open_[np.argsort(-rough, kind="stable")[:keep]]
-            index = int(top[int(np.argmax(plan.values(top, plan.score(top))))])
-            left[index] = False
-            chosen.append(plan.view(index, plan.cast(index, commit=True)))
-        return chosen
+        return _shortlisted_views(plan, k=k, keep=keep)
+    chosen: list[NextView] = []
     first = plan.score(np.arange(len(plan.poses)))
     heap = [(-plan.value(i, first[i]), i, 0) for i in range(len(plan.poses))]
     heapq.heapify(heap)
@@ -362,6 +354,35 @@ def next_best_views(
             continue
         chosen.append(plan.view(index, plan.cast(index, commit=True)))
     return chosen
+
+
+def _shortlisted_views(plan: _Plan, *, k: int, keep: int) -> list[NextView]:
+    """Greedy choice of ``k`` views, each among the ``keep`` best rough scores (and the views ``must`` below).
+
+    The frontier and uncertainty sums of a few rays estimate the same areas as those of many: the best in full
+    are almost always among the best of the rough scores, made afresh after each choice. When one is not, a later
+    choice can gain more than an earlier one did; as a gain only shrinks as views are chosen, that view would have
+    gained more still at the earlier choice. It is then scored in full at every choice, and the choice starts
+    again, so that the views come best first.
+    """
+    must: set[int] = set()
+    while True:
+        left = np.ones(len(plan.poses), np.bool_)
+        chosen: list[NextView] = []
+        while len(chosen) < min(k, len(plan.poses)):
+            open_ = np.flatnonzero(left)
+            rough = plan.values(open_, plan.score(open_, coarse=True))
+            top = open_[np.argsort(-rough, kind="stable")[:keep]]
+            top = np.concatenate([top, [i for i in sorted(must) if left[i] and i not in top]]).astype(np.int64)
+            index = int(top[int(np.argmax(plan.values(top, plan.score(top))))])
+            left[index] = False
+            chosen.append(plan.view(index, plan.cast(index, commit=True)))
+            if len(chosen) > 1 and chosen[-1].gain > chosen[-2].gain and index not in must:
+                must.add(index)
+                plan.reset()
+                break
+        else:
+            return chosen
 
 
 def best_view_of_each(
@@ -464,6 +485,11 @@ class _Plan:
         coarse = _camera_rays(camera, max(1, columns // COARSE_RAYS), max(1, rows // COARSE_RAYS))
         taken = _near_taken(poses[kept], taken_poses)
         return cls(poses[kept], kept, grid, arguments, coarse, taken, here, objective, travel_per_m)
+
+    def reset(self) -> None:
+        """Undo the views taken (``cast(commit=True)``): the grid's state and variances as built."""
+        self.arguments[2][...] = self.grid.state
+        self.arguments[4][...] = self.grid.variance
 
     def score(self, indices: NDArray[np.int64], *, coarse: bool = False) -> FloatArray:
         """(n, 4) ``_cast`` parts of the candidates ``indices`` on the grid as it stands, in parallel."""

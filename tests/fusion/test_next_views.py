@@ -251,6 +251,25 @@ def test_the_shortlist_keeps_the_views_casting_every_candidate_finds(
         plan(scan, camera, workspace=workspace, shortlist=0)
 
 
+def test_views_come_best_first_even_when_a_short_shortlist_misses_the_best(
+    half_seen_sphere: tuple[Scan, SimulatedCamera],
+) -> None:
+    # a shortlist of 2 of 288 misses views: with seed 1 the old planner's third choice (263 cells) gained more than
+    # its second (259.5); a gain only shrinks as views are chosen, so that view is the better second choice
+    scan, camera = half_seen_sphere
+    workspace = Workspace(shape="sphere", radius_m=0.7, center=(0, 0, 0))
+    for shortlist in (1, 2, 3):
+        for seed in (0, 1, 2):
+            gains = [v.gain for v in plan(scan, camera, workspace=workspace, k=5, shortlist=shortlist, seed=seed)]
+            assert gains == sorted(gains, reverse=True), (shortlist, seed, gains)
+    views = plan(scan, camera, workspace=workspace, k=3, shortlist=2, seed=1)
+    every = plan(scan, camera, workspace=workspace, k=3, shortlist=None, seed=1)
+    # taken alone (nothing chosen before it), the second view gains more than the first did after the first
+    alone = plan(scan, camera, candidates=np.stack([views[1].pose]), k=1, shortlist=None)[0]
+    assert alone.gain >= views[1].gain
+    assert views[1].gain > 265 and sum(v.gain for v in views) >= 0.95 * sum(v.gain for v in every)
+
+
 def test_a_grid_built_once_plans_as_the_grid_each_query_builds(half_seen_sphere: tuple[Scan, SimulatedCamera]) -> None:
     scan, camera = half_seen_sphere
     snapshot = scan.cloud.snapshot()
