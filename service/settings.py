@@ -172,11 +172,25 @@ class ServerSettings(BaseModel):
         "each frame's stride is journaled",
     )
     shed_latency_s: float = Field(
-        0.15,
+        0.1,
         gt=0,
         description="a pushed frame with frames ahead of it is also fused at a coarser stride (up to max_shed_stride) "
         "when at the finer one it would be fused later than this after it came, by the time the session's recent "
         "frames took at their strides",
+    )
+    gil_switch_interval_s: float = Field(
+        0.001,
+        gt=0,
+        le=0.1,
+        description="the server's sys.setswitchinterval: how long a thread running Python code holds the GIL while "
+        "another waits. Python's 5 ms made the fusion worker wait up to that long each time it came back from a "
+        "compiled kernel while request, live and statistics threads ran Python (docs/BENCHMARKS.md)",
+    )
+    ws_compression: bool = Field(
+        False,
+        description="offer permessage-deflate on WebSockets (the live stream and the ingest stream): off, since "
+        "compressing a 600 KB RAW16 frame costs the station and the server CPU that fusion needs "
+        "(docs/BENCHMARKS.md), and a PNG is compressed already",
     )
     min_voxel_size_m: float = Field(
         0.002, gt=0, description="smallest voxel_size_m a session may ask for (finer cells: memory grows as 1/size^3)"

@@ -24,6 +24,7 @@ It is static and needs no token itself; it asks for one when the API answers 401
 from __future__ import annotations
 
 import logging
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -143,6 +144,8 @@ def _lifespan(state: ApiState) -> Any:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         settings, manager = state.settings, state.manager
+        switch_interval = sys.getswitchinterval()  # process-wide: given back at shutdown
+        sys.setswitchinterval(settings.server.gil_switch_interval_s)
         for restored in manager.restore():  # every saved session, to the state of its last acknowledged frame
             state.metrics.watch(restored)
         if settings.server.default_session:
@@ -162,6 +165,7 @@ def _lifespan(state: ApiState) -> Any:
         state.hubs.close()
         manager.close()
         state.frame_pool.shutdown(wait=True)
+        sys.setswitchinterval(switch_interval)
 
     return lifespan
 

@@ -54,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         port=port,
         log_level="warning",
         http=header_deadline_protocol(settings.server.header_timeout_s),  # slowloris: headers have a deadline
+        ws_per_message_deflate=settings.server.ws_compression,
     )
     return 0
 

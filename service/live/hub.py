@@ -15,6 +15,7 @@ import numpy as np
 from fusion import CloudSnapshot, Region
 from fusion.next_views import OccupancyGrid
 from service.live.protocol import ENDED_STATES, HubState, LiveOptions, LiveView
+from service.pipeline import LIVE_REFRESH_NICENESS, lower_thread_priority
 from service.planning import NoViewYet, view_to_dict
 from service.sessions import Session
 
@@ -207,6 +208,7 @@ class LiveHub:
             self._stats_wake.clear()
 
     def _run(self) -> None:
+        lower_thread_priority(LIVE_REFRESH_NICENESS)
         next_regions = 0.0
         first_regions = True
         while True:

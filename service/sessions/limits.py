@@ -34,7 +34,7 @@ class SessionLimits:
     max_source_passes: int = 100
     reconnect_timeout_s: float = 300.0
     max_shed_stride: int = 4
-    shed_latency_s: float = 0.15
+    shed_latency_s: float = 0.1
 
     def __post_init__(self) -> None:
         names = ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes")

@@ -69,3 +69,29 @@ def test_tracking_settings_are_the_tracking_bounds_and_reach_a_session(monkeypat
     monkeypatch.setenv("SCANFUSE_TRACKING__MIN_INLIER_RATIO", "1.5")
     with pytest.raises(ValueError, match="min_inlier_ratio"):
         Settings()
+
+
+def test_the_server_runs_at_its_gil_switch_interval_and_gives_the_old_one_back(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """SCANFUSE_SERVER__GIL_SWITCH_INTERVAL_S is the process's switch interval while the app runs (its lifespan)."""
+    import asyncio
+    import sys
+
+    from service.api.app import create_app
+
+    before = sys.getswitchinterval()
+    monkeypatch.setenv("SCANFUSE_SERVER__GIL_SWITCH_INTERVAL_S", "0.0025")
+    app = create_app(Settings(data_dir=None, tokens="", server={"default_session": False}))
+    seen: list[float] = []
+
+    async def serve() -> None:
+        async with app.router.lifespan_context(app):
+            seen.append(sys.getswitchinterval())
+
+    asyncio.run(serve())
+    assert seen == [pytest.approx(0.0025)] and sys.getswitchinterval() == pytest.approx(before)
+    assert Settings().server.gil_switch_interval_s == 0.0025
+    monkeypatch.setenv("SCANFUSE_SERVER__GIL_SWITCH_INTERVAL_S", "0")
+    with pytest.raises(ValueError, match="gil_switch_interval_s"):
+        Settings()

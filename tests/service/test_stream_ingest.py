@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import struct
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -15,7 +16,7 @@ from websockets.sync.client import ClientConnection, connect
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
-from tests.utils.server import ALPHA, BETA, as_the_server_sees_it, call, png16
+from tests.utils.server import ALPHA, BETA, as_the_server_sees_it, call, png16, running_server
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -118,3 +119,19 @@ def test_another_stations_session_or_no_token_is_closed_with_the_live_streams_co
         assert closed.value.rcvd is not None
         codes.append(closed.value.rcvd.code)
     assert codes == [4404, 1008]
+
+
+def test_websockets_are_not_compressed_unless_the_setting_asks(server: str, tmp_path: Path) -> None:
+    """The client offers permessage-deflate (websockets does by default); the server takes it only with
+    SCANFUSE_SERVER__WS_COMPRESSION: compressing frames would cost the CPU fusion needs."""
+    with ingest(server, new_session(server)) as ws:
+        assert ws.response is not None and ws.response.headers.get("Sec-WebSocket-Extensions") is None
+    env = {
+        "SCANFUSE_TOKENS": f"alpha={ALPHA}",
+        "SCANFUSE_DATA_DIR": str(tmp_path / "data"),
+        "SCANFUSE_SERVER__WS_COMPRESSION": "true",
+    }
+    with running_server(tmp_path / "serve.log", env, "--no-default-session") as base:
+        with ingest(base, new_session(base)) as ws:
+            assert ws.response is not None
+            assert "permessage-deflate" in ws.response.headers.get("Sec-WebSocket-Extensions", "")
