@@ -1,7 +1,7 @@
 """Push benchmark: stations push 640x480 frames at 30 fps over loopback to a real `scanfuse serve`.
 
     .venv/bin/python benchmarks/bench_service.py [--seconds 60] [--stations 1 4] [--transports post ws]
-        [--encodings png protobuf] [--repeats 3]
+        [--encodings png protobuf] [--repeats 3] [--server-env NAME=VALUE ...]
 
 Each station has its own push session and a WebSocket client on /sessions/{id}/live, and pushes either one POST
 per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged).
@@ -214,13 +214,23 @@ def main() -> None:
     parser.add_argument("--transports", nargs="+", choices=["post", "ws"], default=["post", "ws"])
     parser.add_argument("--encodings", nargs="+", choices=["png", "protobuf"], default=["png", "protobuf"])
     parser.add_argument("--repeats", type=int, default=3, help="runs of each case (medians reported)")
+    parser.add_argument(
+        "--server-env",
+        nargs="+",
+        default=[],
+        metavar="NAME=VALUE",
+        help="settings for the server beside its defaults, e.g. SCANFUSE_SERVER__SHED_LATENCY_S=0.15 (printed)",
+    )
     args = parser.parse_args()
+    server_env = dict(item.split("=", 1) for item in args.server_env if "=" in item)
+    if len(server_env) != len(args.server_env):
+        parser.error("--server-env takes NAME=VALUE pairs")
     frames = {encoding: encoded_frames(encoding) for encoding in args.encodings}
     tokens = {f"station{i}": f"bench-token-{i:04d}" for i in range(max(args.stations))}
     stations = ",".join(f"{k}={v}" for k, v in tokens.items())
     cases = [(n, t, e) for n in args.stations for t in args.transports for e in args.encodings]
     runs: dict[tuple[int, str, str], list[dict[str, Any]]] = {case: [] for case in cases}
-    with scanfuse_server({"SCANFUSE_TOKENS": stations}, name="bench_service") as base:
+    with scanfuse_server({**server_env, "SCANFUSE_TOKENS": stations}, name="bench_service") as base:
         one_run(base, list(tokens.values())[:1], frames[args.encodings[0]], 5.0, "post")  # kernels loaded, untimed
         for _ in range(args.repeats):  # the cases alternate, so that a noisy minute spreads over all of them
             for count, transport, encoding in cases:
@@ -231,7 +241,9 @@ def main() -> None:
         f"Machine: {machine()}; {datetime.date.today().isoformat()}; {args.seconds:.0f} s per run, medians of "
         f"{args.repeats} runs (the cases alternating); 30 fps offered per station, 640x480 frames of the shipped "
         "recording with poses (16-bit PNG ~90 KB, ImgFrame RAW16 ~600 KB), 1 cm cells; server and stations on the "
-        "same 2 cores.",
+        "same 2 cores; server settings: "
+        + (", ".join(f"{k}={v}" for k, v in server_env.items()) or "the defaults")
+        + ".",
         "",
         "| stations | transport | frames | offered / s (all) | acknowledged / s | refused 429 | not sent (ws: 8 "
         "waiting), other | fused / s | frames per stride (all runs) | push -> live p50 | p99 | live statistics "
