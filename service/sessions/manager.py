@@ -135,7 +135,7 @@ class SessionManager(StationRegistry[Session]):
                 "quarantine": None if quarantine is None else str(quarantine),
             }
         self._add(session)
-        session.start(frames, restored=restored_frames)
+        session.start(frames, restored=restored_frames, restored_count=0 if restored is None else len(restored.records))
         return session
 
     @staticmethod

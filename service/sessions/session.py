@@ -122,12 +122,21 @@ class Session:
         self._queue = queue.Queue(maxsize=self.queue_size)
 
     def start(
-        self, frames: Iterable[Frame] | None, *, restored: Iterable[tuple[DepthFrame, int | None]] | None = None
+        self,
+        frames: Iterable[Frame] | None,
+        *,
+        restored: Iterable[tuple[DepthFrame, int | None]] | None = None,
+        restored_count: int = 0,
     ) -> None:
         """Run the worker: a source's frames, or pushed frames (after ``restored`` (frame, stride) entries of the
-        journal: ``service.storage.journal_scan.journal_entries``)."""
+        journal: ``service.storage.journal_scan.journal_entries``, ``restored_count`` of them). The restored
+        frames count as received from the start, before they are fused again: a station that lost an
+        acknowledgement in a restart reads ``frames_received`` to know whether to send its frame again."""
         target = self._run_push if frames is None else self._run_source
-        args = (restored or [],) if frames is None else (frames,)
+        args = (restored or [], restored_count) if frames is None else (frames,)
+        if frames is None:
+            with self._push_lock:
+                self.frames_received += restored_count
         self._worker = threading.Thread(target=target, args=args, name=f"session-{self.id}", daemon=True)
         self._worker.start()
 
@@ -278,10 +287,15 @@ class Session:
     def queue_depth(self) -> int:
         return self._queue.qsize()
 
-    def _run_push(self, restored: Iterable[tuple[DepthFrame, int | None]]) -> None:
+    def _run_push(self, restored: Iterable[tuple[DepthFrame, int | None]], restored_count: int) -> None:
+        replayed = 0
         for frame, stride in restored:
-            self.frames_received += 1
+            replayed += 1
             self._fuse(frame, time.monotonic(), stride)
+        if replayed != restored_count:  # the journal changed on disk since it was scanned: count what came back
+            logger.warning("session %s: %d of its %d journaled frames restored", self.id, replayed, restored_count)
+            with self._push_lock:
+                self.frames_received += replayed - restored_count
         while True:
             item = self._queue.get()
             if item is _STOP or self.state not in ("running", "stopping"):

@@ -265,6 +265,32 @@ def test_an_intact_journal_is_continued_in_place_and_streamed(tmp_path: Path) ->
     session.stop()
 
 
+def test_a_restored_session_counts_its_journaled_frames_as_received_before_it_fuses_them(tmp_path: Path) -> None:
+    """A station that lost an acknowledgement in a restart asks ``frames_received`` whether its frame arrived
+    (``scanfuse stream``). It had counted the restored frames one by one as the replay fused them, so a station
+    asking during the replay sent a journaled frame again and it was fused twice (the stream CLI's restart test
+    failed once in ~8 runs: 46 frames received of 45)."""
+    from service.sessions import SessionManager
+    from service.storage.journal import read_journal
+
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))]
+    session_id = _pushed_session(tmp_path / "data", frames[:8])
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=tmp_path / "data",
+                             limits=FULL_STRIDE)  # fmt: skip
+    [session] = manager.restore()
+    during = session.status()
+    assert during["frames_integrated"] < 8  # still replaying (8 frames take ~0.3 s to fuse): else this shows nothing
+    assert during["frames_received"] == 8  # the journal's frames, whether fused yet or not
+    session.push(frames[8])
+    assert session.status()["frames_received"] == 9
+    deadline = time.monotonic() + 120
+    while session.status()["frames_integrated"] < 9 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert (session.status()["frames_received"], session.status()["frames_integrated"]) == (9, 9)
+    assert [f.seq for f in read_journal(tmp_path / "data" / "sessions" / session_id)] == list(range(9))
+    session.stop()
+
+
 _STRACE = ["strace", "-f", "-qq", "-yy", "-s", "48", "-e", "signal=none", "-e"]
 _TRACED = "write,pwrite64,writev,fsync,fdatasync,rename,renameat,renameat2,mkdir,mkdirat,sendto,sendmsg"
 
