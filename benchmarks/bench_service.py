@@ -7,8 +7,9 @@ Each station has its own push session and a WebSocket client on /sessions/{id}/l
 per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged).
 Reported per run: frames acknowledged per second, refused (429: fusion behind), fused per second, the pixel
 strides the server fused at (load shedding), push -> live-message latency (p50, p99, client clock, accepted
-frames), how many frames the live statistics (the figures each frame message carries) lag that frame and how
-many the cells' own statistics lag (``refresh_stale_frames`` of the stats messages), the server's CPU, and
+frames), how many frames the live statistics (the figures each frame message carries) lag that frame, their
+age (the time since the frame they are as of was told, both ends on the client's clock), how many frames
+the cells' own statistics lag (``refresh_stale_frames`` of the stats messages), the server's CPU, and
 acknowledged frames lost (acknowledged but never integrated; must be 0).
 Frames: the shipped 7-Scenes recording as 16-bit PNG with its poses, cycled.
 """
@@ -93,6 +94,8 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     sent: dict[int, float] = {}
     latencies: list[float] = []
     behind: list[int] = []  # stale_frames of each frame message: frames its statistics lag that frame
+    ages: list[float] = []  # seconds since the frame its statistics are as of was told (client clock)
+    told_at: dict[int, float] = {}  # frames_integrated -> when the first frame message with that count came
     cells_behind: list[int] = []  # refresh_stale_frames of each stats message: frames the cells' own lag
     done = threading.Event()
 
@@ -103,10 +106,16 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
                     message = json.loads(ws.recv(timeout=0.5))
                 except TimeoutError:
                     continue
+                now = time.monotonic()
+                if message.get("type") == "frame":
+                    told_at.setdefault(int(message["frames_integrated"]), now)
                 if message.get("type") == "frame" and message.get("accepted") and message["seq"] in sent:
-                    latencies.append(time.monotonic() - sent[message["seq"]])
+                    latencies.append(now - sent[message["seq"]])
                     if message["stale_frames"] is not None:
                         behind.append(int(message["stale_frames"]))
+                        as_of = told_at.get(int(message["frames_integrated"]) - int(message["stale_frames"]))
+                        if as_of is not None:
+                            ages.append(now - as_of)
                 elif message.get("type") == "stats" and not done.is_set():
                     cells_behind.append(int(message["refresh_stale_frames"]))
 
@@ -153,7 +162,7 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     result.update(
         offered=seq, acked=acked, refused=refused, other=other, elapsed=elapsed, latencies=latencies,
         integrated=info["frames_integrated"], rejected=info["frames_rejected"], strides=info["strides"], behind=behind,
-        cells_behind=cells_behind,
+        ages=ages, cells_behind=cells_behind,
     )  # fmt: skip
 
 
@@ -247,9 +256,10 @@ def main() -> None:
         "",
         "| stations | transport | frames | offered / s (all) | acknowledged / s | refused 429 | not sent (ws: 8 "
         "waiting), other | fused / s | frames per stride (all runs) | push -> live p50 | p99 | live statistics "
-        "behind, frames p50 / max | cells' statistics behind, frames p50 / max | CPU busy | acknowledged but lost "
+        "behind, frames p50 / max | live statistics' age, s p50 / max | cells' statistics behind, frames p50 / max "
+        "| CPU busy | acknowledged but lost "
         "(all runs) |",
-        "|---:|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|",
+        "|---:|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for (count, transport, encoding), results in runs.items():
 
@@ -267,6 +277,7 @@ def main() -> None:
             f"{median('refused'):.0%} | "
             f"{median('not_sent'):.0%} | {median('fused'):.1f} | {shares} | {median('p50') * 1e3:.0f} ms | "
             f"{median('p99') * 1e3:.0f} ms | {median('behind_p50'):.0f} / {median('behind_max'):.0f} | "
+            f"{median('age_p50'):.2f} / {median('age_max'):.2f} | "
             f"{median('cells_behind_p50'):.0f} / {median('cells_behind_max'):.0f} | "
             f"{median('cpu'):.0%} | {sum(r['lost'] for r in results)} |"
         )
@@ -295,6 +306,7 @@ def one_run(base: str, tokens: list[str], frames: Frames, seconds: float, transp
         for stride, n in r["strides"].items():
             strides[stride] = strides.get(stride, 0) + n
     behind = [b for r in results for b in r["behind"]] or [0]
+    ages = [a for r in results for a in r["ages"]] or [0.0]
     cells_behind = [b for r in results for b in r["cells_behind"]] or [0]
     return {
         "offered": offered / elapsed,
@@ -307,6 +319,8 @@ def one_run(base: str, tokens: list[str], frames: Frames, seconds: float, transp
         "p99": float(np.percentile(latencies, 99)),
         "behind_p50": float(np.median(behind)),
         "behind_max": float(max(behind)),
+        "age_p50": float(np.median(ages)),
+        "age_max": float(max(ages)),
         "cells_behind_p50": float(np.median(cells_behind)),
         "cells_behind_max": float(max(cells_behind)),
         "cpu": (busy1 - busy0) / max(total1 - total0, 1),
