@@ -168,8 +168,8 @@ class ServerSettings(BaseModel):
         4,
         ge=1,
         description="when fusion falls behind (a frame waiting), pushed frames are fused at twice, then (a quarter of "
-        "queue_size waiting) four times the session's pixel stride, up to this one, before any is refused (1: never); "
-        "each frame's stride is journaled",
+        "queue_size waiting) four times the session's pixel stride, and coarser by powers of two when shed_latency_s "
+        "asks, up to this one, before any is refused (1: never); each frame's stride is journaled",
     )
     shed_latency_s: float = Field(
         0.1,

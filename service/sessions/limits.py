@@ -64,7 +64,8 @@ def shed_stride(
     With ``seconds`` (stride -> how long this session's recent frames took to fuse at it) and ``backlog_s`` (how
     long the frames ahead of this one, waiting or being fused (``fusing``), are expected to take still, from those
     times): the finest of those strides, no finer than the above, at which the frame is expected to be fused within
-    ``latency_s`` from now; the coarsest when none is. A frame with nothing ahead of it is fused at ``base``.
+    ``latency_s`` from now (strides of ``base`` times a power of two, up to ``most``); the coarsest when none is. A
+    frame with nothing ahead of it is fused at ``base``.
 
     A frame waits for those ahead of it: at 30 frames/s, one fused at stride 1 (~70 ms on 640x480 at 1 cm alone,
     100-170 ms beside a live view) holds up the next three to five, which the queue alone would fuse at stride 1
@@ -73,7 +74,8 @@ def shed_stride(
     stride = max(base, min(base * factor, most))
     if not seconds or (waiting == 0 and not fusing):
         return stride
-    candidates = [c for c in sorted({max(base, min(base * f, most)) for f in (1, 2, 4)}) if c >= stride]
+    factors = [2**i for i in range(max(1, most // base).bit_length() + 1)]  # 1, 2, 4, ... past most // base
+    candidates = [c for c in sorted({max(base, min(base * f, most)) for f in factors}) if c >= stride]
     for candidate in candidates:
         if backlog_s + expected_seconds(candidate, seconds) <= latency_s:
             return candidate

@@ -49,6 +49,9 @@ def test_the_stride_coarsens_when_a_frame_would_be_fused_late() -> None:
     assert stride(0, 0.30) == 4  # none in time: the coarsest
     assert stride(1, 0.0) == 2  # never finer than the queue's rule (a frame waiting)
     assert stride(0, 0.30, most=2) == 2 and stride(0, 0.30, most=1) == 1  # never coarser than most
+    # past 4x when most allows: 0.148 + 0.006 > 0.15 >= 0.148 + 0.006 / 4 (8 untimed: 4's time by its pixels)
+    assert stride(0, 0.148, most=8) == 8 and stride(0, 0.14, most=8) == 4 and stride(0, 0.30, most=16) == 16
+    assert stride(0, 0.30, most=6) == 6 and stride(0, 0.30, most=8, base=2) == 8  # capped at most
     assert stride(0, 0.10, base=2) == 2 and stride(0, 0.14, base=2) == 4  # multiples of the session's stride
     assert shed_stride(0, 8, base=1, most=4, fusing=True, backlog_s=0.3, seconds={}, latency_s=0.15) == 1  # no times
     # a stride not timed yet is expected to take the nearest timed one's time, scaled by its pixels (1 / stride^2)
