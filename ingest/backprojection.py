@@ -107,7 +107,7 @@ def frame_to_points(
     if not (0 <= min_depth_m < max_depth_m):
         raise ValueError(f"need 0 <= min_depth_m < max_depth_m, got {min_depth_m} and {max_depth_m}")
 
-    depth = frame.depth[::stride, ::stride]
+    depth = np.ascontiguousarray(frame.depth[::stride, ::stride])  # one layout for the kernels at any stride
     height, width = depth.shape
     flat = depth.ravel()
     with np.errstate(invalid="ignore"):

@@ -1,4 +1,5 @@
-"""Compile the live path's numba kernels once, so that no session pays for it: ``python -m service.warmup``.
+"""Compile the numba kernels of a server's sessions and jobs once, so that no request pays for it:
+``python -m service.warmup``.
 
 numba compiles a kernel at its first call and caches the machine code beside its source (or in
 ``NUMBA_CACHE_DIR``); later processes load it in milliseconds. Cold, the fused cloud's refresh alone takes about a
@@ -6,7 +7,8 @@ minute to compile on a 2-core machine, which a session's first refresh (and the 
 ``make``'s set-up and the Docker image run this once; it fuses a few synthetic frames through the same calls as
 a session (back-projection with the frames' own fits, integration, a fresh and an incremental refresh, the live
 estimate of the confidence, a live and a full snapshot, tracking frames without poses, the seen-empty layers and
-the next views, the maps and the regions, first and updated) and prints how long that took.
+the next views, the maps and the regions, first and updated), runs the jobs the API starts (re-sampling down and
+up, comparison, reconstruction) on the result, and prints how long that took.
 """
 
 from __future__ import annotations
@@ -21,8 +23,10 @@ if TYPE_CHECKING:
 
 def warm_up() -> float:
     """Run the kernels of a session on small synthetic data; returns the seconds it took."""
+    import dataclasses
+
     from fusion import FusedCloud, cloud_maps_on_plane, low_confidence_regions
-    from ingest import frame_to_points, open_source
+    from ingest import StructuredLightNoise, frame_to_points, open_source
     from service.pipeline import LIVE_MIN_CHANGE
 
     start = time.perf_counter()
@@ -30,6 +34,7 @@ def warm_up() -> float:
     cloud = FusedCloud(0.02)
     for frame in frames:
         points = frame_to_points(frame, fit_radius_px=2)
+        frame_to_points(dataclasses.replace(frame, noise=StructuredLightNoise()), fit_radius_px=2)  # incidence angles
         cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
         cloud.snapshot(refresh=False)
         # the first: new cells summed afresh; the second: old ones updated incrementally, as a live refresh does
@@ -43,6 +48,7 @@ def warm_up() -> float:
         cloud_maps_on_plane(snapshot, origin=centre, normal=[0, 0, 1], extent=0.2, resolution=(8, 8))
         low_confidence_regions(snapshot)
         _warm_region_updates(snapshot)
+        _warm_jobs(snapshot)
     return time.perf_counter() - start
 
 
@@ -57,6 +63,28 @@ def _warm_region_updates(snapshot: CloudSnapshot) -> None:
     positions = snapshot.positions.copy()
     positions[0] += 0.1 * snapshot.voxel_size
     update_regions(dataclasses.replace(snapshot, positions=positions), state, max_extent_m=5 * snapshot.voxel_size)
+
+
+def _warm_jobs(snapshot: CloudSnapshot) -> None:
+    """The jobs' kernels (the local fits of Eq. 11 on a cloud's points, the samples' spacing), as the API's
+    re-sampling, comparison and reconstruction run them: without this a server's first job compiled them, half a
+    minute or more on 2 cores, uncancellable while it did."""
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from service.applications import compare_surface, reconstruct_points, resample_snapshot
+
+    with tempfile.TemporaryDirectory(prefix="scanfuse-warmup-") as folder:
+        resample_snapshot(snapshot, Path(folder) / "down.ply", target=None, max_variation=0.01, up=False, scale=1.5)
+        resample_snapshot(snapshot, Path(folder) / "up.ply", target=len(snapshot) + 8, max_variation=None, up=True,
+                          scale=1.5)  # fmt: skip
+        vertices = snapshot.positions[:3].astype(float)
+        compare_surface(snapshot, vertices=vertices, faces=np.array([[0, 1, 2]]), weights=None)
+        for resolution in (16, 32):  # the samples' k-th neighbours: few, by brute force; more, on a grid
+            reconstruct_points(snapshot.positions.astype(float), Path(folder) / "mesh.ply", resolution=resolution,
+                               scale=1.5, iterations=2)  # fmt: skip
 
 
 def _warm_tracking() -> None:
