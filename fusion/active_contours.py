@@ -47,6 +47,9 @@ REFERENCE_SHARE = 0.25
 _MAX_CLOSING = 16
 # Convergence is checked over this much time (voxels at unit speed), so that slow fronts count as moving.
 _CHECK_TIME = 10.0
+# Grid cells whose likelihood is evaluated between two progress reports: a job is cancelled, or a server stops,
+# at a report, and unchunked the likelihood of a 256^3 grid took 44 s without one.
+GRID_CHUNK = 1 << 18
 # Least kernel width (voxels) of the final vertex projection: on the merged bunny scans the Chamfer distance to
 # bun_zipper (as benchmarks/reconstruct_bunny.py measures it) was lowest for 0.33-0.66 voxel at R = 64 and 128.
 PROJECTION_WIDTH = 0.5
@@ -108,7 +111,7 @@ def geodesic_flow(
     tolerance : stop when at most this share of the band's voxels changed sides over 10 units of time (in
         which a front at unit speed crosses 10 voxels).
     record_every : keep a copy of phi every this many iterations (for figures).
-    progress : called with the fraction of ``iterations`` done.
+    progress : called with the fraction of ``iterations`` done, after each one.
 
     Returns
     -------
@@ -162,14 +165,14 @@ def geodesic_flow(
             phi = _redistance(phi, interior, limit=band + 2.0)
             cells = np.flatnonzero((np.abs(phi) < band).ravel() & interior.ravel())
             moved = 0.0
+        if progress is not None:  # each iteration: a cancelled job stops within one
+            progress(done / iterations)
         if done % check_every == 0:
             inside = phi < 0
             if not inside.any():
                 break
             changed = int(np.count_nonzero(inside != checked))
             checked = inside
-            if progress is not None:
-                progress(done / iterations)
             if changed <= tolerance * max(len(cells), 1):
                 converged = True
                 break
@@ -361,7 +364,7 @@ def reconstruct_mesh(
     report(0.02)
     fits = analyze(thinned, scale=scale, k=k, cutoff=cutoff)
     report(0.1)
-    likelihood = _likelihood_on_grid(fits, grid, voxel)
+    likelihood = _likelihood_on_grid(fits, grid, voxel, progress=lambda f: report(0.1 + 0.18 * f))
     g = stopping_function(likelihood, reference=_reference(fits))
     report(0.3)
     mask = _initial_mask(initial, grid, thinned, voxel)
@@ -480,8 +483,11 @@ def _grid(pts: FloatArray, resolution: int, *, margin: float) -> tuple[FloatArra
     return grid_points(lo, upper, shape), voxel
 
 
-def _likelihood_on_grid(fits: LocalFits, grid: FloatArray, voxel: float) -> FloatArray:
-    """F_P on the grid cells within reach (cutoff * sigma) of a sample; 0 elsewhere (where every term is 0)."""
+def _likelihood_on_grid(
+    fits: LocalFits, grid: FloatArray, voxel: float, *, progress: Callable[[float], None] | None = None
+) -> FloatArray:
+    """F_P on the grid cells within reach (cutoff * sigma) of a sample; 0 elsewhere (where every term is 0).
+    Evaluated ``GRID_CHUNK`` cells at a time, ``progress`` called with the fraction done after each."""
     shape = grid.shape[:-1]
     d = grid.shape[-1]
     origin = grid.reshape(-1, d)[0]
@@ -491,8 +497,14 @@ def _likelihood_on_grid(fits: LocalFits, grid: FloatArray, voxel: float) -> Floa
     occupied[tuple(index.T)] = True
     reach = fits.cutoff * float(fits.sigma.max()) / voxel + 1.0
     near = ndimage.distance_transform_edt(~occupied) <= reach
+    cells = grid[near]
+    values = np.empty(len(cells))
+    for start in range(0, len(cells), GRID_CHUNK):
+        values[start : start + GRID_CHUNK] = likelihood_map(fits, cells[start : start + GRID_CHUNK])
+        if progress is not None:
+            progress(min(start + GRID_CHUNK, len(cells)) / len(cells))
     out = np.zeros(shape)
-    out[near] = likelihood_map(fits, grid[near])
+    out[near] = values
     return out
 
 

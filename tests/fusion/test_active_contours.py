@@ -109,6 +109,29 @@ def test_noisy_sphere_gives_a_watertight_sphere(rng: np.random.Generator) -> Non
     assert seen[-1] == 1.0 and np.all(np.diff(seen) >= 0) and len(seen) > 3
 
 
+def test_progress_comes_after_each_flow_step_and_each_chunk_of_the_grid(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A job is cancelled (and a server stops) at a progress report: the flow reports after every step, and the
+    likelihood on the grid after every ``GRID_CHUNK`` cells (before: once per convergence check, 10 voxels of
+    front travel, and not at all while a 256^3 grid's likelihood took 44 s)."""
+    seen: list[float] = []
+    result = geodesic_flow(np.ones((60, 60)), _disc(60, 20.0), iterations=40, progress=seen.append)
+    assert result.iterations == 40
+    assert seen == [(k + 1) / 40 for k in range(40)] + [1.0]
+
+    import fusion.active_contours
+
+    monkeypatch.setattr(fusion.active_contours, "GRID_CHUNK", 1000)
+    d = rng.normal(size=(2000, 3))
+    samples = d / np.linalg.norm(d, axis=1)[:, None]
+    seen.clear()
+    reconstruct_mesh(samples, resolution=32, iterations=5, progress=seen.append)
+    likelihood_phase = [f for f in seen if 0.1 < f < 0.3]
+    assert len(likelihood_phase) >= 5 and likelihood_phase == sorted(likelihood_phase)
+    assert seen[-1] == 1.0 and np.all(np.diff(seen) >= 0)
+
+
 def test_open_data_still_gives_a_closed_mesh(rng: np.random.Generator) -> None:
     d = rng.normal(size=(3000, 3))
     sphere = d / np.linalg.norm(d, axis=1)[:, None]

@@ -73,8 +73,16 @@ server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_lev
 thread = threading.Thread(target=server.run)
 thread.start()
 base = f"http://127.0.0.1:{port}"
-while not server.started:
+deadline = time.monotonic() + 240
+
+def waiting() -> bool:
+    if time.monotonic() > deadline:
+        raise SystemExit("the server did not answer in time")
     time.sleep(0.05)
+    return True
+
+while not server.started and waiting():
+    pass
 frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:2]
 statuses = []
 for sensor, posed in (("stereo", True), ("laser", True), ("structured_light", False), ("structured_light", True)):
@@ -87,7 +95,7 @@ for sensor, posed in (("stereo", True), ("laser", True), ("structured_light", Fa
         statuses.append(call("POST", f"{session}/frames?{query}", token=ALPHA, body=png16(frame.depth),
                              content_type="image/png")[0])
     while (read := call("GET", session, token=ALPHA)[1])["frames_integrated"] + read["frames_rejected"] < 2:
-        time.sleep(0.1)
+        waiting()
 statuses.append(call("GET", f"{session}/maps/confidence?origin=0,0,1&normal=0,0,1&extent=0.5&resolution=16",
                      token=ALPHA)[0])
 statuses.append(call("POST", f"{session}/maps/likelihood/query", token=ALPHA, body={"points": [[0, 0, 1]]})[0])
@@ -101,7 +109,7 @@ for kind, body in jobs:
     status, job = call("POST", f"{session}/{kind}", token=ALPHA, body=body)
     statuses.append(status)
     while (answer := call("GET", f"{base}{job['result_url']}", token=ALPHA))[0] == 409:
-        time.sleep(0.1)
+        waiting()
     statuses.append(answer[0])
 server.should_exit = True
 thread.join()
