@@ -303,11 +303,16 @@ def upsample(
     shortest = 2.0 * as_positive_float(spacing, name="min_spacing")
     steps: list[ResamplingStep] = []
     exhausted = np.zeros(state.count, dtype=bool)
+    over_at_start, done = 0, 0.0
     while target is None or state.count < target:
         order = np.argsort(-state.variation, kind="stable")
         order = order[~exhausted[order]]
         if bound is not None:
             order = order[state.variation[order] > bound]
+        if target is None and progress is not None:  # done: the share of the samples over the bound at the start
+            over_at_start = over_at_start or len(order)  # that no longer are (or have no edge left to split)
+            done = max(done, 1.0 - len(order) / max(over_at_start, 1))
+            progress(done)
         if not len(order):
             break
         want = per_batch if target is None else min(per_batch, target - state.count)

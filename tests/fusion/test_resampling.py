@@ -149,8 +149,12 @@ def test_upsample_to_an_error_bound_lowers_every_variation() -> None:
     t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
     start = np.column_stack([2.0 * np.cos(t), 0.5 * np.sin(t)])
     before = fusion.analyze(start, scale=1.5).variation.max()
-    result = upsample(start, max_variation=0.02, scale=1.5, min_spacing=0.005)
+    seen: list[float] = []
+    result = upsample(start, max_variation=0.02, scale=1.5, min_spacing=0.005, progress=seen.append)
     assert before > 0.05
+    # progress before every batch (a job is cancelled at a report), moving forward only, 1 at the end
+    assert len(seen) >= len(result.steps) + 1 and seen[0] == 0.0 and seen[-1] == 1.0
+    assert np.all(np.diff(seen) >= 0)
     assert result.fits.variation.max() <= 0.02
     assert len(result.points) > len(start)
     # The default floor on the spacing (a quarter of the smallest eta_i) ends the insertion earlier.
