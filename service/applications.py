@@ -120,7 +120,8 @@ def compare_surface(
     fits = snapshot_fits(snapshot)
     if progress is not None:
         progress(0.3)
-    value = fusion.surface_likelihood(fits, vertices, faces=faces, weights=weights)
+    report = None if progress is None else (lambda f: progress(0.3 + 0.7 * f))
+    value = fusion.surface_likelihood(fits, vertices, faces=faces, weights=weights, progress=report)
     if faces is not None:
         a, b, c = (vertices[faces[:, i]] for i in range(3))
         size = float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
