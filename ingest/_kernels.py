@@ -1,6 +1,7 @@
 """Fused per-pixel loops compiled with numba: one pass instead of ~30 numpy temporaries per frame.
 
-Pure functions over arrays; the numpy reference they must match is in tests/ingest/test_backprojection.py.
+Pure functions over arrays; their references: the numpy back-projection in tests/ingest/test_backprojection.py,
+the depth codes themselves in tests/ingest/test_datasets.py.
 """
 
 from __future__ import annotations
@@ -101,4 +102,27 @@ def incidence_angles(
             continue
         cosine = abs(n0 * x + n1 * y + n2) / (norm * ray_norm)
         out[i] = np.arccos(min(cosine, 1.0))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def depth_codes(depth: NDArray[np.float32], metres_per_unit: float, saturated: int) -> NDArray[np.uint16]:
+    """(H, W) float32 metres -> (H, W) depth codes round(depth / metres_per_unit) (halves to even), in one pass:
+    NaN, 0 and negative depths -> 0; +inf, -inf and codes beyond ``saturated`` -> ``saturated``."""
+    height, width = depth.shape
+    out = np.empty((height, width), np.uint16)
+    top = np.float64(saturated)
+    for i in range(height):
+        for j in range(width):
+            d = np.float64(depth[i, j])
+            if np.isnan(d):
+                out[i, j] = 0
+                continue
+            code = np.rint(d / metres_per_unit)
+            if not np.isfinite(code) or code >= top:
+                out[i, j] = saturated
+            elif code > 0.0:
+                out[i, j] = np.uint16(code)
+            else:
+                out[i, j] = 0
     return out

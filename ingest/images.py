@@ -103,6 +103,14 @@ def depth_units_to_metres(raw: NDArray[np.uint16], *, metres_per_unit: float) ->
 
 
 def metres_to_depth_units(depth: NDArray[np.float32], *, metres_per_unit: float) -> NDArray[np.uint16]:
-    """Inverse of ``depth_units_to_metres``: NaN and 0 -> 0, +inf and depths beyond the range -> 65535."""
-    scaled = np.rint(np.nan_to_num(depth.astype(np.float64), nan=0.0, posinf=np.inf) / metres_per_unit)
-    return np.where(np.isfinite(scaled), np.clip(scaled, 0, SATURATED_CODE), SATURATED_CODE).astype(np.uint16)
+    """Inverse of ``depth_units_to_metres``: (H, W) float32 metres -> (H, W) uint16 codes, each depth divided by
+    ``metres_per_unit`` in float64 and rounded (halves to even); NaN, 0 and negative depths -> 0, +-inf and depths
+    beyond the range -> 65535. One compiled pass (``ingest._kernels.depth_codes``): the journal does this for
+    every frame (~3 ms with numpy temporaries, 640x480)."""
+    from ingest._kernels import depth_codes
+
+    if not isinstance(depth, np.ndarray) or depth.dtype != np.float32 or depth.ndim != 2:
+        found = f"{getattr(depth, 'dtype', type(depth).__name__)} {getattr(depth, 'shape', '')}"
+        raise ValueError(f"depth must be a (H, W) float32 array in metres, got {found}")
+    scale = as_positive_float(metres_per_unit, name="metres_per_unit")
+    return depth_codes(np.ascontiguousarray(depth), scale, SATURATED_CODE)

@@ -26,7 +26,9 @@ def warm_up() -> float:
     import dataclasses
 
     from fusion import FusedCloud, cloud_maps_on_plane, low_confidence_regions
-    from ingest import StructuredLightNoise, frame_to_points, open_source
+    from ingest import DepthFrame, StructuredLightNoise, frame_to_points, open_source
+    from ingest.frame_codecs import JOURNAL_UNIT_M
+    from ingest.images import metres_to_depth_units
     from service.pipeline import LIVE_MIN_CHANGE
 
     start = time.perf_counter()
@@ -35,6 +37,8 @@ def warm_up() -> float:
     for frame in frames:
         points = frame_to_points(frame, fit_radius_px=2)
         frame_to_points(dataclasses.replace(frame, noise=StructuredLightNoise()), fit_radius_px=2)  # incidence angles
+        if isinstance(frame, DepthFrame):  # what a journal stores of each frame
+            metres_to_depth_units(frame.depth, metres_per_unit=JOURNAL_UNIT_M)
         cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
         cloud.snapshot(refresh=False)
         # the first: new cells summed afresh; the second: old ones updated incrementally, as a live refresh does

@@ -15,7 +15,7 @@ from ingest import DatasetError, DepthFrame, PointSetFrame, frame_to_points, ope
 from ingest.datasets.seven_scenes import SevenScenesFrames
 from ingest.datasets.stanford import VIEW_DIRECTION, StanfordScans
 from ingest.datasets.tum import PRIMESENSE_DEFAULT_INTRINSICS, TUM_INTRINSICS, TumFrames
-from ingest.images import depth_units_to_metres, read_depth_png
+from ingest.images import depth_units_to_metres, metres_to_depth_units, read_depth_png
 from ingest.ply import read_ply_points
 
 SEVEN = "7scenes-redkitchen-subset"
@@ -297,6 +297,22 @@ def test_depth_units_to_metres() -> None:
         depth_units_to_metres(raw.astype(np.int32), metres_per_unit=0.001)
     with pytest.raises(ValueError, match="metres_per_unit"):
         depth_units_to_metres(raw, metres_per_unit=0.0)
+
+
+def test_metres_to_depth_units_inverts_every_code_and_maps_invalid_depths() -> None:
+    codes = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    for unit in (0.001, 1 / 5000):  # millimetre PNGs (and the journal), TUM RGB-D
+        back = metres_to_depth_units(depth_units_to_metres(codes, metres_per_unit=unit), metres_per_unit=unit)
+        assert back.dtype == np.uint16 and np.array_equal(back, codes), unit
+    # halves go to even (0.5 -> 0, 1.5 -> 2, 2.5 -> 2); invalid and out-of-range depths as documented
+    depth = np.array([[0.25, 0.75, 1.25, 0.0, np.nan], [-1.0, np.inf, -np.inf, 32767.75, 1e30]], dtype=np.float32)
+    expected = np.array([[0, 2, 2, 0, 0], [0, 65535, 65535, 65535, 65535]], dtype=np.uint16)
+    assert np.array_equal(metres_to_depth_units(depth, metres_per_unit=0.5), expected)
+    assert np.array_equal(metres_to_depth_units(depth[:, ::2], metres_per_unit=0.5), expected[:, ::2])  # a view
+    with pytest.raises(ValueError, match="float32"):
+        metres_to_depth_units(depth.astype(np.float64), metres_per_unit=0.5)
+    with pytest.raises(ValueError, match="metres_per_unit"):
+        metres_to_depth_units(depth, metres_per_unit=-1.0)
 
 
 @pytest.mark.shared_data
