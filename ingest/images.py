@@ -106,7 +106,7 @@ def metres_to_depth_units(depth: NDArray[np.float32], *, metres_per_unit: float)
     """Inverse of ``depth_units_to_metres``: (H, W) float32 metres -> (H, W) uint16 codes, each depth divided by
     ``metres_per_unit`` in float64 and rounded (halves to even); NaN, 0 and negative depths -> 0, +-inf and depths
     beyond the range -> 65535. One compiled pass (``ingest._kernels.depth_codes``): the journal does this for
-    every frame (~3 ms with numpy temporaries, 640x480)."""
+    every frame (0.7-3 ms with numpy's temporaries at 640x480, 0.08 ms so)."""
     from ingest._kernels import depth_codes
 
     if not isinstance(depth, np.ndarray) or depth.dtype != np.float32 or depth.ndim != 2:

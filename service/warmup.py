@@ -36,9 +36,9 @@ def warm_up() -> float:
     cloud = FusedCloud(0.02)
     for frame in frames:
         points = frame_to_points(frame, fit_radius_px=2)
-        frame_to_points(dataclasses.replace(frame, noise=StructuredLightNoise()), fit_radius_px=2)  # incidence angles
-        if isinstance(frame, DepthFrame):  # what a journal stores of each frame
-            metres_to_depth_units(frame.depth, metres_per_unit=JOURNAL_UNIT_M)
+        if isinstance(frame, DepthFrame):
+            frame_to_points(dataclasses.replace(frame, noise=StructuredLightNoise()), fit_radius_px=2)  # incidences
+            metres_to_depth_units(frame.depth, metres_per_unit=JOURNAL_UNIT_M)  # what a journal stores of it
         cloud.integrate(points.points, points.covariances, pose=frame.pose, confidence=points.confidence)
         cloud.snapshot(refresh=False)
         # the first: new cells summed afresh; the second: old ones updated incrementally, as a live refresh does
