@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 STEP = 20  # sample frames are subsampled by this (640x480 -> 32x24) to keep seeds small and executions fast
+# atheris instruments a named module's whole package; numba compiles its kernels from their bytecode, which the
+# instrumentation's calls would break (a TypingError on atheris' _trace_branch): the compiled kernels stay as written
+NOT_INSTRUMENTED = ("ingest._kernels",)
 
 
 def sample_frames(count: int = 2) -> list[Any]:
@@ -49,7 +52,7 @@ def main(
 
     logging.disable(logging.CRITICAL)  # the readers log damage; that is expected, not news
     warnings.simplefilter("error")  # as in the test suite: a warning on some input is a finding
-    with atheris.instrument_imports(include=list(instrument)):
+    with atheris.instrument_imports(include=list(instrument), exclude=list(NOT_INSTRUMENTED)):
         for module in instrument:
             __import__(module)
     argv = list(sys.argv)
