@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 KERNELS = {
     "fusion._cells": [
@@ -46,7 +47,7 @@ print(json.dumps({{"before": before, "after": compiled(), "seconds": seconds}}))
 # maps, regions and next views; every job), then the numba kernels that gained a signature after the warm-up.
 # Counted on the dispatchers, so the same whether the cache held the machine code or not.
 SERVER_RUN = """
-import json, sys, tempfile, threading, time
+import json, sys, threading, time
 import numba, uvicorn
 from service.warmup import warm_up
 warm_up()
@@ -66,7 +67,7 @@ from service.api.app import create_app
 from service.settings import Settings
 from tests.utils.server import ALPHA, call, free_port, frame_query, png16
 
-app = create_app(Settings(tokens=f"alpha={ALPHA}", data_dir=tempfile.mkdtemp()))
+app = create_app(Settings(tokens=f"alpha={ALPHA}", data_dir=sys.argv[1]))  # the test's tmp_path
 before = signatures()
 port = free_port()
 server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
@@ -119,11 +120,12 @@ print(json.dumps({"statuses": statuses, "kernels": len(after),
 """
 
 
-def test_after_the_warm_up_a_servers_sessions_and_jobs_compile_no_kernel() -> None:
+def test_after_the_warm_up_a_servers_sessions_and_jobs_compile_no_kernel(tmp_path: Path) -> None:
     """What a server runs (sessions with and without poses under each noise model, maps, regions, next views and
     every job) finds each of its numba kernels compiled for the types it calls them with: none is compiled at a
     request, where it took half a minute or more on 2 cores (a first reconstruction job: 37 s)."""
-    out = subprocess.run([sys.executable, "-c", SERVER_RUN], check=True, capture_output=True, text=True, timeout=600)
+    out = subprocess.run([sys.executable, "-c", SERVER_RUN, str(tmp_path)], check=True, capture_output=True, text=True,
+                         timeout=600)  # fmt: skip
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["statuses"] == [202] * 8 + [200] * 4 + [202, 200] * 5, result["statuses"]
     assert result["kernels"] >= 40, result
