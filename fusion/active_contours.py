@@ -47,9 +47,6 @@ REFERENCE_SHARE = 0.25
 _MAX_CLOSING = 16
 # Convergence is checked over this much time (voxels at unit speed), so that slow fronts count as moving.
 _CHECK_TIME = 10.0
-# Grid cells whose likelihood is evaluated between two progress reports: a job is cancelled, or a server stops,
-# at a report, and unchunked the likelihood of a 256^3 grid took 44 s without one.
-GRID_CHUNK = 1 << 18
 # Least kernel width (voxels) of the final vertex projection: on the merged bunny scans the Chamfer distance to
 # bun_zipper (as benchmarks/reconstruct_bunny.py measures it) was lowest for 0.33-0.66 voxel at R = 64 and 128.
 PROJECTION_WIDTH = 0.5
@@ -487,7 +484,7 @@ def _likelihood_on_grid(
     fits: LocalFits, grid: FloatArray, voxel: float, *, progress: Callable[[float], None] | None = None
 ) -> FloatArray:
     """F_P on the grid cells within reach (cutoff * sigma) of a sample; 0 elsewhere (where every term is 0).
-    Evaluated ``GRID_CHUNK`` cells at a time, ``progress`` called with the fraction done after each."""
+    ``progress``: as :func:`fusion.maps.likelihood_map`'s (a 256^3 grid's likelihood took 44 s without a report)."""
     shape = grid.shape[:-1]
     d = grid.shape[-1]
     origin = grid.reshape(-1, d)[0]
@@ -497,14 +494,8 @@ def _likelihood_on_grid(
     occupied[tuple(index.T)] = True
     reach = fits.cutoff * float(fits.sigma.max()) / voxel + 1.0
     near = ndimage.distance_transform_edt(~occupied) <= reach
-    cells = grid[near]
-    values = np.empty(len(cells))
-    for start in range(0, len(cells), GRID_CHUNK):
-        values[start : start + GRID_CHUNK] = likelihood_map(fits, cells[start : start + GRID_CHUNK])
-        if progress is not None:
-            progress(min(start + GRID_CHUNK, len(cells)) / len(cells))
     out = np.zeros(shape)
-    out[near] = values
+    out[near] = likelihood_map(fits, grid[near], progress=progress)
     return out
 
 

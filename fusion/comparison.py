@@ -23,8 +23,6 @@ IntArray = NDArray[np.int64]
 
 # Pieces per triangle side are capped, so that a huge triangle cannot ask for an unbounded quadrature.
 _MAX_SPLITS = 64
-# Quadrature points between two progress reports (a job is cancelled at a report).
-QUADRATURE_CHUNK = 1 << 18
 
 
 def surface_likelihood(
@@ -46,8 +44,8 @@ def surface_likelihood(
 
     ``step`` (> 0) bounds the quadrature pieces (default: median sigma_i / 4). Returns L(S) >= 0, in the units
     of F_P (it does not depend on the size of S). Raises ValueError on a dimension that does not match the fits,
-    bad faces or weights, NaN/inf, or a surface of zero size. F_P is evaluated ``QUADRATURE_CHUNK`` points at a
-    time, ``progress`` called with the fraction done after each.
+    bad faces or weights, NaN/inf, or a surface of zero size. ``progress``: as :func:`fusion.maps.likelihood_map`'s,
+    over the quadrature points.
     """
     if weights is not None:
         if faces is not None:
@@ -61,12 +59,7 @@ def surface_likelihood(
     total = float(w.sum())
     if not total > 0:
         raise ValueError("the surface has zero size (length, area or weights)")
-    value = np.empty(len(points))
-    for start in range(0, len(points), QUADRATURE_CHUNK):
-        value[start : start + QUADRATURE_CHUNK] = likelihood_map(fits, points[start : start + QUADRATURE_CHUNK])
-        if progress is not None:
-            progress(min(start + QUADRATURE_CHUNK, len(points)) / len(points))
-    return float(np.dot(w, value) / total)
+    return float(np.dot(w, likelihood_map(fits, points, progress=progress)) / total)
 
 
 def surface_quadrature(

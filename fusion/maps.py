@@ -13,7 +13,7 @@ is the intuitive score in [0, 1].
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from numpy.polynomial.hermite_e import hermegauss
@@ -30,13 +30,14 @@ FloatArray = NDArray[np.float64]
 # of sigma_i; the error grows with the noise, as F_i is not smooth where x - xi = p_i.
 NOISE_NODES_PER_AXIS = {2: 5}
 _DEFAULT_NOISE_NODES = 3
-# Queries per evaluation chunk: bounds the pair arrays (and memory) per step.
-_QUERY_CHUNK = 32768
+# Queries per evaluation chunk: bounds the pair arrays (and memory) per step, and is the step of ``progress`` (a
+# job is cancelled, or a server stops, at a progress report).
+QUERY_CHUNK = 32768
 # Samples are grouped by kernel width in bands of this ratio, each searched with its own radius.
 _BAND_RATIO = 1.5
 
 
-def likelihood_map(fits: LocalFits, x: ArrayLike) -> FloatArray:
+def likelihood_map(fits: LocalFits, x: ArrayLike, *, progress: Callable[[float], None] | None = None) -> FloatArray:
     """Likelihood F_P(x) that a surface through the samples passes through each query point.
 
     F_P(x) = sum_i F_i(x) phi_i(|x - p_i|), F_i(x) = q^T C_i q / c_i with q = (x - p_i)/|x - p_i| (Eqs. 2, 5).
@@ -55,12 +56,13 @@ def likelihood_map(fits: LocalFits, x: ArrayLike) -> FloatArray:
     ----------
     fits : LocalFits from :func:`fusion.analyze`.
     x : (M, d) query points.
+    progress : called with the fraction of the points done after each ``QUERY_CHUNK`` of them.
 
     Returns
     -------
     (M,) non-negative likelihood values.
     """
-    return evaluate_maps(fits, x, likelihood=True, confidence=False)[0]
+    return evaluate_maps(fits, x, likelihood=True, confidence=False, progress=progress)[0]
 
 
 def confidence_map(fits: LocalFits, x: ArrayLike) -> FloatArray:
@@ -78,11 +80,17 @@ def confidence_map(fits: LocalFits, x: ArrayLike) -> FloatArray:
 
 
 def evaluate_maps(
-    fits: LocalFits, x: ArrayLike, *, likelihood: bool = True, confidence: bool = True
+    fits: LocalFits,
+    x: ArrayLike,
+    *,
+    likelihood: bool = True,
+    confidence: bool = True,
+    progress: Callable[[float], None] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Both maps at the query points in one pass over the contributing pairs.
 
-    Returns ``(F_P(x), C_P(x))``, each (M,); a map not asked for comes back as zeros.
+    Returns ``(F_P(x), C_P(x))``, each (M,); a map not asked for comes back as zeros. ``progress`` is called with
+    the fraction of the points done after each ``QUERY_CHUNK`` of them.
     """
     queries = as_points(x, name="x", min_count=0)
     if queries.shape[1] != fits.dim:
@@ -102,14 +110,16 @@ def evaluate_maps(
         (fits.points >= lower - reach[:, None]) & (fits.points <= upper + reach[:, None]), axis=1
     )
     terms = _SampleTerms(fits, np.flatnonzero(near))
-    for start in range(0, m, _QUERY_CHUNK):
-        chunk = slice(start, min(start + _QUERY_CHUNK, m))
+    for start in range(0, m, QUERY_CHUNK):
+        chunk = slice(start, min(start + QUERY_CHUNK, m))
         q = queries[chunk]
         for sample, query, offset in _pairs(terms, q):
             if likelihood:
                 f_out[chunk] += np.bincount(query, weights=terms.likelihood(sample, offset), minlength=len(q))
             if confidence:
                 c_out[chunk] += np.bincount(query, weights=terms.confidence(sample, offset), minlength=len(q))
+        if progress is not None:
+            progress(chunk.stop / m)
     return f_out, c_out
 
 

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
 
 from fusion._validation import as_positive_float
+from ingest._kernels import depth_codes
 from ingest.errors import DatasetError
 
 # The raw code Kinect-class sensors write for "saturated / too far"; it becomes +inf, not a distance.
@@ -107,8 +108,6 @@ def metres_to_depth_units(depth: NDArray[np.float32], *, metres_per_unit: float)
     ``metres_per_unit`` in float64 and rounded (halves to even); NaN, 0 and negative depths -> 0, +-inf and depths
     beyond the range -> 65535. One compiled pass (``ingest._kernels.depth_codes``): the journal does this for
     every frame (0.7-3 ms with numpy's temporaries at 640x480, 0.08 ms so)."""
-    from ingest._kernels import depth_codes
-
     if not isinstance(depth, np.ndarray) or depth.dtype != np.float32 or depth.ndim != 2:
         found = f"{getattr(depth, 'dtype', type(depth).__name__)} {getattr(depth, 'shape', '')}"
         raise ValueError(f"depth must be a (H, W) float32 array in metres, got {found}")

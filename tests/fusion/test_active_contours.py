@@ -113,16 +113,16 @@ def test_progress_comes_after_each_flow_step_and_each_chunk_of_the_grid(
     rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A job is cancelled (and a server stops) at a progress report: the flow reports after every step, and the
-    likelihood on the grid after every ``GRID_CHUNK`` cells (before: once per convergence check, 10 voxels of
+    likelihood on the grid after every ``QUERY_CHUNK`` cells (before: once per convergence check, 10 voxels of
     front travel, and not at all while a 256^3 grid's likelihood took 44 s)."""
     seen: list[float] = []
     result = geodesic_flow(np.ones((60, 60)), _disc(60, 20.0), iterations=40, progress=seen.append)
     assert result.iterations == 40
     assert seen == [(k + 1) / 40 for k in range(40)] + [1.0]
 
-    import fusion.active_contours
+    import fusion.maps
 
-    monkeypatch.setattr(fusion.active_contours, "GRID_CHUNK", 1000)
+    monkeypatch.setattr(fusion.maps, "QUERY_CHUNK", 1000)
     d = rng.normal(size=(2000, 3))
     samples = d / np.linalg.norm(d, axis=1)[:, None]
     seen.clear()

@@ -115,14 +115,14 @@ def test_a_large_quadrature_reports_progress_per_chunk_and_scores_the_same(
     """F_P over the quadrature points is taken a chunk at a time with a progress report after each (a compare
     job is cancelled at a report; 2 M points, the default quota, were one uninterruptible call): the score is
     that of the sphere's samples weighted by their areas, chunked or not."""
-    import fusion.comparison
+    import fusion.maps
 
     d = rng.normal(size=(1500, 3))
     fits = fusion.analyze(d / np.linalg.norm(d, axis=1)[:, None], scale=1.5)
     vertices, faces = _sphere_mesh(cells=30)
     points, weights = surface_quadrature(vertices, faces=faces, step=0.02)
     whole = float(np.dot(weights, fusion.likelihood_map(fits, points)) / weights.sum())
-    monkeypatch.setattr(fusion.comparison, "QUADRATURE_CHUNK", 1000)
+    monkeypatch.setattr(fusion.maps, "QUERY_CHUNK", 1000)
     seen: list[float] = []
     score = surface_likelihood(fits, vertices, faces=faces, step=0.02, progress=seen.append)
     assert score == pytest.approx(whole, rel=1e-12)
