@@ -136,6 +136,12 @@ class ServerSettings(BaseModel):
     frame_workers: int = Field(
         4, ge=1, le=64, description="threads decoding and journaling pushed frames (their own: never starved)"
     )
+    group_commit_frames: int = Field(
+        8,
+        ge=1,
+        description="the most frames waiting on one stream (WS /sessions/{id}/ingest) that are decoded side by side "
+        "and journaled with one fsync per file (at most queue_size); 1: each frame committed on its own",
+    )
     job_workers: int = Field(1, ge=1, le=64, description="threads running background jobs (resample, reconstruct)")
     jobs_pending: int = Field(8, ge=1, description="jobs a station may have waiting or running at once (then 429)")
     jobs_kept: int = Field(32, ge=1, description="finished jobs (and their result files) kept")

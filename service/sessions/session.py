@@ -12,7 +12,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,6 +54,14 @@ class SessionBusy(RuntimeError):
 
 class SessionClosed(RuntimeError):
     """The session no longer accepts frames."""
+
+
+@dataclass
+class _Push:
+    """A frame waiting to be committed, and then its outcome: its stride, or why it was not taken."""
+
+    frame: DepthFrame
+    outcome: int | Exception | None = None
 
 
 @dataclass
@@ -106,7 +114,9 @@ class Session:
     reconnect_attempts: int = 0
     _away_since: float | None = field(default=None, init=False)  # time.time() the camera went away
     _stored_bytes: int | None = field(default=None, init=False)
-    _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+    _push_lock: threading.Lock = field(default_factory=threading.Lock, init=False)  # held while a group commits
+    _pending: list[_Push] = field(default_factory=list, init=False)  # pushed frames waiting for the push lock
+    _pending_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     _save_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames fused at it
     last_stride: int | None = field(default=None, init=False)
@@ -146,34 +156,86 @@ class Session:
         QuotaExceeded (a full session or disk share) / SessionClosed / ValueError (a frame from another
         sensor) / JournalFull (no room on the data disk) / JournalError leave nothing written and nothing
         counted."""
+        outcome = self.push_frames([frame])[0]
+        if isinstance(outcome, Exception):
+            raise outcome
+        return outcome
+
+    def push_frames(self, frames: Sequence[DepthFrame]) -> list[int | Exception]:
+        """``push`` for frames that arrived together, in order, with one journal commit (group commit: one fsync
+        per file for all of them; each is durable before this returns). For each frame, the stride it will be
+        fused at or the exception ``push`` would raise for it; the others are taken all the same.
+
+        Concurrent callers share commits too: whoever gets the session's push lock commits every frame waiting
+        for it, in the order they came."""
+        pushes = [_Push(frame) for frame in frames]
+        with self._pending_lock:
+            self._pending.extend(pushes)
+        with self._push_lock:
+            with self._pending_lock:
+                group, self._pending = self._pending, []
+            self._commit(group)  # empty when an earlier holder committed ours with its own
+        return [
+            RuntimeError(f"session {self.id}: frame #{push.frame.seq} was not committed")  # its committer failed
+            if push.outcome is None
+            else push.outcome
+            for push in pushes
+        ]
+
+    def _commit(self, group: list[_Push]) -> None:
+        """Check and write each frame of ``group``, then sync them and queue them (under the push lock)."""
+        taken: list[tuple[_Push, int, int]] = []  # (push, stride, bytes)
+        for push in group:
+            try:
+                stride, nbytes = self._write(push.frame, ahead=len(taken))
+            except Exception as exc:  # this frame's refusal: the others go on
+                push.outcome = exc
+                continue
+            push.outcome = stride
+            taken.append((push, stride, nbytes))
+        if not taken:
+            return
+        try:
+            if self.journal is not None:
+                self.journal.sync()
+        except JournalError as exc:
+            self.error = str(exc)
+            for push, stride, nbytes in taken:
+                push.outcome = exc
+                self._release(nbytes)
+                with self._backlog_lock:
+                    self._queued_strides[stride] -= 1
+            return
+        self._last_push_at = time.monotonic()
+        for push, stride, nbytes in taken:
+            self._queue.put_nowait((push.frame, self._last_push_at, nbytes, stride))
+            self.frames_received += 1
+
+    def _write(self, frame: DepthFrame, *, ahead: int) -> tuple[int, int]:
+        """Check one frame (``ahead``: frames of its group taken before it, not yet queued) and write it to the
+        journal for the group's sync: (its stride, its bytes), counted as queued at that stride."""
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
-        with self._push_lock:
-            if self.state != "running":  # stopped since the check above: its recording is finished
-                raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
-            if self._queue.full():
-                raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
-            self._check_quotas()
-            stride = self._stride_for_push()
-            nbytes = frame_bytes(frame)
-            if self.load is not None:
-                self.load.reserve(self.station, nbytes)
-            try:
-                if self.journal is not None:
-                    self.journal.append(frame, stride=None if stride == self.base_stride else stride)
-            except JournalError as exc:
-                self.error = str(exc)
-                self._release(nbytes)
-                raise
-            except BaseException:
-                self._release(nbytes)
-                raise
-            self._last_push_at = time.monotonic()
-            with self._backlog_lock:
-                self._queued_strides[stride] = self._queued_strides.get(stride, 0) + 1
-            self._queue.put_nowait((frame, self._last_push_at, nbytes, stride))
-            self.frames_received += 1
-            return stride
+        if self._queue.qsize() + ahead >= self.queue_size:
+            raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
+        self._check_quotas()
+        stride = self._stride_for_push()
+        nbytes = frame_bytes(frame)
+        if self.load is not None:
+            self.load.reserve(self.station, nbytes)
+        try:
+            if self.journal is not None:
+                self.journal.write(frame, stride=None if stride == self.base_stride else stride)
+        except JournalError as exc:
+            self.error = str(exc)
+            self._release(nbytes)
+            raise
+        except BaseException:
+            self._release(nbytes)
+            raise
+        with self._backlog_lock:
+            self._queued_strides[stride] = self._queued_strides.get(stride, 0) + 1
+        return stride, nbytes
 
     @property
     def base_stride(self) -> int:

@@ -5,7 +5,8 @@ push sessions, a scanfuse recording (``ingest.recording``) that grows frame by f
 
 - ``depth.mcap``: one DepthAI ``dai.proto.img_frame.ImgFrame`` message per frame (the schema DepthAI's own
   RecordMessage writes, taken from the installed depthai), each in its own LZ4-compressed MCAP chunk
-  (``service.storage.journal_mcap``; DepthAI's ReplayMessage reads it), flushed and fsync'ed per frame;
+  (``service.storage.journal_mcap``; DepthAI's ReplayMessage reads it), fsync'ed per commit: a frame alone, or
+  the frames that arrived together, written one after the other and then fsync'ed once per file (group commit);
 - ``calibration.json`` and ``scanfuse-recording.json`` (sensor, noise model), written with the first frame;
 - ``poses.txt`` (TUM format) for the frames that came with a pose, and ``frames.jsonl`` with each frame's
   pose (or null), which a restore uses to rebuild the frames exactly (``service.storage.frame_records``).
@@ -70,8 +71,11 @@ QUARANTINE = "quarantine"  # beside the journal: the files a repair replaced and
 class SessionJournal:
     """Appends frames to a session's recording; ``append`` returns once the frame is on disk.
 
-    An append that fails (a full disk: JournalFull) is undone: the files are cut back to where they were, so
-    the journal holds exactly the frames appended before and takes frames again once there is room.
+    Group commit: ``write`` puts a frame in the files without waiting for the disk, ``sync`` makes every frame
+    written since the last sync durable with one fsync per file (``commits`` counts them). ``append`` is both.
+    A write that fails (a full disk: JournalFull) is undone: the files are cut back to where they were before
+    that frame, so the journal holds exactly the frames written before and takes frames again once there is
+    room. A sync that fails undoes every frame written since the last sync.
     ``restored`` frames (a restart) are rewritten into fresh files first, beside the old ones, which they
     replace only once complete; without room for that the old files stay and the next append tries again.
     """
@@ -89,6 +93,10 @@ class SessionJournal:
         self._existing = existing if keep else None
         self._fixed_bytes = _disk_bytes(folder) if keep else 0  # calibration and manifest (all files, until resumed)
         self.quarantine: Path | None = None  # where the last repair put the files it replaced
+        self.commits = 0  # syncs that made frames durable (one fsync per file written)
+        self._synced_sizes: dict[str, int] = {}  # the files' sizes at the last sync: what a failed sync goes back to
+        self._synced_count = 0
+        self._unsynced: set[str] = set()  # files written since the last sync
 
     @property
     def size_bytes(self) -> int:
@@ -102,17 +110,47 @@ class SessionJournal:
         return self._existing is not None
 
     def append(self, frame: DepthFrame, *, stride: int | None = None) -> None:
-        """Write one frame durably (fsync). The first frame fixes the session's sensor: a later frame with
-        another noise model or image size is refused with ValueError before anything is written, as is a
-        timestamp or sequence number the MCAP cannot store (see :func:`check_stamps`). ``stride``: the pixel
-        stride the frame will be fused at, when the server chose it (kept in its record).
-        JournalFull when the disk has no room (nothing written), JournalError for other write failures."""
+        """Write one frame durably: ``write`` then ``sync``."""
+        self.write(frame, stride=stride)
+        self.sync()
+
+    def write(self, frame: DepthFrame, *, stride: int | None = None) -> None:
+        """Write one frame after the frames before it; it is durable once ``sync`` returns. The first frame fixes
+        the session's sensor: a later frame with another noise model is refused with ValueError before anything
+        is written, as is a timestamp or sequence number the MCAP cannot store (see :func:`check_stamps`).
+        ``stride``: the pixel stride the frame will be fused at, when the server chose it (kept in its record).
+        JournalFull when the disk has no room, JournalError for other write failures: nothing of this frame is
+        then kept, the frames written before it are."""
         check_stamps(frame)
         if self._broken:
             raise JournalError(self._broken)
         if self._existing is not None:
             self.take_over()
         self._append(frame, stride)
+
+    def sync(self) -> None:
+        """Make the frames written since the last sync durable: one fsync per file they touched. JournalError
+        (JournalFull for ENOSPC, EDQUOT, EFBIG) when the disk refuses: every one of them is then undone."""
+        if not self._unsynced:
+            return
+        try:
+            for name in sorted(self._unsynced):
+                os.fsync(self._files[name].fileno())
+        except OSError as exc:
+            frames = self.count - self._synced_count
+            size = sum(self._sizes.values()) - sum(self._synced_sizes.get(name, 0) for name in self._sizes)
+            self._roll_back({name: self._synced_sizes.get(name, 0) for name in self._sizes})
+            del self._chunks[self._synced_count :]
+            self.count, self._unsynced = self._synced_count, set()
+            if self.count == 0:  # not even the first frame is stored: start over with the next one
+                self._close_files()
+                self._reset()
+            raise self._write_error(exc, size, f"the last {frames} frames") from None
+        self._mark_synced()
+        self.commits += 1
+
+    def _mark_synced(self) -> None:
+        self._synced_sizes, self._synced_count, self._unsynced = dict(self._sizes), self.count, set()
 
     def take_over(self) -> None:
         """Continue the journal found on disk: a damaged one is rewritten first (its intact frames, one at a
@@ -144,7 +182,8 @@ class SessionJournal:
         rewrite = SessionJournal(staging)
         try:
             for frame, stride in journal_entries(scan):
-                rewrite.append(frame, stride=stride)
+                rewrite.write(frame, stride=stride)
+            rewrite.sync()
         except JournalError:
             rewrite._close_files()
             shutil.rmtree(staging, ignore_errors=True)
@@ -193,6 +232,7 @@ class SessionJournal:
         self._chunks = [chunk_index_at(fd, offset=r["mcap_offset"], length=r["mcap_length"]) for r in records]
         self.count = len(records)
         self._writing = True
+        self._mark_synced()
 
     def _append(self, frame: DepthFrame, stride: int | None = None) -> None:
         if self._manifest is None:
@@ -216,7 +256,7 @@ class SessionJournal:
         if frame.pose is not None:
             poses += (format_tum_trajectory([frame.timestamp], [frame.pose]).splitlines()[1] + "\n").encode()
         try:
-            self._commit({DEPTH_STREAM: head + chunk, FRAMES_FILE: record, POSES: poses}, frame)
+            self._write_parts({DEPTH_STREAM: head + chunk, FRAMES_FILE: record, POSES: poses}, frame)
         except JournalError:
             if self.count == 0:  # not even the first frame is stored: start over with the next one
                 self._close_files()
@@ -225,8 +265,8 @@ class SessionJournal:
         self._chunks.append(index)
         self.count += 1
 
-    def _commit(self, parts: dict[str, bytes], frame: DepthFrame) -> None:
-        """Write and fsync ``parts`` (file name -> bytes), or cut every file back to its size before."""
+    def _write_parts(self, parts: dict[str, bytes], frame: DepthFrame) -> None:
+        """Write ``parts`` (file name -> bytes) for the next sync, or cut every file back to its size before."""
         before = dict(self._sizes)
         limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
         try:
@@ -236,9 +276,8 @@ class SessionJournal:
                     raise OSError(errno.EFBIG, os.strerror(errno.EFBIG))
                 write_all(self._files[name], data)
                 self._sizes[name] += len(data)
-            for name, data in parts.items():
                 if data:
-                    os.fsync(self._files[name].fileno())
+                    self._unsynced.add(name)
         except OSError as exc:
             self._roll_back(before)
             raise self._write_error(exc, sum(len(d) for d in parts.values()), f"frame #{frame.seq}") from None
@@ -308,10 +347,17 @@ class SessionJournal:
     def _reset(self) -> None:
         self._sizes, self._chunks, self._writing, self._manifest, self.count = {}, [], False, None, 0
         self._fixed_bytes = 0
+        self._mark_synced()
 
     def close(self) -> None:
         """Finish the MCAP (summary and footer) and close the files. Without room for the summary the MCAP
-        is left without one (readers stream it anyway), with a warning."""
+        is left without one (readers stream it anyway), with a warning. Frames written and not yet synced are
+        synced first (or undone, as ``sync`` does)."""
+        if self._writing and self._unsynced and not self._broken:
+            try:
+                self.sync()
+            except JournalError as exc:
+                logger.warning("%s: %s", self.folder, exc)
         if self._writing and self._chunks and not self._broken:
             summary = journal_summary(self._chunks, data_end=self._sizes[DEPTH_STREAM])
             before = dict(self._sizes)

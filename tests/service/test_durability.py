@@ -8,11 +8,14 @@ import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from websockets.sync.client import connect
 
 from ingest import DepthFrame, StructuredLightNoise, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
@@ -26,7 +29,9 @@ from tests.utils.server import (
     frame_query,
     free_port,
     png16,
+    png_header,
     start_server,
+    stream_message,
 )
 
 pytestmark = pytest.mark.timeout(300)
@@ -325,13 +330,9 @@ def _index(events: list[tuple[str, str]], name: str, *parts: str, after: int = -
     raise AssertionError(f"no {name} with {parts} after event {after}")
 
 
-@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
-def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
-    """The durability protocol itself, from the server's real system calls (strace): kill -9 cannot show that
-    fsync happens (the page cache survives SIGKILL), a power loss would. Creating a session: session.json written,
-    fsync'ed, renamed into place, its folder fsync'ed (and the new folder's entry in sessions/) before the 201; a
-    push: the frame's bytes written to depth.mcap and frames.jsonl and both fsync'ed before the 202."""
-    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+@contextmanager
+def _traced_server(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+    """A real server with strace attached (its base URL, the trace file); the trace is whole once this ends."""
     data, port, trace = tmp_path / "data", free_port(), tmp_path / "strace.txt"
     base = f"http://127.0.0.1:{port}"
     with (tmp_path / "serve.log").open("w") as log:
@@ -346,17 +347,28 @@ def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
                 assert time.monotonic() < deadline and tracer.poll() is None, "strace could not attach"
                 call("GET", f"{base}/health")
                 time.sleep(0.2)
-            status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
-            assert status == 201
-            url = f"{base}/sessions/{created['id']}/frames?{frame_query(frame)}"
-            assert call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")[0] == 202
+            yield base, trace
         finally:
             tracer.send_signal(signal.SIGINT)  # detaches
             tracer.wait(timeout=30)
             server.terminate()
             server.wait(timeout=30)
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
+def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
+    """The durability protocol itself, from the server's real system calls (strace): kill -9 cannot show that
+    fsync happens (the page cache survives SIGKILL), a power loss would. Creating a session: session.json written,
+    fsync'ed, renamed into place, its folder fsync'ed (and the new folder's entry in sessions/) before the 201; a
+    push: the frame's bytes written to depth.mcap and frames.jsonl and both fsync'ed before the 202."""
+    frame = next(iter(open_source("recording", path=sample_path(DEFAULT_RECORDING))))
+    with _traced_server(tmp_path) as (base, trace):
+        status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+        assert status == 201
+        url = f"{base}/sessions/{created['id']}/frames?{frame_query(frame)}"
+        assert call("POST", url, token=ALPHA, body=png16(frame.depth), content_type="image/png")[0] == 202
     events = _syscalls(trace)
-    folder = str((data / "sessions" / created["id"]).resolve())
+    folder = str((tmp_path / "data" / "sessions" / created["id"]).resolve())
     created_at = _index(events, "send", "HTTP/1.1 201")
     entry = _index(events, "mkdir", folder)
     assert entry < _index(events, "fsync", f"{folder.rsplit('/', 1)[0]}>", after=entry) < created_at
@@ -368,6 +380,36 @@ def test_nothing_is_acknowledged_before_it_is_durable(tmp_path: Path) -> None:
     for name in ("depth.mcap", "frames.jsonl"):
         written = _index(events, "write", f"{folder}/{name}>", after=created_at)
         assert _index(events, "fsync", f"{folder}/{name}>", after=written) < accepted_at, name
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
+def test_frames_sent_together_over_the_stream_share_fsyncs_and_each_ack_follows_its_own(tmp_path: Path) -> None:
+    """Group commit, from the server's real system calls: eight frames sent over ``WS /sessions/{id}/ingest``
+    before any acknowledgement is read. Each frame's bytes are written to depth.mcap and frames.jsonl and an fsync
+    of each file follows before its ack is sent; the frames that waited together share those fsyncs."""
+    frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))[:8]
+    with _traced_server(tmp_path) as (base, trace):
+        status, created = call("POST", f"{base}/sessions", token=ALPHA, body={"source": {"kind": "push"}})
+        assert status == 201
+        url = f"{base.replace('http', 'ws')}/sessions/{created['id']}/ingest"
+        with connect(url, additional_headers={"Authorization": f"Bearer {ALPHA}"}, proxy=None) as ws:
+            for frame in frames:
+                ws.send(stream_message(png_header(frame), png16(frame.depth)))
+            acks = [json.loads(ws.recv(timeout=60)) for _ in frames]
+    assert [(a["type"], a["seq"]) for a in acks] == [("ack", f.seq) for f in frames]
+    events = _syscalls(trace)
+    folder = str((tmp_path / "data" / "sessions" / created["id"]).resolve())
+    sent = [_index(events, "send", f'\\"seq\\": {f.seq},') for f in frames]  # the server's ack of each frame
+    assert sent == sorted(sent)
+    for name in ("depth.mcap", "frames.jsonl"):
+        writes = [
+            i for i, (event, args) in enumerate(events) if event.startswith("write") and f"{folder}/{name}>" in args
+        ]
+        syncs = [i for i, (event, args) in enumerate(events) if event == "fsync" and f"{folder}/{name}>" in args]
+        assert len(writes) == len(frames), name  # one write per frame, in the order sent
+        for write, ack in zip(writes, sent, strict=True):
+            assert any(write < sync < ack for sync in syncs), (name, write, ack)
+        assert len(syncs) < len(frames), (name, len(syncs))
 
 
 def test_a_journal_with_no_intact_frame_goes_to_quarantine_whole(tmp_path: Path) -> None:

@@ -16,24 +16,18 @@ from websockets.sync.client import ClientConnection, connect
 from ingest import open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
-from tests.utils.server import ALPHA, BETA, as_the_server_sees_it, call, png16, running_server
+from tests.utils.server import (
+    ALPHA,
+    BETA,
+    as_the_server_sees_it,
+    call,
+    png16,
+    png_header,
+    running_server,
+)
+from tests.utils.server import stream_message as message
 
 pytestmark = pytest.mark.timeout(300)
-
-
-def message(header: dict[str, Any], body: bytes) -> bytes:
-    encoded = json.dumps(header).encode()
-    return struct.pack(">I", len(encoded)) + encoded + body
-
-
-def png_header(frame: Any, **extra: Any) -> dict[str, Any]:
-    K = frame.K
-    return {
-        "content_type": "image/png",
-        "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1000,
-        "pose": [float(f"{v:.9g}") for v in frame.pose.ravel()],
-        "timestamp": frame.timestamp, "seq": frame.seq, **extra,
-    }  # fmt: skip
 
 
 def ingest(server: str, session: str, token: str = ALPHA) -> ClientConnection:

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -111,6 +112,23 @@ def frame_query(frame: Any, **extra: str) -> str:
     query = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1000, "pose": pose}
     query.update({"timestamp": frame.timestamp, "seq": frame.seq, **extra})
     return "&".join(f"{k}={v}" for k, v in query.items())
+
+
+def png_header(frame: Any, **extra: Any) -> dict[str, Any]:
+    """A ``WS /sessions/{id}/ingest`` header for ``png16(frame.depth)``: the frame's intrinsics, pose, stamps."""
+    K = frame.K
+    return {
+        "content_type": "image/png",
+        "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1000,
+        "pose": [float(f"{v:.9g}") for v in frame.pose.ravel()],
+        "timestamp": frame.timestamp, "seq": frame.seq, **extra,
+    }  # fmt: skip
+
+
+def stream_message(header: dict[str, Any], body: bytes) -> bytes:
+    """One stream message: the header's length (4 bytes, big-endian), the JSON header, the frame's bytes."""
+    encoded = json.dumps(header).encode()
+    return struct.pack(">I", len(encoded)) + encoded + body
 
 
 def launch_server(data_dir: Path, port: int, log: Any, *, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:

@@ -132,38 +132,63 @@ class PushRefused(Exception):
 
 async def accept_frame(state: ApiState, session: Session, body: bytes, params: FrameParams) -> tuple[DepthFrame, int]:
     """Decode a pushed frame and journal it durably into ``session`` (off the event loop): (the frame, the pixel
-    stride it will be fused at); PushRefused says why not (nothing of it is then stored). Shared by the POST
-    route and the stream (``WS /sessions/{id}/ingest``)."""
+    stride it will be fused at); PushRefused says why not (nothing of it is then stored)."""
+    frame = await decode_frame(state, session, body, stamped(state, session, params))
+    try:
+        stride = await state.in_frame_pool(lambda: session.push(frame))  # journal + fsync: off the event loop
+    except Exception as exc:
+        raise push_refusal(exc) from None
+    return frame, stride
+
+
+def stamped(state: ApiState, session: Session, params: FrameParams, *, ahead: int = 0) -> FrameParams:
+    """A PNG frame's params with its sequence number and timestamp when the station sent none: the session's
+    next frame number (``ahead``: frames before it not yet pushed) and the time it was received."""
+    if params.content_type == PROTOBUF:  # an ImgFrame has its own
+        return params
+    seq = session.frames_received + ahead if params.seq is None else params.seq
+    stamp = state.clock.stamp(session.id) if params.timestamp is None else params.timestamp
+    return dataclasses.replace(params, seq=seq, timestamp=stamp)
+
+
+async def decode_frame(state: ApiState, session: Session, body: bytes, params: FrameParams) -> DepthFrame:
+    """A pushed frame's depth frame (decoded off the event loop), or PushRefused (413, 415, 422) naming the
+    problem. Shared by the POST route and the stream (``WS /sessions/{id}/ingest``)."""
     if params.content_type not in ("image/png", PROTOBUF):
         raise PushRefused(415, f"frames must be sent as image/png or {PROTOBUF}, not {params.content_type!r}")
     limit = state.settings.server.max_frame_bytes
     if len(body) > limit:
         raise PushRefused(413, f"frame of {len(body)} bytes exceeds {limit}")
     sensor_id = f"{session.station}-{params.sensor}"
+    seq, stamp = params.seq, params.timestamp
     try:
         if params.content_type == PROTOBUF:
-            frame = await _decode_img_frame(
-                state, body, sensor_id, params.noise, params.png.depth_scale, params.pose, params.timestamp, params.seq
+            return await _decode_img_frame(
+                state, body, sensor_id, params.noise, params.png.depth_scale, params.pose, stamp, seq
             )
-        else:
-            seq = session.frames_received if params.seq is None else params.seq
-            # unstamped: received at
-            stamp = state.clock.stamp(session.id) if params.timestamp is None else params.timestamp
-            frame = await _decode_png(state, body, sensor_id, params.noise, params.png, params.pose, stamp, seq)
-        stride = await state.in_frame_pool(lambda: session.push(frame))  # journal + fsync: off the event loop
+        if seq is None or stamp is None:
+            raise RuntimeError("a PNG frame's params are stamped (seq, timestamp) before it is decoded")
+        return await _decode_png(state, body, sensor_id, params.noise, params.png, params.pose, stamp, seq)
     except (IngestError, ValueError) as exc:
         raise PushRefused(422, str(exc)) from None
-    except (SessionBusy, StationBusy) as exc:
-        raise PushRefused(429, str(exc), headers={"Retry-After": "1"}) from None
-    except QuotaExceeded as exc:  # only the station can free it: retrying the same frame cannot help
-        raise PushRefused(403, str(exc)) from None
-    except SessionClosed as exc:
-        raise PushRefused(409, str(exc)) from None
-    except JournalFull as exc:  # the data disk is full: nothing stored, send it again later
-        raise PushRefused(507, str(exc)) from None
-    except JournalError as exc:
-        raise PushRefused(500, str(exc)) from None
-    return frame, stride
+
+
+def push_refusal(exc: Exception) -> PushRefused:
+    """What a frame the session did not take (``Session.push``'s exceptions) is answered with; anything else is
+    raised again (a server error)."""
+    if isinstance(exc, (IngestError, ValueError)):
+        return PushRefused(422, str(exc))
+    if isinstance(exc, (SessionBusy, StationBusy)):
+        return PushRefused(429, str(exc), headers={"Retry-After": "1"})
+    if isinstance(exc, QuotaExceeded):  # only the station can free it: retrying the same frame cannot help
+        return PushRefused(403, str(exc))
+    if isinstance(exc, SessionClosed):
+        return PushRefused(409, str(exc))
+    if isinstance(exc, JournalFull):  # the data disk is full: nothing stored, send it again later
+        return PushRefused(507, str(exc))
+    if isinstance(exc, JournalError):
+        return PushRefused(500, str(exc))
+    raise exc
 
 
 async def _decode_img_frame(

@@ -16,24 +16,31 @@ The server answers every frame, in the order sent, with one text message:
   header could not be read. The connection stays open.
 
 A station may send frames before the acknowledgements of earlier ones come (they wait in the connection's
-buffers; the station should keep at most ``server.queue_size`` unacknowledged). The token and close codes are
+buffers; the station should keep at most ``server.queue_size`` unacknowledged). The frames waiting when the server
+takes the next ones (at most ``server.group_commit_frames``) are decoded side by side and journaled with one commit (one
+fsync per file: group commit); their answers follow that commit, in the order sent. The token and close codes are
 those of the live stream (``service.live``): 1008 without a known token, 4404 for another station's or no
 session.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import struct
-from typing import Literal
+from collections.abc import Awaitable
+from typing import Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.types import Message
 
+from ingest import DepthFrame
 from ingest.frame_codecs import MAX_SEQ, MAX_TIMESTAMP_S, sensor_noise_model
 from service.api.deps import ApiState, websocket_session
-from service.api.routes.frames import FrameParams, PngIntrinsics, PushRefused, accept_frame
+from service.api.routes.frames import FrameParams, PngIntrinsics, PushRefused, decode_frame, push_refusal, stamped
+from service.sessions import Session
 
 router = APIRouter(tags=["frames"])
 HEADER_LENGTH = struct.Struct(">I")
@@ -96,33 +103,88 @@ def frame_params(header: StreamFrameHeader) -> FrameParams:
 
 @router.websocket("/sessions/{session_id}/ingest")
 async def ingest_frames(websocket: WebSocket, session_id: str) -> None:
-    """A push session's frames over one WebSocket (messages: this module's docstring)."""
+    """A push session's frames over one WebSocket (messages: this module's docstring). A reader takes the
+    messages as they come; the frames waiting when the last commit ended make the next one."""
     session = await websocket_session(websocket, session_id)
     if session is None:
         return
     state: ApiState = websocket.app.state.api
+    most = min(state.settings.server.queue_size, state.settings.server.group_commit_frames)
+    inbox: asyncio.Queue[Message] = asyncio.Queue(maxsize=most)
+    reader = asyncio.create_task(_read(websocket, inbox))
+    try:
+        while True:
+            batch = [await inbox.get()]
+            while len(batch) < most and not inbox.empty():
+                batch.append(inbox.get_nowait())
+            frames = [m for m in batch if m["type"] == "websocket.receive"]
+            answers = await _take(state, session, frames)
+            if batch[-1]["type"] == "websocket.disconnect":  # the frames before it are journaled, unanswered
+                return
+            for answer in answers:
+                await websocket.send_text(json.dumps(answer))
+    except WebSocketDisconnect:
+        return
+    finally:
+        reader.cancel()
+
+
+async def _read(websocket: WebSocket, inbox: asyncio.Queue[Message]) -> None:
+    """Move the connection's messages into ``inbox`` until the station goes (a disconnect message ends it)."""
     try:
         while True:
             message = await websocket.receive()
+            await inbox.put(message)
             if message["type"] == "websocket.disconnect":
                 return
-            data = message.get("bytes")
-            seq: int | None = None
+    except (WebSocketDisconnect, RuntimeError):  # gone without a disconnect message
+        await inbox.put({"type": "websocket.disconnect"})
+
+
+async def _take(state: ApiState, session: Session, messages: list[Message]) -> list[dict[str, Any]]:
+    """Decode ``messages``' frames side by side, push the good ones with one journal commit, and answer each
+    message (ack or refused), in order."""
+    answers: list[dict[str, Any] | None] = [None] * len(messages)
+    decodes: dict[int, Awaitable[DepthFrame]] = {}
+    seqs: list[int | None] = [None] * len(messages)
+    for i, message in enumerate(messages):
+        data = message.get("bytes")
+        try:
+            if data is None:
+                raise PushRefused(422, "frames are binary messages (4-byte header length, JSON header, frame)")
             try:
-                if data is None:
-                    raise PushRefused(422, "frames are binary messages (4-byte header length, JSON header, frame)")
-                try:
-                    header, body = split_message(data)
-                except ValueError as exc:
-                    raise PushRefused(422, str(exc)) from None
-                seq = header.seq
-                frame, stride = await accept_frame(state, session, body, frame_params(header))
-            except PushRefused as exc:
-                retry = 1.0 if exc.status == 429 else None
-                refusal = {"type": "refused", "seq": seq, "status": exc.status, "detail": exc.detail}
-                await websocket.send_text(json.dumps({**refusal, "retry_after_s": retry}))
-                continue
-            ack = {"type": "ack", "seq": int(frame.seq), "queue_depth": session.queue_depth, "stride": stride}
-            await websocket.send_text(json.dumps(ack))
-    except WebSocketDisconnect:
-        return
+                header, body = split_message(data)
+            except ValueError as exc:
+                raise PushRefused(422, str(exc)) from None
+            seqs[i] = header.seq
+            params = stamped(state, session, frame_params(header), ahead=len(decodes))
+            decodes[i] = decode_frame(state, session, body, params)
+        except PushRefused as exc:
+            answers[i] = _refused(seqs[i], exc)
+    decoded = await asyncio.gather(*decodes.values(), return_exceptions=True)
+    frames: dict[int, DepthFrame] = {}
+    for i, result in zip(decodes, decoded, strict=True):
+        if isinstance(result, PushRefused):
+            answers[i] = _refused(seqs[i], result)
+        elif isinstance(result, BaseException):
+            raise result
+        else:
+            frames[i] = result
+    if frames:
+        outcomes = await state.in_frame_pool(lambda: session.push_frames(list(frames.values())))
+        for (i, frame), outcome in zip(frames.items(), outcomes, strict=True):
+            if isinstance(outcome, Exception):
+                answers[i] = _refused(frame.seq, push_refusal(outcome))
+            else:
+                answers[i] = {
+                    "type": "ack",
+                    "seq": int(frame.seq),
+                    "queue_depth": session.queue_depth,
+                    "stride": outcome,
+                }
+    return [answer for answer in answers if answer is not None]
+
+
+def _refused(seq: int | None, exc: PushRefused) -> dict[str, Any]:
+    retry = 1.0 if exc.status == 429 else None
+    return {"type": "refused", "seq": seq, "status": exc.status, "detail": exc.detail, "retry_after_s": retry}
