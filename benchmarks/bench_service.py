@@ -1,7 +1,11 @@
 """Push benchmark: stations push 640x480 frames at 30 fps over loopback to a real `scanfuse serve`.
 
     .venv/bin/python benchmarks/bench_service.py [--seconds 60] [--stations 1 4] [--transports post ws]
-        [--encodings png protobuf] [--repeats 3] [--server-env NAME=VALUE ...]
+        [--encodings png protobuf] [--repeats 3] [--server-env NAME=VALUE ...] [--compare-env NAME=VALUE ...]
+
+With ``--compare-env``, a second server with those settings (beside ``--server-env``'s) runs beside the first and
+every case alternates between the two in the same run: a table for each, then the ratios of the first to the
+second.
 
 Each station has its own push session and a WebSocket client on /sessions/{id}/live, and pushes either one POST
 per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged).
@@ -17,6 +21,7 @@ Frames: the shipped 7-Scenes recording as 16-bit PNG with its poses, cycled.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import io
 import json
@@ -230,29 +235,61 @@ def main() -> None:
         metavar="NAME=VALUE",
         help="settings for the server beside its defaults, e.g. SCANFUSE_SERVER__SHED_LATENCY_S=0.15 (printed)",
     )
+    parser.add_argument(
+        "--compare-env",
+        nargs="+",
+        default=None,
+        metavar="NAME=VALUE",
+        help="a second server with these settings too, every case alternating between the two (ratios printed)",
+    )
     args = parser.parse_args()
     server_env = dict(item.split("=", 1) for item in args.server_env if "=" in item)
-    if len(server_env) != len(args.server_env):
-        parser.error("--server-env takes NAME=VALUE pairs")
+    compare_env = dict(item.split("=", 1) for item in args.compare_env or [] if "=" in item)
+    if len(server_env) != len(args.server_env) or len(compare_env) != len(args.compare_env or []):
+        parser.error("--server-env and --compare-env take NAME=VALUE pairs")
+    envs = [server_env] if args.compare_env is None else [server_env, {**server_env, **compare_env}]
     frames = {encoding: encoded_frames(encoding) for encoding in args.encodings}
     tokens = {f"station{i}": f"bench-token-{i:04d}" for i in range(max(args.stations))}
     stations = ",".join(f"{k}={v}" for k, v in tokens.items())
     cases = [(n, t, e) for n in args.stations for t in args.transports for e in args.encodings]
-    runs: dict[tuple[int, str, str], list[dict[str, Any]]] = {case: [] for case in cases}
-    with scanfuse_server({**server_env, "SCANFUSE_TOKENS": stations}, name="bench_service") as base:
-        one_run(base, list(tokens.values())[:1], frames[args.encodings[0]], 5.0, "post")  # kernels loaded, untimed
+    runs: list[dict[tuple[int, str, str], list[dict[str, Any]]]] = [{case: [] for case in cases} for _ in envs]
+    with contextlib.ExitStack() as servers:
+        bases = [
+            servers.enter_context(scanfuse_server({**env, "SCANFUSE_TOKENS": stations}, name="bench_service"))
+            for env in envs
+        ]
+        for base in bases:  # kernels loaded, untimed
+            one_run(base, list(tokens.values())[:1], frames[args.encodings[0]], 5.0, "post")
         for _ in range(args.repeats):  # the cases alternate, so that a noisy minute spreads over all of them
             for count, transport, encoding in cases:
-                run = one_run(base, list(tokens.values())[:count], frames[encoding], args.seconds, transport)
-                runs[(count, transport, encoding)].append(run)
-                print(count, transport, encoding, {k: v for k, v in run.items() if k != "strides"}, flush=True)
+                for server, base in enumerate(bases):
+                    run = one_run(base, list(tokens.values())[:count], frames[encoding], args.seconds, transport)
+                    runs[server][(count, transport, encoding)].append(run)
+                    shown = {k: v for k, v in run.items() if k != "strides"}
+                    print(f"server {server + 1}:", count, transport, encoding, shown, flush=True)
+    lines: list[str] = []
+    for env, results in zip(envs, runs, strict=True):
+        lines += [*table(env, results, args.seconds, args.repeats, servers=len(envs)), ""]
+    if len(envs) == 2:
+        lines += ratios(runs[0], runs[1])
+    print("\n".join(lines))
+
+
+def table(
+    env: dict[str, str],
+    runs: dict[tuple[int, str, str], list[dict[str, Any]]],
+    seconds: float,
+    repeats: int,
+    *,
+    servers: int,
+) -> list[str]:
+    """The markdown table of one server's runs (medians), after a line naming the machine and the settings."""
+    alternating = "the cases alternating" + (" between the two servers" if servers == 2 else "")
     lines = [
-        f"Machine: {machine()}; {datetime.date.today().isoformat()}; {args.seconds:.0f} s per run, medians of "
-        f"{args.repeats} runs (the cases alternating); 30 fps offered per station, 640x480 frames of the shipped "
+        f"Machine: {machine()}; {datetime.date.today().isoformat()}; {seconds:.0f} s per run, medians of "
+        f"{repeats} runs ({alternating}); 30 fps offered per station, 640x480 frames of the shipped "
         "recording with poses (16-bit PNG ~90 KB, ImgFrame RAW16 ~600 KB), 1 cm cells; server and stations on the "
-        "same 2 cores; server settings: "
-        + (", ".join(f"{k}={v}" for k, v in server_env.items()) or "the defaults")
-        + ".",
+        "same 2 cores; server settings: " + (", ".join(f"{k}={v}" for k, v in env.items()) or "the defaults") + ".",
         "",
         "| stations | transport | frames | offered / s (all) | acknowledged / s | refused 429 | not sent (ws: 8 "
         "waiting), other | fused / s | frames per stride (all runs) | push -> live p50 | p99 | live statistics "
@@ -281,7 +318,27 @@ def main() -> None:
             f"{median('cells_behind_p50'):.0f} / {median('cells_behind_max'):.0f} | "
             f"{median('cpu'):.0%} | {sum(r['lost'] for r in results)} |"
         )
-    print("\n".join(lines))
+    return lines
+
+
+def ratios(
+    first: dict[tuple[int, str, str], list[dict[str, Any]]], second: dict[tuple[int, str, str], list[dict[str, Any]]]
+) -> list[str]:
+    """The first server's medians over the second's, per case."""
+    lines = [
+        "Ratios, first server / second (medians): acknowledged / s, fused / s, push -> live p50, p99, live "
+        "statistics' age max.",
+        "",
+        "| stations | transport | frames | acknowledged | fused | p50 | p99 | age max |",
+        "|---:|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for case in first:
+        values = []
+        for key in ("acked", "fused", "p50", "p99", "age_max"):
+            a, b = (float(np.median([r[key] for r in runs[case]])) for runs in (first, second))
+            values.append(f"{a / b:.2f}" if b else "-")
+        lines.append(f"| {case[0]} | {case[1]} | {case[2]} | " + " | ".join(values) + " |")
+    return lines
 
 
 def one_run(base: str, tokens: list[str], frames: Frames, seconds: float, transport: str) -> dict:

@@ -187,7 +187,7 @@ class Session:
         taken: list[tuple[_Push, int, int]] = []  # (push, stride, bytes)
         for push in group:
             try:
-                stride, nbytes = self._write(push.frame, ahead=len(taken))
+                stride, nbytes = self._write(push.frame, ahead=[stride for _, stride, _ in taken])
             except Exception as exc:  # this frame's refusal: the others go on
                 push.outcome = exc
                 continue
@@ -200,26 +200,26 @@ class Session:
                 self.journal.sync()
         except JournalError as exc:
             self.error = str(exc)
-            for push, stride, nbytes in taken:
+            for push, _, nbytes in taken:
                 push.outcome = exc
                 self._release(nbytes)
-                with self._backlog_lock:
-                    self._queued_strides[stride] -= 1
             return
         self._last_push_at = time.monotonic()
         for push, stride, nbytes in taken:
+            with self._backlog_lock:
+                self._queued_strides[stride] = self._queued_strides.get(stride, 0) + 1
             self._queue.put_nowait((push.frame, self._last_push_at, nbytes, stride))
             self.frames_received += 1
 
-    def _write(self, frame: DepthFrame, *, ahead: int) -> tuple[int, int]:
-        """Check one frame (``ahead``: frames of its group taken before it, not yet queued) and write it to the
-        journal for the group's sync: (its stride, its bytes), counted as queued at that stride."""
+    def _write(self, frame: DepthFrame, *, ahead: list[int]) -> tuple[int, int]:
+        """Check one frame and write it to the journal for its group's sync: (its stride, its bytes). ``ahead``:
+        the strides of the frames of its group taken before it (not queued until the sync)."""
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
-        if self._queue.qsize() + ahead >= self.queue_size:
+        if self._queue.qsize() + len(ahead) >= self.queue_size:
             raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
         self._check_quotas()
-        stride = self._stride_for_push()
+        stride = self._stride_for_push(ahead)
         nbytes = frame_bytes(frame)
         if self.load is not None:
             self.load.reserve(self.station, nbytes)
@@ -233,8 +233,6 @@ class Session:
         except BaseException:
             self._release(nbytes)
             raise
-        with self._backlog_lock:
-            self._queued_strides[stride] = self._queued_strides.get(stride, 0) + 1
         return stride, nbytes
 
     @property
@@ -242,10 +240,18 @@ class Session:
         """The session's own pixel stride (SCANFUSE_INGEST__STRIDE), which shedding multiplies."""
         return int(self.scan.points_options.get("stride") or 1)
 
-    def _stride_for_push(self) -> int:
+    def _stride_for_push(self, ahead: list[int]) -> int:
+        """The stride of the next frame, after the frames queued, the one fusing and ``ahead`` (its group's
+        frames before it, at their strides): as if they had come one by one, so an idle worker fuses the first
+        of them at once rather than it waiting."""
         seconds = dict(self.fuse_seconds)
         with self._backlog_lock:  # the frames ahead: waiting, and the one being fused (handed over under this lock)
             queued, fusing = dict(self._queued_strides), self._fusing
+        if ahead and fusing is None and not any(queued.values()):
+            fusing = (ahead[0], time.monotonic())
+            ahead = ahead[1:]
+        for stride in ahead:
+            queued[stride] = queued.get(stride, 0) + 1
         backlog = sum(n * expected_seconds(stride, seconds) for stride, n in queued.items())
         if fusing is not None:  # what it has left, by its stride's time
             backlog += max(0.0, expected_seconds(fusing[0], seconds) - (time.monotonic() - fusing[1]))

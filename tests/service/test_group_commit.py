@@ -82,8 +82,10 @@ def same(a: DepthFrame, b: DepthFrame) -> bool:
 def test_frames_pushed_together_share_one_fsync_per_file(
     tmp_path: Path, frames: list[DepthFrame], fsyncs: list[str], push_session: Callable[..., Session]
 ) -> None:
-    """Five frames one by one: five fsyncs of each file; the same five pushed together: one, with the same
-    strides (shed as the queue fills: nothing fuses here) and the same frames on disk."""
+    """Five frames one by one: five fsyncs of each file; the same five pushed together: one, and the same
+    frames on disk. Strides (README's shedding rule; nothing fuses here, so what is queued stays): one by one,
+    each frame after the first finds the ones before it waiting (one: 2x; a quarter of the queue of 8: 4x); in
+    a group, an idle worker would take the first at once, so the second is not shed."""
     one_by_one = push_session(tmp_path / "one")
     strides = [one_by_one.push(frame) for frame in frames[:5]]
     assert fsyncs.count("depth.mcap") == 5 and fsyncs.count("frames.jsonl") == 5
@@ -92,7 +94,7 @@ def test_frames_pushed_together_share_one_fsync_per_file(
 
     together = push_session(tmp_path / "together")
     outcomes = together.push_frames(frames[:5])
-    assert outcomes == strides
+    assert outcomes == [1, 1, 2, 4, 4]
     assert fsyncs.count("depth.mcap") == 1 and fsyncs.count("frames.jsonl") == 1 and fsyncs.count("poses.txt") == 1
     assert together.journal is not None and together.journal.commits == 1
     assert together.frames_received == 5 and together.queue_depth == 5
@@ -108,7 +110,7 @@ def test_each_frame_of_a_group_is_taken_or_refused_on_its_own(
     session = push_session(tmp_path / "s", queue_size=3)
     other = dataclasses.replace(frames[1], noise=StructuredLightNoise(axial_base_m=0.002))
     outcomes = session.push_frames([frames[0], other, frames[2], frames[3], frames[4]])
-    assert [outcomes[i] for i in (0, 2, 3)] == [1, 4, 4]  # strides, shed as the queue of 3 fills
+    assert [outcomes[i] for i in (0, 2, 3)] == [1, 1, 4]  # the second fusing at once, then a frame waiting
     assert isinstance(outcomes[1], ValueError) and "this session's sensor" in str(outcomes[1])
     assert isinstance(outcomes[4], SessionBusy)
     assert session.frames_received == 3 and session.queue_depth == 3
@@ -156,7 +158,7 @@ def test_a_failed_fsync_of_the_first_group_leaves_a_journal_that_starts_again(
     fail_next_fsync(monkeypatch, "depth.mcap")
     assert all(isinstance(o, JournalError) for o in session.push_frames(frames[:2]))
     assert read_journal(tmp_path / "s") == []
-    assert session.push_frames(frames[2:4]) == [1, 2]
+    assert session.push_frames(frames[2:4]) == [1, 1]
     back = read_journal(tmp_path / "s")
     assert [f.seq for f in back] == [frames[2].seq, frames[3].seq]
 
@@ -186,7 +188,7 @@ def test_concurrent_pushes_are_committed_together_by_whoever_holds_the_push_lock
         assert results == {}  # none returned before its commit
     for thread in threads:
         thread.join(30)
-    assert sorted(results.values()) == [1, 2, 4, 4]  # in the order they came, shed as the queue filled
+    assert sorted(results.values()) == [1, 1, 2, 4]  # in the order they came, shed as the queue filled
     assert fsyncs.count("depth.mcap") == 1 and fsyncs.count("frames.jsonl") == 1
     back = read_journal(tmp_path / "s")
     assert sorted(f.seq for f in back) == sorted(f.seq for f in frames[:4])
