@@ -171,7 +171,7 @@ class ServerSettings(BaseModel):
         300.0, gt=0, description="a camera session whose device stays away this long fails (status: reconnect)"
     )
     max_shed_stride: int = Field(
-        4,
+        8,
         ge=1,
         description="when fusion falls behind (a frame waiting), pushed frames are fused at twice, then (a quarter of "
         "queue_size waiting) four times the session's pixel stride, and coarser by powers of two when shed_latency_s "

@@ -33,7 +33,7 @@ class SessionLimits:
     station_disk_bytes: int = 20 * 2**30
     max_source_passes: int = 100
     reconnect_timeout_s: float = 300.0
-    max_shed_stride: int = 4
+    max_shed_stride: int = 8
     shed_latency_s: float = 0.1
 
     def __post_init__(self) -> None:

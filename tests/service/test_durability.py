@@ -296,6 +296,37 @@ def test_a_restored_session_counts_its_journaled_frames_as_received_before_it_fu
     session.stop()
 
 
+def test_a_journal_damaged_after_its_scan_counts_only_the_frames_that_came_back(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The restore counts the scanned journal's frames as received before it replays them (above); a frame
+    damaged on disk between the scan and its replay is skipped, and the count is corrected to the frames fused."""
+    from service.sessions import SessionManager
+    from service.storage.journal_scan import scan_journal
+
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))]
+    session_id = _pushed_session(tmp_path / "data", frames[:4])
+    folder = tmp_path / "data" / "sessions" / session_id
+    scan = scan_journal(folder)
+    assert len(scan.records) == 4
+    last = scan.records[-1]
+    with open(folder / "depth.mcap", "r+b") as mcap:  # the last frame's chunk, damaged after the scan
+        mcap.seek(last["mcap_offset"] + last["mcap_length"] // 2)
+        mcap.write(b"\xff" * 64)
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=tmp_path / "data",
+                             limits=FULL_STRIDE)  # fmt: skip
+    session = manager.create(  # what restore() does with its scan, given this one taken before the damage
+        station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True, session_id=session_id, restored=scan,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while session.status()["frames_integrated"] < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.2)
+    assert (session.status()["frames_received"], session.status()["frames_integrated"]) == (3, 3)
+    assert f"session {session_id}: 3 of its 4 journaled frames restored" in caplog.text
+    session.stop()
+
+
 _STRACE = ["strace", "-f", "-qq", "-yy", "-s", "48", "-e", "signal=none", "-e"]
 _TRACED = "write,pwrite64,writev,fsync,fdatasync,rename,renameat,renameat2,mkdir,mkdirat,sendto,sendmsg"
 

@@ -119,7 +119,7 @@ def test_frames_behind_a_slow_one_shed_by_the_sessions_own_times_which_its_next_
     another), where the queue alone would fuse it at full resolution. The station's next session starts from
     these times, so its first frames shed too; another station's does not."""
     frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:8]
-    limits = SessionLimits(shed_latency_s=1e-6)
+    limits = SessionLimits(shed_latency_s=1e-6, max_shed_stride=4)  # the coarsest: 4
     manager = SessionManager(queue_size=8, region_options={}, points_options={}, limits=limits)
     first = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
     assert first.fuse_seconds == {}
