@@ -174,7 +174,7 @@ async def _take(state: ApiState, session: Session, messages: list[Message]) -> l
         outcomes = await state.in_frame_pool(lambda: session.push_frames(list(frames.values())))
         for (i, frame), outcome in zip(frames.items(), outcomes, strict=True):
             if isinstance(outcome, Exception):
-                answers[i] = _refused(frame.seq, push_refusal(outcome))
+                answers[i] = _refused(seqs[i], push_refusal(outcome))
             else:
                 answers[i] = {
                     "type": "ack",
