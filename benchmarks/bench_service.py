@@ -38,7 +38,7 @@ from _server import scanfuse_server
 from PIL import Image
 from websockets.sync.client import connect
 
-from ingest import open_source
+from ingest import DepthFrame, open_source
 from ingest.frame_codecs import encode_img_frame
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 
@@ -68,7 +68,9 @@ def encoded_frames(encoding: str) -> Frames:
     protobuf (``protobuf``, RAW16: larger, no decompression)."""
     out = []
     for frame in open_source("recording", path=sample_path(DEFAULT_RECORDING)):
-        pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())  # type: ignore[union-attr]
+        if not isinstance(frame, DepthFrame) or frame.pose is None:
+            raise SystemExit("bench_service: the shipped recording's frames are depth frames with poses")
+        pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())
         if encoding == "protobuf":
             out.append((encode_img_frame(frame), f"pose={pose}", PROTOBUF))
             continue
@@ -341,7 +343,7 @@ def ratios(
     return lines
 
 
-def one_run(base: str, tokens: list[str], frames: Frames, seconds: float, transport: str) -> dict:
+def one_run(base: str, tokens: list[str], frames: Frames, seconds: float, transport: str) -> dict[str, Any]:
     """One case: every station pushing for ``seconds``; the figures of the table's row (rates per second)."""
     results: list[dict[str, Any]] = [dict() for _ in tokens]
     threads = [
