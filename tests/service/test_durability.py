@@ -319,10 +319,12 @@ def test_a_journal_damaged_after_its_scan_counts_only_the_frames_that_came_back(
         station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True, session_id=session_id, restored=scan,
     )  # fmt: skip
     deadline = time.monotonic() + 120
-    while session.status()["frames_integrated"] < 3 and time.monotonic() < deadline:
+    settled = (3, 3)  # the count is corrected once the replay has ended: waited for, not slept for
+    while (session.status()["frames_received"], session.status()["frames_integrated"]) != settled:
+        if time.monotonic() > deadline:
+            break
         time.sleep(0.05)
-    time.sleep(0.2)
-    assert (session.status()["frames_received"], session.status()["frames_integrated"]) == (3, 3)
+    assert (session.status()["frames_received"], session.status()["frames_integrated"]) == settled
     assert f"session {session_id}: 3 of its 4 journaled frames restored" in caplog.text
     session.stop()
 
