@@ -41,6 +41,9 @@ RECONNECT_DELAY_S = 3.0
 # (at 30 frames/s fusion that keeps up empties the queue between frames): its live refreshes go on deferring
 PUSH_QUIET_S = 0.5
 FUSE_SECONDS_WEIGHT = 0.2  # of the newest frame in the moving average of a stride's fusion time
+# a full queue's retry after (s), shortest and longest: said over the ingest stream, whose stations send again at
+# once (a POST's Retry-After header is whole seconds: 1)
+RETRY_S = (0.01, 1.0)
 logger = logging.getLogger("scanfuse.sessions")
 
 
@@ -49,7 +52,12 @@ class SessionNotFound(KeyError):
 
 
 class SessionBusy(RuntimeError):
-    """The session's queue is full: the station pushes faster than fusion keeps up."""
+    """The session's queue is full: the station pushes faster than fusion keeps up. ``retry_after_s``: when a
+    place is expected to free (the frame being fused done, by its stride's recent time)."""
+
+    def __init__(self, message: str, *, retry_after_s: float = 1.0) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class SessionClosed(RuntimeError):
@@ -217,7 +225,9 @@ class Session:
         if self.state != "running" or self.source.get("kind") != "push":
             raise SessionClosed(f"session {self.id} is {self.state} and takes no pushed frames")
         if self._queue.qsize() + len(ahead) >= self.queue_size:
-            raise SessionBusy(f"session {self.id} has {self.queue_size} frames waiting")
+            raise SessionBusy(
+                f"session {self.id} has {self.queue_size} frames waiting", retry_after_s=self._place_free_in()
+            )
         self._check_quotas()
         stride = self._stride_for_push(ahead)
         nbytes = frame_bytes(frame)
@@ -265,6 +275,17 @@ class Session:
             seconds=seconds,
             latency_s=self.limits.shed_latency_s,
         )
+
+    def _place_free_in(self) -> float:
+        """Seconds until the worker is expected to take the next queued frame, freeing a place: what the frame it
+        fuses has left, by its stride's recent time (``RETRY_S`` bounds: a worker between frames or a figure
+        not yet measured gives the shortest)."""
+        with self._backlog_lock:
+            fusing = self._fusing
+        if fusing is None:
+            return RETRY_S[0]
+        left = expected_seconds(fusing[0], dict(self.fuse_seconds)) - (time.monotonic() - fusing[1])
+        return min(max(left, RETRY_S[0]), RETRY_S[1])
 
     def _check_quotas(self) -> None:
         """QuotaExceeded when the session's cloud or the station's disk share is full. Checked before each frame,

@@ -13,7 +13,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from ingest import open_source
+from ingest import DepthFrame, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
 from tests.utils.server import (
@@ -129,3 +129,43 @@ def test_websockets_are_not_compressed_unless_the_setting_asks(server: str, tmp_
         with ingest(base, new_session(base)) as ws:
             assert ws.response is not None
             assert "permessage-deflate" in ws.response.headers.get("Sec-WebSocket-Extensions", "")
+
+
+def test_a_full_queue_refuses_with_when_a_place_frees_and_the_frames_sent_again_are_taken(tmp_path: Path) -> None:
+    """A session queueing 2 frames, sent 8 at once: the frames it cannot queue are refused with 429 and a
+    retry_after_s from the frame being fused (under the POST route's whole second); sent again after it, they are
+    taken, and every frame is fused once."""
+    recording = open_source("recording", path=sample_path(DEFAULT_RECORDING))
+    frames = [f for f in recording if isinstance(f, DepthFrame)][:8]
+    env = {
+        "SCANFUSE_TOKENS": f"alpha={ALPHA},beta={BETA}",
+        "SCANFUSE_DATA_DIR": str(tmp_path / "data"),
+        "SCANFUSE_SERVER__MAX_FRAME_BYTES": "2000000",
+        "SCANFUSE_SERVER__QUEUE_SIZE": "2",
+        "SCANFUSE_SERVER__MAX_SHED_STRIDE": "1",
+    }
+    with running_server(tmp_path / "serve.log", env, "--no-default-session") as server:
+        session = new_session(server)
+        by_seq = {f.seq: f for f in frames}
+        refused: list[dict[str, Any]] = []
+        with ingest(server, session) as ws:
+            for frame in frames:
+                ws.send(message(png_header(frame), png16(frame.depth)))
+            answers = [json.loads(ws.recv(timeout=60)) for _ in frames]
+            assert [a["seq"] for a in answers] == [f.seq for f in frames]  # answered in the order sent
+            waiting = [a for a in answers if a["type"] == "refused"]
+            while waiting:
+                refused += waiting
+                assert {a["status"] for a in waiting} == {429}, waiting
+                time.sleep(max(a["retry_after_s"] for a in waiting))
+                for a in waiting:
+                    ws.send(message(png_header(by_seq[a["seq"]]), png16(by_seq[a["seq"]].depth)))
+                waiting = [a for a in (json.loads(ws.recv(timeout=60)) for _ in waiting) if a["type"] == "refused"]
+        assert refused, "a queue of 2 took 8 frames sent at once"
+        assert all(0.01 <= a["retry_after_s"] < 1.0 for a in refused), refused
+        info = wait_for_frames(server, session, len(frames))
+    assert info["frames_received"] == len(frames) and info["frames_integrated"] == len(frames)
+    reference = ScanSession(voxel_size=0.01, points_options={"min_depth_m": 0.1, "max_depth_m": 8.0})
+    for frame in frames:
+        reference.add_frame(as_the_server_sees_it(frame))
+    assert info["points"] == reference.summary.points

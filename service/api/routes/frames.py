@@ -125,9 +125,12 @@ class FrameParams:
 class PushRefused(Exception):
     """A pushed frame not accepted: the HTTP status, its detail and headers (Retry-After for 429)."""
 
-    def __init__(self, status: int, detail: str, headers: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, status: int, detail: str, headers: dict[str, str] | None = None, *, retry_after_s: float | None = None
+    ) -> None:
         super().__init__(detail)
         self.status, self.detail, self.headers = status, detail, headers
+        self.retry_after_s = retry_after_s  # the stream's finer Retry-After (None: the header's, if any)
 
 
 async def accept_frame(state: ApiState, session: Session, body: bytes, params: FrameParams) -> tuple[DepthFrame, int]:
@@ -178,7 +181,9 @@ def push_refusal(exc: Exception) -> PushRefused:
     raised again (a server error)."""
     if isinstance(exc, (IngestError, ValueError)):
         return PushRefused(422, str(exc))
-    if isinstance(exc, (SessionBusy, StationBusy)):
+    if isinstance(exc, SessionBusy):  # a place frees once the frame being fused is done
+        return PushRefused(429, str(exc), headers={"Retry-After": "1"}, retry_after_s=exc.retry_after_s)
+    if isinstance(exc, StationBusy):
         return PushRefused(429, str(exc), headers={"Retry-After": "1"})
     if isinstance(exc, QuotaExceeded):  # only the station can free it: retrying the same frame cannot help
         return PushRefused(403, str(exc))

@@ -8,12 +8,15 @@ timestamp, seq, sensor, baseline_m, sigma_disparity_px, sigma_m.
 
 The server answers every frame, in the order sent, with one text message:
 
-- ``{"type": "ack", "seq", "queue_depth", "stride"}`` once the frame is in the session's journal (fsync): the
-  same guarantee as the POST route's 202; stride is the pixel stride it will be fused at;
+- ``{"type": "ack", "seq", "queue_depth", "queue_size", "stride"}`` once the frame is in the session's journal
+  (fsync): the same guarantee as the POST route's 202; queue_depth: the frames now waiting for fusion, of at most
+  queue_size; stride is the pixel stride it will be fused at;
 - ``{"type": "refused", "seq", "status", "detail", "retry_after_s"}`` when it was not taken (nothing of it is
   stored): status is the POST route's status code for the same cause (422 a bad frame or header, 429 fusion
   behind, with retry_after_s, 403 a full quota, 409 a stopped session, 413, 415, 507, 500); seq is null when the
-  header could not be read. The connection stays open.
+  header could not be read. For a full queue, retry_after_s is when a place is expected to free (what the frame
+  being fused has left, 0.01-1 s), finer than the POST route's whole-second Retry-After. The connection stays
+  open.
 
 A station may send frames before the acknowledgements of earlier ones come (they wait in the connection's
 buffers; the station should keep at most ``server.queue_size`` unacknowledged). The frames waiting when the server
@@ -180,11 +183,12 @@ async def _take(state: ApiState, session: Session, messages: list[Message]) -> l
                     "type": "ack",
                     "seq": int(frame.seq),
                     "queue_depth": session.queue_depth,
+                    "queue_size": session.queue_size,
                     "stride": outcome,
                 }
     return [answer for answer in answers if answer is not None]
 
 
 def _refused(seq: int | None, exc: PushRefused) -> dict[str, Any]:
-    retry = 1.0 if exc.status == 429 else None
+    retry = exc.retry_after_s if exc.retry_after_s is not None else 1.0 if exc.status == 429 else None
     return {"type": "refused", "seq": seq, "status": exc.status, "detail": exc.detail, "retry_after_s": retry}
