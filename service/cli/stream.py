@@ -1,11 +1,22 @@
 """``scanfuse stream``: a scanning station's client. It reads any source (a connected OAK, a recording, a dataset
-folder) and pushes its frames into a session of a ``scanfuse serve`` as DepthAI ImgFrame messages, one
-``POST /sessions/{id}/frames`` at a time on one kept-alive connection:
+folder) and pushes its frames into a session of a ``scanfuse serve`` as DepthAI ImgFrame messages, by default
+over one ``WS /sessions/{id}/ingest`` (``--transport post``: one ``POST /sessions/{id}/frames`` at a time on one
+kept-alive connection):
 
-- back-pressure: a 429 or 503 is waited out for its Retry-After, then the same frame is sent again;
+- the stream keeps up to ``--window`` frames in the server's hands (at most the session's queue size, which the
+  acknowledgements say): sent and not yet acknowledged, plus those the last acknowledgement said wait in the
+  session's queue (its ``queue_depth``). The frames that arrive together share the journal's commit (group
+  commit), and a station alone on its session is refused for a full queue only when it sends with nothing in
+  flight (no newer queue depth can come) into a queue that is still full;
+- back-pressure: a 429 or 503 is waited out for its Retry-After (over the stream, a full queue's says when a
+  place is expected to free: tens of milliseconds, not the POST header's whole second), then the same frame is
+  sent again. Over the stream, the frames sent after a refused one are answered first; the refused ones are then
+  sent again, in order, so they are fused a few frames late;
 - a server that goes away (restart, crash) is waited for up to ``--reconnect-timeout``; then the session's
-  ``frames_received`` (every frame the server journaled, acknowledged or not) says whether the frame in flight
-  arrived, so no frame is sent twice and none is skipped;
+  ``frames_received`` (every frame the server journaled, acknowledged or not) says which of the frames in flight
+  arrived (the server journals a stream's frames in the order sent), so no frame is sent twice and none is
+  skipped. This holds while no other client pushes into the session, and over the stream while no refusal's
+  answer is lost with the connection;
 - its rate and the push -> acknowledgement latency are on the progress line and in the last line.
 """
 
@@ -16,9 +27,11 @@ import http.client
 import itertools
 import json
 import os
+import struct
 import sys
 import time
 import urllib.parse
+from collections import deque
 from collections.abc import Iterable, Sized
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +45,11 @@ if TYPE_CHECKING:
 NAME = "scanfuse stream"
 PROTOBUF = "application/x-protobuf"
 RETRY_S = 0.5  # between attempts to reach a server that went away
+ANSWER_TIMEOUT_S = 1.0  # the ingest stream's wait for an answer between looks at the time
+# close codes of a server going away (shutdown, restart, overload): the stream is opened again once it is back. A
+# server that dies closes none (the connection just ends); any other code (1008: no known token, 4404: no such
+# session, 1011: an error in the server) ends the stream
+CLOSE_AWAY = (1001, 1012, 1013)
 
 
 def add_parser(commands: Commands) -> None:
@@ -47,6 +65,19 @@ def add_parser(commands: Commands) -> None:
     parser.add_argument("--voxel", type=float, default=None, help="cell size of a created session, metres")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many frames")
     parser.add_argument("--no-poses", action="store_true", help="send the frames without their poses (tracking)")
+    parser.add_argument(
+        "--transport",
+        choices=["ws", "post"],
+        default="ws",
+        help="ws: frames over one WebSocket, several in flight (default); post: one POST per frame, answered first",
+    )
+    parser.add_argument(
+        "--window",
+        type=int,
+        default=8,
+        help="ws: frames at most in the server's hands, unacknowledged or queued (default 8; the session's queue "
+        "size caps it)",
+    )
     parser.add_argument(
         "--reconnect-timeout", type=float, default=60.0, help="seconds to wait for a server that went away"
     )
@@ -65,6 +96,7 @@ class Station:
     token: str | None
     reconnect_timeout_s: float
     reconnects: int = 0
+    refusals: int = 0  # 429 / 503 answers waited out (the frame then sent again)
     latencies: list[float] = field(default_factory=list)
     _connection: http.client.HTTPConnection | None = None
 
@@ -121,6 +153,7 @@ class Station:
             if away_since is not None:
                 self.reconnects += 1
             if status in (429, 503):
+                self.refusals += 1
                 time.sleep(_retry_after(headers))
                 continue
             return status, data
@@ -160,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
             path = Path(args.source) if args.source is not None else sample_path(DEFAULT_RECORDING)
             frames = open_source(frame_source_kind(path), path=path)
         total = len(frames) if isinstance(frames, Sized) else getattr(frames, "frame_count", None)
+        if args.window < 1:
+            raise ValueError(f"--window must be at least 1, got {args.window}")
         if args.frames is not None:
             total = min(total, args.frames) if total is not None else args.frames
         session, base = _session(station, args)
@@ -167,8 +202,12 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.flush()
         start = time.perf_counter()
         with Progress(NAME, total=total) as progress:
-            sent = _push_all(station, session, base, itertools.islice(frames, args.frames), no_poses=args.no_poses,
-                             progress=progress)  # fmt: skip
+            chosen = itertools.islice(frames, args.frames)
+            if args.transport == "ws":
+                stream = FrameStream(station, session, base, window=args.window, progress=progress)
+                sent = stream.push_all(chosen, no_poses=args.no_poses)
+            else:
+                sent = _push_all(station, session, base, chosen, no_poses=args.no_poses, progress=progress)
     except (IngestError, StreamError, ValueError) as exc:
         return fail(NAME, str(exc))
     seconds = time.perf_counter() - start
@@ -177,7 +216,8 @@ def run(args: argparse.Namespace) -> int:
     p99 = latencies[min(len(latencies) - 1, int(0.99 * len(latencies)))] if latencies else 0.0
     sys.stdout.write(
         f"done: {sent} frames acknowledged in {seconds:.1f} s ({sent / max(seconds, 1e-9):.1f} frames/s), push -> "
-        f"acknowledged p50 {p50 * 1000:.0f} ms, p99 {p99 * 1000:.0f} ms, {station.reconnects} reconnects\n"
+        f"acknowledged p50 {p50 * 1000:.0f} ms, p99 {p99 * 1000:.0f} ms, {station.refusals} refusals waited out, "
+        f"{station.reconnects} reconnects\n"
     )
     return 0
 
@@ -235,19 +275,185 @@ def _push_all(
     return done
 
 
-def _query(frame: DepthFrame, *, no_poses: bool) -> str:
-    """The push's query: the pose (unless ``no_poses``) and the sensor's noise model."""
+@dataclass
+class _Sent:
+    """One frame of the stream: its place in the source and its message (header and ImgFrame)."""
+
+    index: int
+    seq: int
+    message: bytes
+    sent_at: float = 0.0
+
+
+class FrameStream:
+    """This stream's frames over ``WS /sessions/{id}/ingest`` (the module's docstring): sent in order, up to
+    ``window`` in the server's hands; the answers come in the order sent."""
+
+    def __init__(self, station: Station, session: str, base: int, *, window: int, progress: Any) -> None:
+        self.station, self.session, self.base, self.window, self.progress = station, session, base, window, progress
+        self.held = 0  # frames of this stream the server holds: acknowledged, or journaled before a restart
+        self._in_flight: deque[_Sent] = deque()  # sent, not answered, in the order sent
+        self._to_send: deque[_Sent] = deque()  # in order: frames refused or cut off, then the next one
+        self._refused: list[_Sent] = []  # refused with 429 / 503: sent again once the frames in flight are answered
+        self._retry_at = 0.0
+        self._queued = 0  # the session's queue depth the last acknowledgement said
+        self._queue_size = window  # the session's queue size, once an acknowledgement said it
+        self._ws: Any = None
+        url = station._url
+        scheme = "wss" if url.scheme == "https" else "ws"
+        self._url = f"{scheme}://{url.netloc}{url.path.rstrip('/')}/sessions/{urllib.parse.quote(session)}/ingest"
+
+    def push_all(self, frames: Iterable[DepthFrame], *, no_poses: bool) -> int:
+        """Push every frame once, then wait for every answer; returns how many the server holds."""
+        from ingest.frame_codecs import encode_img_frame
+
+        try:
+            for index, frame in enumerate(frames):
+                header = json.dumps(_header(frame, no_poses=no_poses)).encode()
+                body = struct.pack(">I", len(header)) + header + encode_img_frame(frame)
+                self._to_send.append(_Sent(index, int(frame.seq), body))
+                self._pump(until_sent=True)
+            self._pump(until_sent=False)
+        finally:
+            if self._ws is not None:
+                self._ws.close()
+        return self.held
+
+    def _pump(self, *, until_sent: bool) -> None:
+        """Send what waits as the window allows, reading answers meanwhile; return once it is all sent
+        (``until_sent``) or all answered."""
+        while self._to_send or self._refused or (not until_sent and self._in_flight):
+            if self._to_send and not self._refused and self._room():
+                self._send(self._to_send.popleft())
+            elif self._in_flight:
+                self._answer()
+            else:  # refused, with nothing in flight: their Retry-After, then again in order before the rest
+                time.sleep(max(0.0, self._retry_at - time.monotonic()))
+                self._to_send.extendleft(reversed(self._refused))
+                self._refused.clear()
+
+    def _room(self) -> bool:
+        # the queue depth is as of the last acknowledgement: with nothing in flight no newer one can come, and the
+        # queue only drains until the next frame arrives
+        return not self._in_flight or len(self._in_flight) + self._queued < min(self.window, self._queue_size)
+
+    def _send(self, item: _Sent) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        if self._ws is None:
+            self._connect()
+        item.sent_at = time.perf_counter()
+        try:
+            self._ws.send(item.message)
+        except (ConnectionClosed, OSError) as exc:
+            self._to_send.appendleft(item)
+            self._lost(exc)
+            return
+        self._in_flight.append(item)
+
+    def _answer(self) -> None:
+        """Read the next answer: it is the first frame in flight's."""
+        from websockets.exceptions import ConnectionClosed
+
+        silent_since = time.monotonic()
+        while True:
+            try:
+                text = self._ws.recv(timeout=ANSWER_TIMEOUT_S)
+                break
+            except (ConnectionClosed, OSError) as exc:
+                self._lost(exc)
+                return
+            except TimeoutError:  # a server that is alive but far behind: the frames in flight are still its own
+                if time.monotonic() - silent_since > self.station.reconnect_timeout_s:
+                    raise StreamError(
+                        f"{self.station.server} has not answered a frame for {self.station.reconnect_timeout_s:g} s"
+                    ) from None
+        try:
+            answer = json.loads(text)
+            kind = answer["type"]
+        except (TypeError, ValueError, KeyError):
+            raise StreamError(f"the server's ingest stream answered {str(text)[:200]!r}, not an ack") from None
+        item = self._in_flight.popleft()
+        if kind == "ack":
+            self.station.latencies.append(time.perf_counter() - item.sent_at)
+            self._queued = int(answer.get("queue_depth", 0))
+            self._queue_size = max(1, int(answer.get("queue_size", self.window)))
+            self.held += 1
+            self.progress.step(accepted=True)
+        elif kind == "refused" and answer.get("status") in (429, 503):
+            self.station.refusals += 1
+            self._refused.append(item)
+            wait = float(answer.get("retry_after_s") or 1.0)
+            self._retry_at = max(self._retry_at, time.monotonic() + min(max(wait, 0.05), 30.0))
+        else:
+            raise StreamError(f"frame #{item.seq} refused: {answer.get('status')} {answer.get('detail', '')}")
+
+    def _connect(self) -> None:
+        """Open the stream, waiting for a server that is away (up to the station's reconnect timeout)."""
+        from websockets.exceptions import InvalidHandshake
+        from websockets.sync.client import connect
+
+        headers = {"Authorization": f"Bearer {self.station.token}"} if self.station.token else {}
+        away_since: float | None = None
+        while True:
+            try:
+                self._ws = connect(self._url, additional_headers=headers, max_size=2**20, open_timeout=30)
+                return
+            except (OSError, TimeoutError, InvalidHandshake) as exc:
+                away_since = self.station._wait(away_since, exc)
+
+    def _lost(self, error: Exception) -> None:
+        """The stream ended under us: a refusal for good, or the server went away. Once it answers again, the
+        session's ``frames_received`` says how many of the frames in flight it journaled (the first ones: it
+        journals them in the order sent); the others are sent again, in order, on a new stream."""
+        from websockets.exceptions import ConnectionClosed
+
+        ws, self._ws = self._ws, None
+        if ws is not None:
+            ws.close()
+        closed = error.rcvd if isinstance(error, ConnectionClosed) else None
+        if closed is not None and closed.code not in CLOSE_AWAY:  # its refusal for good (a token, a session, a bug)
+            raise StreamError(f"the server closed the ingest stream: {closed.code} {closed.reason}".rstrip())
+        self.station._wait_until_back(error)
+        arrived = _received(self.station, self.session) - self.base - self.held
+        for _ in range(min(max(arrived, 0), len(self._in_flight))):
+            self._in_flight.popleft()
+            self.held += 1
+            self.progress.step(accepted=True)
+        waiting = sorted([*self._in_flight, *self._refused, *self._to_send], key=lambda item: item.index)
+        self._in_flight.clear()
+        self._refused.clear()
+        self._to_send = deque(waiting)
+        self._queued = 0
+
+
+def _sensor(frame: DepthFrame, *, no_poses: bool) -> dict[str, Any]:
+    """What the server needs beside the ImgFrame: the sensor's noise model and the pose (unless ``no_poses``; 16
+    numbers, row-major camera-to-world)."""
     noise = frame.noise
     if noise.kind not in ("stereo", "structured_light", "laser"):
         raise ValueError(f"the server takes stereo, structured_light or laser frames, not {noise.kind}")
-    query: dict[str, Any] = {"sensor": noise.kind}
+    fields: dict[str, Any] = {"sensor": noise.kind}
     if noise.kind == "stereo":
-        query["baseline_m"], query["sigma_disparity_px"] = noise.baseline_m, noise.sigma_disparity_px  # type: ignore[attr-defined]
+        fields["baseline_m"], fields["sigma_disparity_px"] = noise.baseline_m, noise.sigma_disparity_px  # type: ignore[attr-defined]
     elif noise.kind == "laser":
-        query["sigma_m"] = noise.sigma_axial_m  # type: ignore[attr-defined]
+        fields["sigma_m"] = noise.sigma_axial_m  # type: ignore[attr-defined]
     if frame.pose is not None and not no_poses:
-        query["pose"] = ",".join(f"{v:.17g}" for v in frame.pose.ravel())
-    return urllib.parse.urlencode(query)
+        fields["pose"] = [float(v) for v in frame.pose.ravel()]
+    return fields
+
+
+def _query(frame: DepthFrame, *, no_poses: bool) -> str:
+    """The POST route's query (``_sensor``); the ImgFrame carries its own seq and timestamp."""
+    fields = _sensor(frame, no_poses=no_poses)
+    if "pose" in fields:
+        fields["pose"] = ",".join(f"{v:.17g}" for v in fields["pose"])
+    return urllib.parse.urlencode(fields)
+
+
+def _header(frame: DepthFrame, *, no_poses: bool) -> dict[str, Any]:
+    """The ingest stream's header of an ImgFrame message (the POST route's query as JSON, ``_sensor``)."""
+    return {"content_type": PROTOBUF, **_sensor(frame, no_poses=no_poses)}
 
 
 def _retry_after(headers: Any) -> float:
