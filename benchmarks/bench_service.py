@@ -1,6 +1,6 @@
 """Push benchmark: stations push 640x480 frames at 30 fps over loopback to a real `scanfuse serve`.
 
-    .venv/bin/python benchmarks/bench_service.py [--seconds 60] [--stations 1 4] [--transports post ws]
+    .venv/bin/python benchmarks/bench_service.py [--seconds 60] [--stations 1 4] [--transports post ws ws-credit]
         [--encodings png protobuf] [--repeats 3] [--server-env NAME=VALUE ...] [--compare-env NAME=VALUE ...]
 
 With ``--compare-env``, a second server with those settings (beside ``--server-env``'s) runs beside the first and
@@ -8,7 +8,9 @@ every case alternates between the two in the same run: a table for each, then th
 second.
 
 Each station has its own push session and a WebSocket client on /sessions/{id}/live, and pushes either one POST
-per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged).
+per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged;
+``ws-credit``: up to 8 unacknowledged or queued by the last acknowledgement's ``queue_depth``, as ``scanfuse stream``
+keeps them; with both ws transports, their ratios are printed too).
 Reported per run: frames acknowledged per second, refused (429: fusion behind), fused per second, the pixel
 strides the server fused at (load shedding), push -> live-message latency (p50, p99, client clock, accepted
 frames), how many frames the live statistics (the figures each frame message carries) lag that frame, their
@@ -132,8 +134,9 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     acked = refused = other = 0
     start = time.monotonic()
     seq = 0
-    if transport == "ws":
-        acked, refused, other, seq = stream_frames(base, token, session, frames, seconds, sent)
+    if transport in ("ws", "ws-credit"):
+        credit = transport == "ws-credit"
+        acked, refused, other, seq = stream_frames(base, token, session, frames, seconds, sent, credit=credit)
     while transport == "post" and time.monotonic() - start < seconds:
         due = start + seq / 30.0
         if due > time.monotonic():
@@ -174,13 +177,15 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
 
 
 def stream_frames(
-    base: str, token: str, session: str, frames: Frames, seconds: float, sent: dict[int, float]
+    base: str, token: str, session: str, frames: Frames, seconds: float, sent: dict[int, float], *, credit: bool
 ) -> tuple[int, int, int, int]:
     """Offer 30 fps over one ingest WebSocket, at most 8 frames unacknowledged (a frame due while 8 wait is not
-    sent, as a camera drops it: counted in "other"); (acked, refused, other, offered)."""
+    sent, as a camera drops it: counted in "other"); with ``credit``, at most 8 unacknowledged plus the session's
+    queue depth of the last acknowledgement (frames acknowledged but not fused yet); (acked, refused, other,
+    offered)."""
     url = f"{base.replace('http', 'ws')}/sessions/{session}/ingest"
     counts = {"ack": 0, "refused": 0, "other": 0, "sent": 0}
-    window = threading.Semaphore(8)
+    queued = [0]  # the queue depth the last acknowledgement gave
     finished = threading.Event()
     with connect(url, additional_headers={"Authorization": f"Bearer {token}"}, max_size=None) as ws:
 
@@ -191,10 +196,11 @@ def stream_frames(
                 except TimeoutError:
                     continue
                 kind = "ack" if answer["type"] == "ack" else "refused" if answer.get("status") == 429 else "other"
-                counts[kind] += 1
-                if kind != "ack":
+                if kind == "ack":
+                    queued[0] = int(answer["queue_depth"])
+                else:
                     sent.pop(answer.get("seq"), None)
-                window.release()
+                counts[kind] += 1
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
@@ -205,7 +211,9 @@ def stream_frames(
                 time.sleep(max(0.0, due - time.monotonic()))
             offered = seq
             seq += 1
-            if not window.acquire(blocking=False):
+            waiting = counts["sent"] - counts["ack"] - counts["refused"] - counts["other"]
+            # the queue depth is as of the last acknowledgement: with nothing in flight no newer one comes
+            if waiting >= 8 or (credit and waiting and waiting + queued[0] >= 8):
                 continue
             body, query, content_type = frames[offered % len(frames)]
             sent[offered] = time.monotonic()
@@ -227,7 +235,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--stations", type=int, nargs="+", default=[1, 4])
-    parser.add_argument("--transports", nargs="+", choices=["post", "ws"], default=["post", "ws"])
+    parser.add_argument(
+        "--transports",
+        nargs="+",
+        choices=["post", "ws", "ws-credit"],
+        default=["post", "ws"],
+        help="ws-credit: the stream with at most 8 frames unacknowledged or queued (the acks' queue_depth)",
+    )
     parser.add_argument("--encodings", nargs="+", choices=["png", "protobuf"], default=["png", "protobuf"])
     parser.add_argument("--repeats", type=int, default=3, help="runs of each case (medians reported)")
     parser.add_argument(
@@ -274,6 +288,10 @@ def main() -> None:
         lines += [*table(env, results, args.seconds, args.repeats, servers=len(envs)), ""]
     if len(envs) == 2:
         lines += ratios(runs[0], runs[1])
+    for results in runs if {"ws", "ws-credit"} <= set(args.transports) else []:
+        credit = {(n, "ws", e): r for (n, t, e), r in results.items() if t == "ws-credit"}
+        plain = {case: r for case, r in results.items() if case[1] == "ws"}
+        lines += ["", *ratios(credit, plain, title="ws-credit / ws")]
     print("\n".join(lines))
 
 
@@ -324,12 +342,15 @@ def table(
 
 
 def ratios(
-    first: dict[tuple[int, str, str], list[dict[str, Any]]], second: dict[tuple[int, str, str], list[dict[str, Any]]]
+    first: dict[tuple[int, str, str], list[dict[str, Any]]],
+    second: dict[tuple[int, str, str], list[dict[str, Any]]],
+    *,
+    title: str = "first server / second",
 ) -> list[str]:
-    """The first server's medians over the second's, per case."""
+    """The first runs' medians over the second's, per case (the first server's over the second's, or one
+    server's stations with the credit window over those without)."""
     lines = [
-        "Ratios, first server / second (medians): acknowledged / s, fused / s, push -> live p50, p99, live "
-        "statistics' age max.",
+        f"Ratios, {title} (medians): acknowledged / s, fused / s, push -> live p50, p99, live statistics' age max.",
         "",
         "| stations | transport | frames | acknowledged | fused | p50 | p99 | age max |",
         "|---:|---|---|---:|---:|---:|---:|---:|",
