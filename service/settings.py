@@ -184,6 +184,13 @@ class ServerSettings(BaseModel):
         "when at the finer one it would be fused later than this after it came, by the time the session's recent "
         "frames took at their strides",
     )
+    shed_idle_latency_s: float = Field(
+        0.2,
+        gt=0,
+        description="a pushed frame with nothing ahead of it is fused at the session's own stride unless, by the time "
+        "the session's recent frames took, that would take longer than this (its worker is idle, but the cores may "
+        "be busy with other sessions): then at the finest coarser stride within it. inf: always its own stride",
+    )
     gil_switch_interval_s: float = Field(
         0.001,
         gt=0,

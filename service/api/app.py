@@ -61,6 +61,7 @@ def session_limits(settings: Settings) -> SessionLimits:
         reconnect_timeout_s=server.reconnect_timeout_s,
         max_shed_stride=server.max_shed_stride,
         shed_latency_s=server.shed_latency_s,
+        shed_idle_latency_s=server.shed_idle_latency_s,
     )
 
 

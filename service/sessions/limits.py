@@ -35,13 +35,14 @@ class SessionLimits:
     reconnect_timeout_s: float = 300.0
     max_shed_stride: int = 8
     shed_latency_s: float = 0.1
+    shed_idle_latency_s: float = 0.2
 
     def __post_init__(self) -> None:
         names = ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes")
         for name in (*names, "max_shed_stride"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("reconnect_timeout_s", "shed_latency_s"):
+        for name in ("reconnect_timeout_s", "shed_latency_s", "shed_idle_latency_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
@@ -56,6 +57,7 @@ def shed_stride(
     backlog_s: float = 0.0,
     seconds: Mapping[int, float] | None = None,
     latency_s: float = math.inf,
+    idle_latency_s: float = math.inf,
 ) -> int:
     """The pixel stride a pushed frame is fused at while ``waiting`` frames (of at most ``queue_size``) wait for
     fusion: the session's ``base`` stride while none waits, twice it while fewer than a quarter of the queue wait,
@@ -65,15 +67,19 @@ def shed_stride(
     long the frames ahead of this one, waiting or being fused (``fusing``), are expected to take still, from those
     times): the finest of those strides, no finer than the above, at which the frame is expected to be fused within
     ``latency_s`` from now (strides of ``base`` times a power of two, up to ``most``); the coarsest when none is. A
-    frame with nothing ahead of it is fused at ``base``.
+    frame with nothing ahead of it is fused at ``base`` unless that is expected to take longer than
+    ``idle_latency_s``: then at the finest stride within it. The worker is idle, but the cores are not (other
+    sessions fusing, live views): a frame that takes 0.3-0.4 s at full resolution there holds up the ten after it.
 
     A frame waits for those ahead of it: at 30 frames/s, one fused at stride 1 (~70 ms on 640x480 at 1 cm alone,
     100-170 ms beside a live view) holds up the next three to five, which the queue alone would fuse at stride 1
     and 2 as well."""
     factor = 1 if waiting == 0 else 2 if 4 * waiting < queue_size else 4
     stride = max(base, min(base * factor, most))
-    if not seconds or (waiting == 0 and not fusing):
+    if not seconds:
         return stride
+    if waiting == 0 and not fusing:
+        backlog_s, latency_s = 0.0, idle_latency_s
     factors = [2**i for i in range(max(1, most // base).bit_length() + 1)]  # 1, 2, 4, ... past most // base
     candidates = [c for c in sorted({max(base, min(base * f, most)) for f in factors}) if c >= stride]
     for candidate in candidates:

@@ -41,6 +41,9 @@ RECONNECT_DELAY_S = 3.0
 # (at 30 frames/s fusion that keeps up empties the queue between frames): its live refreshes go on deferring
 PUSH_QUIET_S = 0.5
 FUSE_SECONDS_WEIGHT = 0.2  # of the newest frame in the moving average of a stride's fusion time
+# a stride's fusion time is judged by its own figure while a frame was fused at it within this long, else by the
+# recent strides' (scaled by their pixels): a stride left under load keeps the figure it had then
+FUSE_SECONDS_FRESH_S = 2.0
 # a full queue's retry after (s), shortest and longest: said over the ingest stream, whose stations send again at
 # once (a POST's Retry-After header is whole seconds: 1)
 RETRY_S = (0.01, 1.0)
@@ -84,8 +87,9 @@ class Session:
     A push session sheds load before it refuses frames: while frames wait for fusion, each new one is fused at
     a coarser pixel stride (``shed_stride``, up to ``limits.max_shed_stride``): by the frames waiting, and by when
     it would be fused (the frames ahead of it at the time this session's recent frames took at their strides,
-    ``fuse_seconds``, against ``limits.shed_latency_s``). Each frame's stride is journaled with it, so that a
-    restart fuses every frame as it was fused. ``strides`` counts the frames fused at each stride.
+    ``fuse_seconds``, against ``limits.shed_latency_s``); with none waiting, when the frame alone would take
+    longer than ``limits.shed_idle_latency_s``. Each frame's stride is journaled with it, so that a restart fuses
+    every frame as it was fused. ``strides`` counts the frames fused at each stride.
     """
 
     id: str
@@ -132,6 +136,7 @@ class Session:
     # stride -> a moving average of how long this session's frames took to fuse at it, s (the live load included);
     # a new session starts from its station's last one's (at the same voxel size), so that its first frames shed too
     fuse_seconds: dict[int, float] = field(default_factory=dict)
+    _fuse_seconds_at: dict[int, float] = field(default_factory=dict, init=False)  # stride -> monotonic() of its last
     _queued_strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames queued at it
     _fusing: tuple[int, float] | None = field(default=None, init=False)  # (stride, time.monotonic() it began)
     _backlog_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
@@ -254,7 +259,7 @@ class Session:
         """The stride of the next frame, after the frames queued, the one fusing and ``ahead`` (its group's
         frames before it, at their strides): as if they had come one by one, so an idle worker fuses the first
         of them at once rather than it waiting."""
-        seconds = dict(self.fuse_seconds)
+        seconds = self._recent_fuse_seconds()
         with self._backlog_lock:  # the frames ahead: waiting, and the one being fused (handed over under this lock)
             queued, fusing = dict(self._queued_strides), self._fusing
         if ahead and fusing is None and not any(queued.values()):
@@ -274,7 +279,17 @@ class Session:
             backlog_s=backlog,
             seconds=seconds,
             latency_s=self.limits.shed_latency_s,
+            idle_latency_s=self.limits.shed_idle_latency_s,
         )
+
+    def _recent_fuse_seconds(self) -> dict[int, float]:
+        """``fuse_seconds`` of the strides a frame was fused at within ``FUSE_SECONDS_FRESH_S`` (all of them when
+        none was, or for a session's start from its station's last): ``expected_seconds`` takes the others from
+        these, scaled by their pixels, so a session that fused coarser under load comes back to full resolution."""
+        now = time.monotonic()
+        seconds, at = dict(self.fuse_seconds), dict(self._fuse_seconds_at)
+        fresh = {stride: s for stride, s in seconds.items() if now - at.get(stride, -math.inf) <= FUSE_SECONDS_FRESH_S}
+        return fresh or seconds
 
     def _place_free_in(self) -> float:
         """Seconds until the worker is expected to take the next queued frame, freeing a place: what the frame it
@@ -496,6 +511,7 @@ class Session:
             self.fuse_seconds[stride] = (
                 outcome.seconds if before is None else before + FUSE_SECONDS_WEIGHT * (outcome.seconds - before)
             )
+            self._fuse_seconds_at[stride] = time.monotonic()
             accepted, reason = outcome.accepted, outcome.reason
             pose_sigma = (outcome.pose_sigma_m, outcome.pose_sigma_deg)
             self.scan.start_refresh_if_due(more_coming=self.streaming())  # on its own thread: fusion goes on

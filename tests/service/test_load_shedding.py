@@ -4,6 +4,7 @@ any, journals each frame's stride, and a restart fuses every frame as it was fus
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,10 @@ def test_the_stride_coarsens_when_a_frame_would_be_fused_late() -> None:
     assert stride(0, 0.30, most=6) == 6 and stride(0, 0.30, most=8, base=2) == 8  # capped at most
     assert stride(0, 0.10, base=2) == 2 and stride(0, 0.14, base=2) == 4  # multiples of the session's stride
     assert shed_stride(0, 8, base=1, most=4, fusing=True, backlog_s=0.3, seconds={}, latency_s=0.15) == 1  # no times
+    # nothing ahead, but the frame alone would take longer than idle_latency_s: the finest stride within it
+    idle = [shed_stride(0, 8, base=1, most=4, seconds=seconds, idle_latency_s=budget) for budget in (0.1, 0.05, 0.01)]
+    assert idle == [1, 2, 4] and shed_stride(0, 8, base=1, most=4, seconds=seconds, idle_latency_s=0.001) == 4
+    assert shed_stride(1, 8, base=1, most=4, fusing=True, seconds=seconds, latency_s=1.0, idle_latency_s=0.01) == 2
     # a stride not timed yet is expected to take the nearest timed one's time, scaled by its pixels (1 / stride^2)
     assert expected_seconds(2, {1: 0.08}) == pytest.approx(0.02)
     assert expected_seconds(1, {4: 0.006, 8: 0.002}) == pytest.approx(0.096)
@@ -61,6 +66,8 @@ def test_the_stride_coarsens_when_a_frame_would_be_fused_late() -> None:
     assert expected_seconds(2, {}) == 0.0
     with pytest.raises(ValueError, match="shed_latency_s"):
         SessionLimits(shed_latency_s=0)
+    with pytest.raises(ValueError, match="shed_idle_latency_s"):
+        SessionLimits(shed_idle_latency_s=-1.0)
 
 
 def _wait_until(predicate: Any, timeout_s: float = 120.0) -> None:
@@ -119,7 +126,8 @@ def test_frames_behind_a_slow_one_shed_by_the_sessions_own_times_which_its_next_
     another), where the queue alone would fuse it at full resolution. The station's next session starts from
     these times, so its first frames shed too; another station's does not."""
     frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:8]
-    limits = SessionLimits(shed_latency_s=1e-6, max_shed_stride=4)  # the coarsest: 4
+    # the coarsest: 4; a frame with nothing ahead at full resolution however long it takes (tested below)
+    limits = SessionLimits(shed_latency_s=1e-6, max_shed_stride=4, shed_idle_latency_s=math.inf)
     manager = SessionManager(queue_size=8, region_options={}, points_options={}, limits=limits)
     first = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
     assert first.fuse_seconds == {}
@@ -150,3 +158,24 @@ def test_frames_behind_a_slow_one_shed_by_the_sessions_own_times_which_its_next_
     for session in (first, again, other):
         session.stop()
         session.wait(60)
+
+
+def test_an_idle_session_sheds_a_frame_too_slow_alone_and_comes_back_to_full_resolution_by_its_recent_times() -> None:
+    """A frame with nothing ahead is fused coarser when, by the session's times, it would take longer than
+    ``shed_idle_latency_s`` at full resolution: here 20 s at stride 1, as a station's last session under load may
+    leave it, so 5 s at 2 and 1.25 s at 4 against 2 s: stride 4. Once a frame was fused at 4, stride 1 is judged by
+    that frame's time scaled by its pixels (16x: well under 2 s), not by the old figure, which only a frame at
+    stride 1 would update: the next frame is at full resolution again."""
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:2]
+    limits = SessionLimits(max_shed_stride=4, shed_idle_latency_s=2.0)
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, limits=limits)
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    session.fuse_seconds[1] = 20.0
+    assert session.push(frames[0]) == 4
+    _wait_until(lambda: session.status()["frames_integrated"] == 1)
+    assert 16 * session.fuse_seconds[4] < 2.0  # the premise: a stride-4 frame here takes < 125 ms
+    assert session.push(frames[1]) == 1
+    _wait_until(lambda: session.status()["frames_integrated"] == 2)
+    assert session.status()["strides"] == {"1": 1, "4": 1} and session.fuse_seconds[1] < 20.0
+    session.stop()
+    session.wait(60)
