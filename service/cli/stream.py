@@ -146,9 +146,9 @@ class Station:
                 status, headers, data = self.request(method, path, body, content_type)
             except (OSError, http.client.HTTPException) as exc:
                 if resend:
-                    away_since = self._wait(away_since, exc)
+                    away_since = self.wait_while_away(away_since, exc)
                     continue
-                self._wait_until_back(exc)
+                self.wait_until_back(exc)
                 return None, None
             if away_since is not None:
                 self.reconnects += 1
@@ -158,7 +158,13 @@ class Station:
                 continue
             return status, data
 
-    def _wait(self, away_since: float | None, error: Exception) -> float:
+    def ingest_url(self, session: str) -> str:
+        """The WebSocket URL of ``WS /sessions/{session}/ingest`` on this server."""
+        scheme = "wss" if self._url.scheme == "https" else "ws"
+        path = self._url.path.rstrip("/")
+        return f"{scheme}://{self._url.netloc}{path}/sessions/{urllib.parse.quote(session)}/ingest"
+
+    def wait_while_away(self, away_since: float | None, error: Exception) -> float:
         now = time.monotonic()
         away_since = now if away_since is None else away_since
         if now - away_since > self.reconnect_timeout_s:
@@ -166,7 +172,7 @@ class Station:
         time.sleep(RETRY_S)
         return away_since
 
-    def _wait_until_back(self, error: Exception) -> None:
+    def wait_until_back(self, error: Exception) -> None:
         away_since: float | None = None
         while True:
             try:
@@ -175,7 +181,7 @@ class Station:
                     return
             except (OSError, http.client.HTTPException) as exc:
                 error = exc
-            away_since = self._wait(away_since, error)
+            away_since = self.wait_while_away(away_since, error)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -299,9 +305,7 @@ class FrameStream:
         self._queued = 0  # the session's queue depth the last acknowledgement said
         self._queue_size = window  # the session's queue size, once an acknowledgement said it
         self._ws: Any = None
-        url = station._url
-        scheme = "wss" if url.scheme == "https" else "ws"
-        self._url = f"{scheme}://{url.netloc}{url.path.rstrip('/')}/sessions/{urllib.parse.quote(session)}/ingest"
+        self._url = station.ingest_url(session)
 
     def push_all(self, frames: Iterable[DepthFrame], *, no_poses: bool) -> int:
         """Push every frame once, then wait for every answer; returns how many the server holds."""
@@ -400,7 +404,7 @@ class FrameStream:
                 self._ws = connect(self._url, additional_headers=headers, max_size=2**20, open_timeout=30)
                 return
             except (OSError, TimeoutError, InvalidHandshake) as exc:
-                away_since = self.station._wait(away_since, exc)
+                away_since = self.station.wait_while_away(away_since, exc)
 
     def _lost(self, error: Exception) -> None:
         """The stream ended under us: a refusal for good, or the server went away. Once it answers again, the
@@ -414,7 +418,7 @@ class FrameStream:
         closed = error.rcvd if isinstance(error, ConnectionClosed) else None
         if closed is not None and closed.code not in CLOSE_AWAY:  # its refusal for good (a token, a session, a bug)
             raise StreamError(f"the server closed the ingest stream: {closed.code} {closed.reason}".rstrip())
-        self.station._wait_until_back(error)
+        self.station.wait_until_back(error)
         arrived = _received(self.station, self.session) - self.base - self.held
         for _ in range(min(max(arrived, 0), len(self._in_flight))):
             self._in_flight.popleft()

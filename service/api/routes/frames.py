@@ -130,7 +130,7 @@ class PushRefused(Exception):
     ) -> None:
         super().__init__(detail)
         self.status, self.detail, self.headers = status, detail, headers
-        self.retry_after_s = retry_after_s  # the stream's finer Retry-After (None: the header's, if any)
+        self.retry_after_s = retry_after_s  # the stream's Retry-After, finer than the header's (None: no retry)
 
 
 async def accept_frame(state: ApiState, session: Session, body: bytes, params: FrameParams) -> tuple[DepthFrame, int]:
@@ -184,7 +184,7 @@ def push_refusal(exc: Exception) -> PushRefused:
     if isinstance(exc, SessionBusy):  # a place frees once the frame being fused is done
         return PushRefused(429, str(exc), headers={"Retry-After": "1"}, retry_after_s=exc.retry_after_s)
     if isinstance(exc, StationBusy):
-        return PushRefused(429, str(exc), headers={"Retry-After": "1"})
+        return PushRefused(429, str(exc), headers={"Retry-After": "1"}, retry_after_s=1.0)
     if isinstance(exc, QuotaExceeded):  # only the station can free it: retrying the same frame cannot help
         return PushRefused(403, str(exc))
     if isinstance(exc, SessionClosed):

@@ -190,5 +190,5 @@ async def _take(state: ApiState, session: Session, messages: list[Message]) -> l
 
 
 def _refused(seq: int | None, exc: PushRefused) -> dict[str, Any]:
-    retry = exc.retry_after_s if exc.retry_after_s is not None else 1.0 if exc.status == 429 else None
+    retry = exc.retry_after_s  # 429 only: when to send the frame again
     return {"type": "refused", "seq": seq, "status": exc.status, "detail": exc.detail, "retry_after_s": retry}
