@@ -42,8 +42,10 @@ expected gain, by which the list is ranked: area * (1 - mean confidence) for ``u
 
 Implementation: the cells' 4x4x4 blocks are hashed and sorted in Morton order, the cells copied in that order,
 and each block's cells with their neighbours within one voxel gathered into a 6x6x6 halo, so that the per-cell
-pass reads no hash (it runs in parallel); union-find over the candidates is serial. O(cells) per query, plus
-O(candidates) for the regions and for matching ids (by voxel key); an update costs that for the cells of the cubes
+pass reads no hash (it runs in parallel); union-find runs in parallel over runs of blocks, then joins the pairs
+between runs, and the regions' statistics run in parallel over regions. O(cells) per query, plus
+O(candidates) for the regions and for matching ids (by voxel key, through an array of cells when the earlier
+regions' cells still hold their keys); an update costs that for the cells of the cubes
 it relabels (and the cells within one voxel of them), plus one O(cells) comparison with the earlier snapshot.
 Measured on 1 M cells: docs/BENCHMARKS.md, "Region queries".
 """
@@ -54,6 +56,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numba
 import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
@@ -145,7 +148,7 @@ def low_confidence_regions(
     params = _parameters(confidence_threshold, min_count, min_cells, standoff_m, match_overlap, max_extent_m)
     prior = _as_regions(previous)
     state = _query(snapshot, None, params)
-    return _assign_ids(list(state.regions), prior, params.overlap)
+    return _assign_ids(list(state.regions), prior, params.overlap, keys=np.ascontiguousarray(snapshot.keys))
 
 
 def update_regions(
@@ -344,7 +347,7 @@ def _query(snapshot: CloudSnapshot, state: RegionState | None, params: _Paramete
     kept = {k: named[key] for k, key in enumerate(identities) if key in named}
     first_fresh = state._next_id if state is not None else 0
     prior = list(state.regions) if state is not None else []
-    regions = _assign_ids(found, prior, params.overlap, kept=kept, fresh=first_fresh)
+    regions = _assign_ids(found, prior, params.overlap, kept=kept, fresh=first_fresh, keys=keys)
     return RegionState(
         regions=tuple(regions),
         relabelled_cells=relabelled,
@@ -404,22 +407,20 @@ def _label_pieces(
     h = float(snapshot.voxel_size)
     count, positions, normals, variation, fidelity = _inputs(snapshot)
     keys = np.ascontiguousarray(snapshot.keys)
-    sub_keys, sub_positions, sub_count, sub_normals, sub_variation, sub_tile = (
-        (keys, positions, count, normals, variation, tile_of)
-        if subset is None
-        else (keys[subset], positions[subset], count[subset], normals[subset], variation[subset], tile_of[subset])
-    )
+    taken = np.arange(len(keys)) if subset is None else subset
+    sub_keys, sub_tile = (keys, tile_of) if subset is None else (keys[subset], tile_of[subset])
     block_of, rank_of, masks, base, near = _layout(sub_keys)
     order, record, flags = _scatter(
-        sub_keys, block_of, rank_of, masks, base, sub_positions, sub_count, sub_normals, sub_variation, h,
-        params.threshold,
-    )  # fmt: skip
+        taken, sub_keys, block_of, rank_of, masks, base, positions, count, normals, variation, h, params.threshold
+    )
     _sparse_flags(masks, base, near, record, flags, int(params.min_count), BOUNDARY_OFFSET_VOXELS)
     if inner is not None:
         flags[~inner[order]] = 0  # the cells around: their own neighbourhoods are not all here
     added = [_Columns.empty()]
     candidates = np.flatnonzero(flags)
-    parents = _components(candidates, flags, masks, base, near, np.ascontiguousarray(sub_tile[order]))
+    parents = _components(
+        candidates, flags, masks, base, near, np.ascontiguousarray(sub_tile[order]), _runs(numba.get_num_threads())
+    )
     for kind, bit in enumerate((_UNCERTAIN, _SPARSE)):
         labels, n_labels = _labels(candidates, flags, parents[kind], bit)
         if n_labels == 0:
@@ -433,24 +434,24 @@ def _label_pieces(
             dense[chosen], n_labels, cells, positions, normals, fidelity, variation, h
         )
         starts = offsets[:-1]
-        min_keys = np.minimum.reduceat(keys[members], starts)
-        tiles = tile_keys[tile_of[members[starts]]]
+        member_keys = keys[members]
+        min_keys = np.minimum.reduceat(member_keys, starts)
+        tiles = tile_keys[tile_of[members[starts]]].tolist()
         ids = np.arange(next_piece, next_piece + n_labels, dtype=np.int32)
         piece_of[kind, members] = np.repeat(ids, np.diff(offsets))
+        whole = np.diff(offsets) >= params.min_cells
+        regions = iter(_regions(KINDS[kind], stats, members, offsets, member_keys, params.standoff, whole))
         grouped: dict[int, list[int]] = {}
-        for label in range(n_labels):
-            cells_of = _readonly(members[offsets[label] : offsets[label + 1]])
-            pid = int(ids[label])
-            region = None
-            if len(cells_of) >= params.min_cells:
-                region = _region(KINDS[kind], stats[label], cells_of, params.standoff, snapshot.keys)
-            pieces[pid] = _Piece(kind, int(tiles[label]), stats[label], cells_of, int(min_keys[label]), region)
-            grouped.setdefault(int(tiles[label]), []).append(pid)
+        bounds = offsets.tolist()
+        for label, (pid, tile, lowest, alone) in enumerate(
+            zip(ids.tolist(), tiles, min_keys.tolist(), whole.tolist(), strict=True)
+        ):
+            cells_of = members[bounds[label] : bounds[label + 1]]
+            pieces[pid] = _Piece(kind, tile, stats[label], cells_of, lowest, next(regions) if alone else None)
+            grouped.setdefault(tile, []).append(pid)
         for tile, pids in grouped.items():
             tile_pieces[tile] = tile_pieces.get(tile, ()) + tuple(pids)
-        added.append(
-            _Columns(ids.astype(np.int64), stats[:, 4:10].copy(), min_keys, np.diff(offsets) >= params.min_cells)
-        )
+        added.append(_Columns(ids.astype(np.int64), stats[:, 4:10].copy(), min_keys, whole))
         next_piece += n_labels
     columns = added[0]
     for more in added[1:]:
@@ -507,12 +508,15 @@ def _join(
         stats, members_all, offsets = _component_stats(
             labels, len(fresh), np.concatenate(cells), positions, normals, fidelity, variation, h
         )
-        for label, (key, group) in enumerate(fresh):
-            kind = KINDS[pieces[group[0]].kind]
-            cells_of = _readonly(members_all[offsets[label] : offsets[label + 1]])
-            found.append(_region(kind, stats[label], cells_of, params.standoff, snapshot.keys))
-            identities.append(key)
-            lowest.append(np.array([min(pieces[p].min_key for p in group)], np.int64))
+        member_keys = snapshot.keys[members_all]
+        for kind in range(len(KINDS)):  # the regions of each kind at once, in the order of fresh
+            of_kind = np.array([pieces[group[0]].kind == kind for _, group in fresh])
+            made = iter(_regions(KINDS[kind], stats, members_all, offsets, member_keys, params.standoff, of_kind))
+            for label in np.flatnonzero(of_kind).tolist():
+                key, group = fresh[label]
+                found.append(next(made))
+                identities.append(key)
+                lowest.append(np.array([min(pieces[p].min_key for p in group)], np.int64))
     return found, identities, np.concatenate(lowest) if lowest else np.empty(0, np.int64)
 
 
@@ -547,31 +551,58 @@ def _readonly(array: NDArray[Any]) -> NDArray[Any]:
     return array
 
 
-def _region(kind: str, row: FloatArray, cells: IntArray, standoff: float, keys: NDArray[np.int64]) -> Region:
-    """The region (id -1) of a component with stats ``row`` (16,) as ``_component_stats`` gives them and snapshot
-    indices ``cells`` (ascending, read-only)."""
-    count = len(cells)
-    centroid = _readonly(row[0:3] / count)
-    normal = _readonly(row[12:15].copy())
-    area = float(row[10])
-    mean_confidence = float(row[11] / count)
-    gain = area * (1.0 - mean_confidence) if kind == "uncertain" else area
-    return Region(
-        id=-1,
-        kind=kind,
-        centroid=centroid,
-        bbox_min=_readonly(row[4:7].copy()),
-        bbox_max=_readonly(row[7:10].copy()),
-        cell_count=count,
-        area_m2=area,
-        mean_confidence=mean_confidence,
-        normal=normal,
-        next_view_position=_readonly(centroid + standoff * normal),
-        next_view_target=centroid,
-        gain=float(gain),
-        cells=cells,
-        keys=_readonly(keys[cells]),
-    )
+def _regions(
+    kind: str,
+    stats: FloatArray,
+    members: IntArray,
+    offsets: IntArray,
+    member_keys: NDArray[np.int64],
+    standoff: float,
+    chosen: NDArray[np.bool_],
+) -> list[Region]:
+    """The regions (id -1) of the ``chosen`` (L,) labels of ``_component_stats``' output (stats (L, 16), members
+    and their keys (M,), offsets (L + 1,)), in label order. Their arrays are read-only views of arrays made once
+    for all of them: made one by one, a region's arrays cost ~10 us, 50 ms for the 5,000 regions of a room."""
+    count = stats[:, 3]
+    centroids = _readonly(stats[:, 0:3] / count[:, None])
+    normals = _readonly(stats[:, 12:15].copy())
+    lows, highs = _readonly(stats[:, 4:7].copy()), _readonly(stats[:, 7:10].copy())
+    views = _readonly(centroids + standoff * normals)
+    areas = stats[:, 10].tolist()
+    confidences = (stats[:, 11] / count).tolist()
+    cells, keys = _readonly(members), _readonly(member_keys)
+    bounds = offsets.tolist()
+    out: list[Region] = []
+    for label in np.flatnonzero(chosen).tolist():
+        area, mean_confidence = areas[label], confidences[label]
+        start, stop = bounds[label], bounds[label + 1]
+        out.append(
+            Region(
+                id=-1,
+                kind=kind,
+                centroid=centroids[label],
+                bbox_min=lows[label],
+                bbox_max=highs[label],
+                cell_count=stop - start,
+                area_m2=area,
+                mean_confidence=mean_confidence,
+                normal=normals[label],
+                next_view_position=views[label],
+                next_view_target=centroids[label],
+                gain=area * (1.0 - mean_confidence) if kind == "uncertain" else area,
+                cells=cells[start:stop],
+                keys=keys[start:stop],
+            )
+        )
+    return out
+
+
+def _with_id(region: Region, region_id: int) -> Region:
+    """``dataclasses.replace(region, id=region_id)`` without its checks (it costs ~10 us a region)."""
+    out = object.__new__(Region)
+    out.__dict__.update(region.__dict__)
+    object.__setattr__(out, "id", region_id)
+    return out
 
 
 def _assign_ids(
@@ -581,10 +612,11 @@ def _assign_ids(
     *,
     kept: dict[int, Region] | None = None,
     fresh: int = 0,
+    keys: NDArray[np.int64] | None = None,
 ) -> list[Region]:
     """Regions in the order of ``found``, with ids carried over from ``previous`` where they overlap enough;
     ``kept``: found index -> the region to give there as it is (the same pieces as before, its id decided);
-    fresh ids start above ``fresh`` - 1 and every previous id."""
+    fresh ids start above ``fresh`` - 1 and every previous id; keys: the snapshot's cell keys (``_matches``)."""
     kept = kept or {}
     ids: list[int | None] = [None] * len(found)
     for k, region in kept.items():
@@ -595,7 +627,7 @@ def _assign_ids(
         old = [k for k, region in enumerate(previous) if region.kind == kind and region.id not in taken]
         if not new or not old:
             continue
-        for n_idx, o_idx in _matches([found[k] for k in new], [previous[k] for k in old], overlap):
+        for n_idx, o_idx in _matches([found[k] for k in new], [previous[k] for k in old], overlap, keys):
             ids[new[n_idx]] = previous[old[o_idx]].id
     fresh = max([fresh] + [int(region.id) + 1 for region in previous])
     out: list[Region] = []
@@ -606,12 +638,15 @@ def _assign_ids(
         region_id = ids[k]
         if region_id is None:
             region_id, fresh = fresh, fresh + 1
-        out.append(replace(region, id=region_id))
+        out.append(_with_id(region, region_id))
     return out
 
 
-def _matches(new: list[Region], old: list[Region], overlap: float) -> list[tuple[int, int]]:
-    """One-to-one (new, old) pairs sharing >= overlap * min(sizes) voxel keys, greedily by shared keys.
+def _matches(
+    new: list[Region], old: list[Region], overlap: float, keys: NDArray[np.int64] | None = None
+) -> list[tuple[int, int]]:
+    """One-to-one (new, old) pairs sharing >= overlap * min(sizes) voxel keys, greedily by shared keys; keys (N,):
+    the snapshot's cell keys, of which the new regions' cells are indices.
 
     new is in rank order, so ties in shared keys go to the better-ranked new region, then to the earlier old one.
     A key listed by several old regions (they are disjoint when they come from one query) counts for the first.
@@ -621,7 +656,18 @@ def _matches(new: list[Region], old: list[Region], overlap: float) -> list[tuple
     new_keys = np.concatenate([region.keys for region in new])
     new_offsets = np.zeros(len(new) + 1, np.int64)
     np.cumsum([len(region.keys) for region in new], out=new_offsets[1:])
-    n_idx, o_idx, shared = _shared_keys(old_keys, old_label, new_keys, new_offsets)
+    old_cells = np.concatenate([np.asarray(region.cells, dtype=np.int64) for region in old])
+    if (
+        keys is not None
+        and len(old_cells) == len(old_keys)
+        and (len(old_cells) == 0 or 0 <= old_cells.min() <= old_cells.max() < len(keys))
+        and np.array_equal(keys[old_cells], old_keys)
+    ):  # the old regions' cells hold their keys in this snapshot too (an earlier snapshot of its cloud): a cell
+        # has one key, so keys are shared where cells are, and an array of the cells finds them without a hash
+        old_keys, new_keys, dense = old_cells, np.concatenate([region.cells for region in new]), len(keys)
+    else:
+        dense = 0
+    n_idx, o_idx, shared = _shared_keys(old_keys, old_label, new_keys, new_offsets, dense)
     sizes_new = np.array([region.cell_count for region in new])
     sizes_old = np.array([max(len(region.keys), 1) for region in old])
     enough = shared >= overlap * np.minimum(sizes_new[n_idx], sizes_old[o_idx])
@@ -647,17 +693,23 @@ def _shared_keys(
     old_label: NDArray[np.int32],
     new_keys: NDArray[np.int64],
     new_offsets: NDArray[np.int64],
+    dense: int,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """(new region, old region, shared keys) for every pair sharing a key; new region t has the keys
-    new_keys[new_offsets[t]:new_offsets[t + 1]], old_keys (M,) belong to old_label (M,)."""
+    new_keys[new_offsets[t]:new_offsets[t + 1]], old_keys (M,) belong to old_label (M,). dense > 0: the keys are
+    all in [0, dense) (cell indices), looked up in an array of that size instead of a hash table."""
     capacity = 16
     while capacity < 2 * old_keys.shape[0]:
         capacity *= 2
     mask = np.int64(capacity - 1)
-    table_keys = np.full(capacity, _EMPTY, np.int64)
-    table_label = np.empty(capacity, np.int32)
+    table_keys = np.full(0 if dense else capacity, _EMPTY, np.int64)
+    table_label = np.full(dense if dense else capacity, -1, np.int32)
     for t in range(old_keys.shape[0]):
         key = old_keys[t]
+        if dense:
+            if table_label[key] < 0:
+                table_label[key] = old_label[t]
+            continue
         b = _bucket(key, mask)
         while table_keys[b] != key and table_keys[b] != _EMPTY:
             b = (b + 1) & mask
@@ -673,11 +725,15 @@ def _shared_keys(
         n_hits = 0
         for q in range(new_offsets[t], new_offsets[t + 1]):
             key = new_keys[q]
-            b = _bucket(key, mask)
-            while table_keys[b] != key and table_keys[b] != _EMPTY:
-                b = (b + 1) & mask
-            if table_keys[b] == key:
-                hits[n_hits] = table_label[b]
+            if dense:
+                label = table_label[key]
+            else:
+                b = _bucket(key, mask)
+                while table_keys[b] != key and table_keys[b] != _EMPTY:
+                    b = (b + 1) & mask
+                label = table_label[b] if table_keys[b] == key else -1
+            if label >= 0:
+                hits[n_hits] = label
                 n_hits += 1
         labels = np.sort(hits[:n_hits])
         run = 0
@@ -1234,6 +1290,7 @@ def _near_blocks(
 
 @njit(cache=True, nogil=True, parallel=True)
 def _scatter(
+    taken: NDArray[np.int64],
     keys: NDArray[np.int64],
     block_of: NDArray[np.int32],
     rank_of: NDArray[np.int32],
@@ -1246,7 +1303,8 @@ def _scatter(
     voxel_size: float,
     threshold: float,
 ) -> tuple[NDArray[np.int32], NDArray[np.float32], NDArray[np.uint8]]:
-    """The cells in compact (Morton block) order: snapshot index of each (N,); (N, 8) position in voxel units
+    """The cells ``taken`` (N,) (snapshot indices; ``keys`` (N,) theirs, the rest the snapshot's arrays) in
+    compact (Morton block) order: index of each in ``taken`` (N,); (N, 8) position in voxel units
     relative to the cell's corner (0:3), weight (3), observations (4), normal (5:8); flags (N,) with the
     uncertain bit (1 - 3 lambda < threshold) set. The weight is the area (voxel^2, at least 0.01) of the cell's
     tangent plane inside its voxel: the surface that a complete scan puts there, whatever the number of
@@ -1261,14 +1319,15 @@ def _scatter(
         r = rank_of[block_of[i]]
         c = base[r] + _popcount(masks[r] & ((_ONE << np.uint64(_local(key))) - _ONE))
         order[c] = i
-        f0 = positions[i, 0] * inverse - (_coordinate(key, 0) - _KEY_OFFSET)
-        f1 = positions[i, 1] * inverse - (_coordinate(key, 1) - _KEY_OFFSET)
-        f2 = positions[i, 2] * inverse - (_coordinate(key, 2) - _KEY_OFFSET)
-        n0, n1, n2 = np.float64(normals[i, 0]), np.float64(normals[i, 1]), np.float64(normals[i, 2])
+        s = taken[i]
+        f0 = positions[s, 0] * inverse - (_coordinate(key, 0) - _KEY_OFFSET)
+        f1 = positions[s, 1] * inverse - (_coordinate(key, 1) - _KEY_OFFSET)
+        f2 = positions[s, 2] * inverse - (_coordinate(key, 2) - _KEY_OFFSET)
+        n0, n1, n2 = np.float64(normals[s, 0]), np.float64(normals[s, 1]), np.float64(normals[s, 2])
         area = _section(n0, n1, n2, f0, f1, f2, 0.0, 1.0)[0]
         record[c, 0], record[c, 1], record[c, 2], record[c, 3] = f0, f1, f2, max(area, 0.01)
-        record[c, 4], record[c, 5], record[c, 6], record[c, 7] = count[i], n0, n1, n2
-        flags[c] = _UNCERTAIN if 1.0 - 3.0 * variation[i] < threshold else 0
+        record[c, 4], record[c, 5], record[c, 6], record[c, 7] = count[s], n0, n1, n2
+        flags[c] = _UNCERTAIN if 1.0 - 3.0 * variation[s] < threshold else 0
     return order, record, flags
 
 
@@ -1434,13 +1493,17 @@ def _sparse_flags(
                             sz += halo[e, 3]
                             seen += halo[e, 4]
                             occupied += 1
+                if occupied == 1 or seen < min_count * occupied:
+                    flags[c] |= _SPARSE
+                    c += 1
+                    continue
                 n0, n1, n2 = np.float64(record[c, 5]), np.float64(record[c, 6]), np.float64(record[c, 7])
                 _, g0, g1, g2 = _section(
                     n0, n1, n2, np.float64(record[c, 0]), np.float64(record[c, 1]), np.float64(record[c, 2]), -1.0, 2.0
                 )
                 o0, o1, o2 = sx / sw - cx - g0, sy / sw - cy - g1, sz / sw - cz - g2
                 along = o0 * n0 + o1 * n1 + o2 * n2
-                if occupied == 1 or seen < min_count * occupied or o0 * o0 + o1 * o1 + o2 * o2 - along * along > limit:
+                if o0 * o0 + o1 * o1 + o2 * o2 - along * along > limit:
                     flags[c] |= _SPARSE
                 c += 1
 
@@ -1453,7 +1516,7 @@ def _root(parent: NDArray[np.int32], i: int | np.integer[Any]) -> int:
     return int(i)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _components(
     candidates: NDArray[np.int64],
     flags: NDArray[np.uint8],
@@ -1461,38 +1524,97 @@ def _components(
     base: NDArray[np.int64],
     near: NDArray[np.int32],
     tiles: NDArray[np.int32],
+    runs: int,
 ) -> NDArray[np.int32]:
     """(2, N) union-find parents of the candidates (compact indices (K,), ascending; the other entries are left
     unset) for the uncertain and the sparse bit, joined over the 26-neighbourhood within a cube (``tiles`` (N,):
-    the cube of each compact cell); a root is the lowest cell of its component."""
-    parent = np.empty((2, flags.shape[0]), np.int32)
+    the cube of each compact cell); a root is the lowest cell of its component.
+
+    The blocks are split into ``runs`` runs holding about as many candidates each; a run's pairs are joined in parallel
+    with the other runs' (a join links a root to the lower one, so a run's trees stay in its own cells), and the
+    pairs that reach another run afterwards, in one thread. Linking to the lower root makes every root the lowest
+    cell of its tree whatever the order, so the result does not depend on the number of threads."""
+    n = flags.shape[0]
+    parent = np.empty((2, n), np.int32)
     for c in candidates:
         parent[0, c] = c
         parent[1, c] = c
-    r, local, k = -1, 0, 0  # block, bit and rank in the block of the last cell reached
+    k_all = candidates.shape[0]
+    if k_all == 0:
+        return parent
+    runs = max(1, min(k_all, runs))
+    bounds = np.empty(runs + 1, np.int64)  # run q: compact cells [bounds[q], bounds[q + 1]), whole blocks
+    bounds[0], bounds[runs] = 0, n
+    for q in range(1, runs):
+        c = candidates[q * k_all // runs]
+        bounds[q] = base[np.searchsorted(base, c, side="right") - 1]
+    first = np.searchsorted(candidates, bounds)  # run q's candidates: candidates[first[q]:first[q + 1]]
+    across = np.zeros(n, np.uint16)  # per candidate: the forward neighbours (bit m - 14) in another run
+    for q in prange(runs):
+        lo, hi = bounds[q], bounds[q + 1]
+        r, local, k = -1, 0, 0  # block, bit and rank in the block of the last cell reached
+        for t in range(first[q], first[q + 1]):
+            c = candidates[t]
+            if r < 0 or base[r + 1] <= c:
+                if r < 0:
+                    r = np.searchsorted(base, c, side="right") - 2
+                while base[r + 1] <= c:
+                    r += 1
+                local, k = -1, -1
+            mask = masks[r]
+            while k < c - base[r]:  # walk on to the (c - base[r])-th occupied bit of the block
+                local += 1
+                if (mask >> np.uint64(local)) & _ONE:
+                    k += 1
+            x, y, z = np.int64(local >> 4), np.int64((local >> 2) & 3), np.int64(local & 3)
+            f = flags[c]
+            for m in range(14, 27):  # the 13 neighbours after the cell in (dx, dy, dz) order: each pair once
+                j = _neighbour(r, x + m // 9 - 1, y + (m // 3) % 3 - 1, z + m % 3 - 1, masks, base, near)
+                if j < 0 or tiles[j] != tiles[c] or not f & flags[j]:
+                    continue
+                if j < lo or j >= hi:
+                    across[c] |= np.uint16(1 << (m - 14))
+                    continue
+                _union(parent, c, j, f & flags[j])
     for c in candidates:
-        if r < 0 or base[r + 1] <= c:
-            while base[r + 1] <= c:
-                r += 1
-            local, k = -1, -1
+        if across[c] == 0:
+            continue
+        r = np.searchsorted(base, c, side="right") - 1
         mask = masks[r]
-        while k < c - base[r]:  # walk on to the (c - base[r])-th occupied bit of the block
-            local += 1
-            if (mask >> np.uint64(local)) & _ONE:
-                k += 1
+        local = _nth_bit(mask, c - base[r])
         x, y, z = np.int64(local >> 4), np.int64((local >> 2) & 3), np.int64(local & 3)
-        f = flags[c]
-        for m in range(14, 27):  # the 13 neighbours after the cell in (dx, dy, dz) order: each pair once
-            j = _neighbour(r, x + m // 9 - 1, y + (m // 3) % 3 - 1, z + m % 3 - 1, masks, base, near)
-            if j < 0 or tiles[j] != tiles[c]:
-                continue
-            common = f & flags[j]
-            for bit in range(2):
-                if common & (1 << bit):
-                    a, b = _root(parent[bit], c), _root(parent[bit], j)
-                    if a != b:
-                        parent[bit, max(a, b)] = min(a, b)
+        for m in range(14, 27):
+            if across[c] & np.uint16(1 << (m - 14)):
+                j = _neighbour(r, x + m // 9 - 1, y + (m // 3) % 3 - 1, z + m % 3 - 1, masks, base, near)
+                _union(parent, c, j, flags[c] & flags[j])
     return parent
+
+
+def _runs(threads: int) -> int:
+    """``_components``' runs: none to split for one thread, else a few per thread (their sizes vary)."""
+    return 1 if threads <= 1 else 4 * threads
+
+
+@njit(cache=True, inline="always")
+def _union(parent: NDArray[np.int32], c: np.int64, j: np.int64, common: np.uint8) -> None:
+    """Join c and j in the trees of each bit set in ``common``, the higher root linked to the lower."""
+    for bit in range(2):
+        if common & (1 << bit):
+            a, b = _root(parent[bit], c), _root(parent[bit], j)
+            if a != b:
+                parent[bit, max(a, b)] = min(a, b)
+
+
+@njit(cache=True, inline="always")
+def _nth_bit(mask: np.uint64, rank: np.int64) -> int:
+    """The position of the (rank + 1)-th set bit of mask (rank from 0)."""
+    seen = -1
+    for local in range(64):
+        if (mask >> np.uint64(local)) & _ONE:
+            seen += 1
+            if seen == rank:
+                return local
+    return -1
 
 
 @njit(cache=True, nogil=True)
@@ -1515,7 +1637,7 @@ def _labels(
     return labels, n_labels
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _component_stats(
     labels: NDArray[np.int32],
     n_labels: int,
@@ -1532,82 +1654,105 @@ def _component_stats(
 
     The normal is the fidelity-weighted mean of the cell normals (the plain mean if they cancel, +z if that
     does too). The area is that of the voxel-sized squares that the cells cover when projected along it: what
-    a view along the normal sees, counting a noisy surface spread over several layers of cells once."""
-    stats = np.zeros((n_labels, 16))
-    plain = np.zeros((n_labels, 3))
-    stats[:, 4:7] = np.inf
-    stats[:, 7:10] = -np.inf
+    a view along the normal sees, counting a noisy surface spread over several layers of cells once.
+
+    The candidates are grouped by label first (in their order, so each label's sums run over its cells in the
+    order given), then each label is summed on its own, in parallel, with a set of squares of its own size
+    (one table for all labels would be as large as the candidates and read at random)."""
+    offsets = np.zeros(n_labels + 1, np.int64)
+    for t in range(labels.shape[0]):
+        if labels[t] >= 0:
+            offsets[labels[t] + 1] += 1
+    for lab in range(n_labels):
+        offsets[lab + 1] += offsets[lab]
+    members = np.empty(offsets[n_labels], np.int64)
+    fill = offsets[:-1].copy()
     for t in range(labels.shape[0]):
         lab = labels[t]
-        if lab < 0:
-            continue
-        i = cells[t]
+        if lab >= 0:
+            members[fill[lab]] = cells[t]
+            fill[lab] += 1
+    stats = np.zeros((n_labels, 16))
+    lanes = min(n_labels, 256)  # labels lane, lane + lanes, ...: big and small labels spread over the threads
+    for lane in prange(lanes):
+        for lab in range(lane, n_labels, lanes):
+            _label_stats(members[offsets[lab] : offsets[lab + 1]], positions, normals, fidelity, variation,
+                         voxel_size, stats[lab])  # fmt: skip
+    return stats, members, offsets
+
+
+@njit(cache=True, nogil=True)
+def _label_stats(
+    members: NDArray[np.int64],
+    positions: NDArray[np.float64],
+    normals: NDArray[np.float32],
+    fidelity: NDArray[np.float64],
+    variation: NDArray[np.float32],
+    voxel_size: float,
+    row: NDArray[np.float64],
+) -> None:
+    """``_component_stats``' row (16,) of one label, its members (M,) sorted ascending in place."""
+    sorted_already = True
+    for k in range(1, members.shape[0]):
+        if members[k] < members[k - 1]:
+            sorted_already = False
+            break
+    plain = np.zeros(3)
+    row[4:7] = np.inf
+    row[7:10] = -np.inf
+    for k in range(members.shape[0]):
+        i = members[k]
         w = fidelity[i]
         for a in range(3):
             p = positions[i, a]
-            stats[lab, a] += p
-            stats[lab, 4 + a] = min(stats[lab, 4 + a], p)
-            stats[lab, 7 + a] = max(stats[lab, 7 + a], p)
-            stats[lab, 12 + a] += w * normals[i, a]
-            plain[lab, a] += normals[i, a]
-        stats[lab, 3] += 1.0
-        stats[lab, 11] += 1.0 - 3.0 * variation[i]
-        stats[lab, 15] += w
-    basis = np.zeros((n_labels, 2, 3))
-    for lab in range(n_labels):
-        n0, n1, n2 = stats[lab, 12], stats[lab, 13], stats[lab, 14]
+            row[a] += p
+            row[4 + a] = min(row[4 + a], p)
+            row[7 + a] = max(row[7 + a], p)
+            row[12 + a] += w * normals[i, a]
+            plain[a] += normals[i, a]
+        row[3] += 1.0
+        row[11] += 1.0 - 3.0 * variation[i]
+        row[15] += w
+    n0, n1, n2 = row[12], row[13], row[14]
+    norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if not norm > 1e-9 * row[15]:
+        n0, n1, n2 = plain[0], plain[1], plain[2]
         norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        if not norm > 1e-9 * stats[lab, 15]:
-            n0, n1, n2 = plain[lab, 0], plain[lab, 1], plain[lab, 2]
-            norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            if not norm > 1e-6 * stats[lab, 3]:
-                n0, n1, n2, norm = 0.0, 0.0, 1.0, 1.0
-        n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
-        stats[lab, 12], stats[lab, 13], stats[lab, 14] = n0, n1, n2
-        # tangent basis: t1 = n x (the axis least along n), t2 = n x t1
-        if abs(n0) <= abs(n1) and abs(n0) <= abs(n2):
-            t0, t1, t2 = 0.0, n2, -n1
-        elif abs(n1) <= abs(n2):
-            t0, t1, t2 = -n2, 0.0, n0
-        else:
-            t0, t1, t2 = n1, -n0, 0.0
-        tn = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-        t0, t1, t2 = t0 / tn, t1 / tn, t2 / tn
-        basis[lab, 0, 0], basis[lab, 0, 1], basis[lab, 0, 2] = t0, t1, t2
-        basis[lab, 1, 0], basis[lab, 1, 1], basis[lab, 1, 2] = n1 * t2 - n2 * t1, n2 * t0 - n0 * t2, n0 * t1 - n1 * t0
-    offsets = np.zeros(n_labels + 1, np.int64)
-    for lab in range(n_labels):
-        offsets[lab + 1] = offsets[lab] + np.int64(stats[lab, 3])
-    members = np.empty(offsets[n_labels], np.int64)
-    fill = offsets[:-1].copy()
+        if not norm > 1e-6 * row[3]:
+            n0, n1, n2, norm = 0.0, 0.0, 1.0, 1.0
+    n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
+    row[12], row[13], row[14] = n0, n1, n2
+    # tangent basis: t1 = n x (the axis least along n), t2 = n x t1
+    if abs(n0) <= abs(n1) and abs(n0) <= abs(n2):
+        t0, t1, t2 = 0.0, n2, -n1
+    elif abs(n1) <= abs(n2):
+        t0, t1, t2 = -n2, 0.0, n0
+    else:
+        t0, t1, t2 = n1, -n0, 0.0
+    tn = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    t0, t1, t2 = t0 / tn, t1 / tn, t2 / tn
+    s0, s1, s2 = n1 * t2 - n2 * t1, n2 * t0 - n0 * t2, n0 * t1 - n1 * t0
     capacity = 16
-    while capacity < 2 * labels.shape[0]:
+    while capacity < 2 * members.shape[0]:
         capacity *= 2
     mask = np.int64(capacity - 1)
     seen = np.full(capacity, _EMPTY, np.int64)
     inverse = 1.0 / voxel_size
-    for t in range(labels.shape[0]):
-        lab = labels[t]
-        if lab < 0:
-            continue
-        i = cells[t]
-        members[fill[lab]] = i
-        fill[lab] += 1
-        count = stats[lab, 3]
-        u = v = 0.0
-        for a in range(3):
-            q = positions[i, a] - stats[lab, a] / count
-            u += q * basis[lab, 0, a]
-            v += q * basis[lab, 1, a]
+    count = row[3]
+    m0, m1, m2 = row[0] / count, row[1] / count, row[2] / count
+    for k in range(members.shape[0]):
+        i = members[k]
+        q0, q1, q2 = positions[i, 0] - m0, positions[i, 1] - m1, positions[i, 2] - m2
+        u = ((0.0 + q0 * t0) + q1 * t1) + q2 * t2
+        v = ((0.0 + q0 * s0) + q1 * s1) + q2 * s2
         iu = np.int64(np.floor(u * inverse)) + _KEY_OFFSET
         iv = np.int64(np.floor(v * inverse)) + _KEY_OFFSET
-        key = (np.int64(lab) << 42) | ((iu & _KEY_MASK) << 21) | (iv & _KEY_MASK)
+        key = ((iu & _KEY_MASK) << 21) | (iv & _KEY_MASK)
         b = _bucket(key, mask)
         while seen[b] != key and seen[b] != _EMPTY:
             b = (b + 1) & mask
         if seen[b] == _EMPTY:
             seen[b] = key
-            stats[lab, 10] += voxel_size * voxel_size
-    for lab in range(n_labels):
-        members[offsets[lab] : offsets[lab + 1]].sort()
-    return stats, members, offsets
+            row[10] += voxel_size * voxel_size
+    if not sorted_already:
+        members.sort()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numba
 import numpy as np
 import pytest
 
@@ -188,3 +189,36 @@ def test_a_bad_state_is_refused_by_name() -> None:
         update_regions(np.zeros((3, 3)))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="max_extent_m"):
         update_regions(snapshot, max_extent_m=-1.0)
+
+
+def test_ids_matched_by_shared_cells_are_those_matched_by_shared_keys(recording_points: list[PointSet]) -> None:
+    cloud = FusedCloud(VOXEL)
+    for points in recording_points[:3]:
+        cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint)
+    previous = low_confidence_regions(cloud.snapshot())
+    for points in recording_points[3:]:
+        cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint)
+    snapshot = cloud.snapshot()
+    # an earlier snapshot's regions: their cells still hold their keys, and matching goes by cells
+    by_cells = low_confidence_regions(snapshot, previous=previous)
+    # the same regions with cells that say nothing (past the snapshot's end): only their keys can match them
+    unplaced = [dataclasses.replace(r, cells=r.cells + len(snapshot)) for r in previous]
+    by_keys = low_confidence_regions(snapshot, previous=unplaced)
+    assert [r.id for r in by_cells] == [r.id for r in by_keys]
+    carried = {r.id for r in by_cells} & {r.id for r in previous}
+    assert 10 < len(carried) < len(by_cells)  # some regions kept their ids, others got fresh ones
+
+
+def test_the_regions_do_not_depend_on_the_number_of_threads(recording_points: list[PointSet]) -> None:
+    cloud = FusedCloud(VOXEL)
+    for points in recording_points:
+        cloud.integrate(points.points, points.covariances, viewpoint=points.viewpoint)
+    snapshot = cloud.snapshot()
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)  # the labelling then joins cells in one run, in order: the serial union-find
+    try:
+        serial = low_confidence_regions(snapshot)
+    finally:
+        numba.set_num_threads(threads)
+    assert len(serial) > 10
+    assert _described(low_confidence_regions(snapshot)) == _described(serial)
