@@ -54,7 +54,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba
 import numpy as np
@@ -215,8 +215,7 @@ def _parameters(
     )
 
 
-@dataclass(frozen=True, eq=False)
-class _Piece:
+class _Piece(NamedTuple):  # a tuple: made ~10,000 times a query, where a frozen dataclass costs ~2 us each
     """The candidates of one kind in one cube that connect within it: (16,) stats as ``_component_stats`` gives
     them, members (M,) snapshot indices ascending, the lowest of their keys, and their Region (id -1) when they
     have at least ``min_cells`` cells."""
