@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
+import importlib.metadata
 import os
 import statistics
 import tempfile
@@ -106,7 +108,7 @@ def bench_resampling(cloud: FloatArray, repeats: int) -> dict[str, Any]:
         ("downsample", fusion.downsample, n // 2),
         ("upsample", fusion.upsample, round(1.5 * n)),
     ):
-        seconds, result = timed(lambda call=call, target=target: call(cloud, target=target), repeats)
+        seconds, result = timed(functools.partial(call, cloud, target=target), repeats)
         scratch = sum(step.count for step in result.steps)
         rows.append(
             {
@@ -159,7 +161,9 @@ def bench_reconstruction(
     repeats: int,
 ) -> list[dict[str, Any]]:
     span = float((points.max(axis=0) - points.min(axis=0)).max())
-    runs = [("scanfuse reconstruct_mesh", f"{r} cells", _run_scanfuse, r, grid_cell(points, r)[1]) for r in resolutions]
+    runs: list[tuple[str, str, Callable[[str, str, int, Any], None], int, float]] = [
+        ("scanfuse reconstruct_mesh", f"{r} cells", _run_scanfuse, r, grid_cell(points, r)[1]) for r in resolutions
+    ]
     runs += [("Open3D Poisson", f"depth {d}", _run_poisson, d, POISSON_SCALE * span / 2**d) for d in depths]
     rows = []
     with tempfile.TemporaryDirectory() as folder:
@@ -223,11 +227,10 @@ def main() -> None:
 
     import open3d
     import scipy
-    import skimage
 
     print(f"## Applications (issue 7): re-sampling, L(S), reconstruction — {datetime.date.today().isoformat()}\n")
     print(
-        f"Machine: {machine()}, scipy {scipy.__version__}, scikit-image {skimage.__version__}, "
+        f"Machine: {machine()}, scipy {scipy.__version__}, scikit-image {importlib.metadata.version('scikit-image')}, "
         f"Open3D {open3d.__version__}. Data: the real Stanford bunny, {len(points):,} points (10 scans of bun.conf, "
         f"merged); reference bun_zipper.ply ({len(mesh[0]):,} vertices, {len(mesh[1]):,} triangles). "
         f"Medians of {args.repeats} runs; whole benchmark {total / 60:.1f} min.\n"

@@ -100,7 +100,9 @@ def task_seconds(stream: list[dict[str, Any]]) -> dict[str, tuple[int, float]]:
     return {name: (len(values), float(sum(values))) for name, values in totals.items()}
 
 
-def run_batch(copies: list[Path], out: Path, *, workers: int, voxel: float, tile_cells: int, stride: int) -> dict:
+def run_batch(
+    copies: list[Path], out: Path, *, workers: int, voxel: float, tile_cells: int, stride: int
+) -> dict[str, Any]:
     from distributed import get_task_stream
 
     from service.batch import batch_maps, batch_merge, open_executor
@@ -126,7 +128,7 @@ def run_batch(copies: list[Path], out: Path, *, workers: int, voxel: float, tile
         }
 
 
-def run_single(copies: list[Path], *, voxel: float) -> dict:
+def run_single(copies: list[Path], *, voxel: float) -> dict[str, Any]:
     """What scanfuse merge does, in this process: every scan loaded, then fused into one cloud."""
     from fusion.reconstruction import fuse_scans
     from service.applications import load_scan

@@ -107,7 +107,7 @@ def wait_fused(base: str, session: str, count: int) -> None:
 
 
 def over_http(frames: int, repeats: int, seconds: float) -> dict[str, float]:
-    encoded = encoded_frames()
+    encoded = encoded_frames("png")
     env = {"SCANFUSE_TOKENS": f"bench={TOKEN}"}
     with scanfuse_server(env, name="bench_cloud_reads") as base:
         created = request("POST", f"{base}/sessions", TOKEN, json.dumps({"source": {"kind": "push"}}).encode(),
@@ -115,8 +115,8 @@ def over_http(frames: int, repeats: int, seconds: float) -> dict[str, float]:
         session = created["id"]
         cloud = f"{base}/sessions/{session}/cloud?format=json&max_points=5000000"
         first, again = [], []
-        for number, (body, query) in enumerate(encoded[: frames + repeats], start=1):
-            request("POST", f"{base}/sessions/{session}/frames?{query}", TOKEN, body, "image/png")
+        for number, (body, query, content_type) in enumerate(encoded[: frames + repeats], start=1):
+            request("POST", f"{base}/sessions/{session}/frames?{query}", TOKEN, body, content_type)
             wait_fused(base, session, number)
             if number > frames:
                 first.append(timed(lambda: request("GET", cloud, TOKEN))[0])

@@ -25,21 +25,22 @@ import datetime
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
 import fusion
-from ingest import frame_to_points, open_source
+from ingest import DepthFrame, PointSet, frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 
 
 def cell_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     v = np.floor(points / voxel).astype(np.int64) + (1 << 20)
-    return (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+    return np.asarray((v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2])
 
 
-def frames_per_cell(point_sets: list, voxel: float) -> dict[str, np.ndarray]:
+def frames_per_cell(point_sets: list[PointSet], voxel: float) -> dict[str, np.ndarray]:
     """Per cell key: how many frames saw it, and the largest cosine between a viewing ray and ... (filled later)."""
     keys = [np.unique(cell_keys(p.points, voxel)) for p in point_sets]
     every = np.concatenate(keys)
@@ -47,7 +48,9 @@ def frames_per_cell(point_sets: list, voxel: float) -> dict[str, np.ndarray]:
     return {"keys": unique, "frames": counts, "per_frame": keys}  # type: ignore[dict-item]
 
 
-def best_view_cosine(snapshot: fusion.CloudSnapshot, point_sets: list, seen: dict, voxel: float) -> np.ndarray:
+def best_view_cosine(
+    snapshot: fusion.CloudSnapshot, point_sets: list[PointSet], seen: dict[str, Any], voxel: float
+) -> np.ndarray:
     """Per snapshot cell, the largest |cos| between its normal and the direction to a camera that saw it."""
     best = np.zeros(len(snapshot))
     order = np.argsort(snapshot.keys)
@@ -61,7 +64,7 @@ def best_view_cosine(snapshot: fusion.CloudSnapshot, point_sets: list, seen: dic
     return best
 
 
-def fuse(point_sets: list, voxel: float, sigma: float) -> tuple[fusion.FusedCloud, float]:
+def fuse(point_sets: list[PointSet], voxel: float, sigma: float) -> tuple[fusion.FusedCloud, float]:
     cloud = fusion.FusedCloud(voxel, kernel_sigma_m=sigma)
     for p in point_sets:
         cloud.integrate(p.points, p.covariances, viewpoint=p.viewpoint)
@@ -77,7 +80,7 @@ def shifted(p: object, metres: float) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return points + metres * axis, p.covariances, viewpoint  # type: ignore[attr-defined]
 
 
-def measure(point_sets: list, voxel: float, scale: float) -> dict[str, float]:
+def measure(point_sets: list[PointSet], voxel: float, scale: float) -> dict[str, float]:
     sigma = scale * voxel
     cloud, refresh_s = fuse(point_sets, voxel, sigma)
     snapshot = cloud.snapshot()
@@ -120,7 +123,7 @@ def measure(point_sets: list, voxel: float, scale: float) -> dict[str, float]:
     return result
 
 
-def draw(point_sets: list, voxel: float, sigma: float, path: Path) -> None:
+def draw(point_sets: list[PointSet], voxel: float, sigma: float, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -131,6 +134,8 @@ def draw(point_sets: list, voxel: float, sigma: float, path: Path) -> None:
     # the first camera's view: project the cells into frame 0's image
     pose = open_source("recording", path=sample_path(DEFAULT_RECORDING))
     first = next(iter(pose))
+    if not isinstance(first, DepthFrame) or first.pose is None:
+        raise SystemExit("bench_confidence: the shipped recording's frames are depth frames with poses")
     world_to_camera = np.linalg.inv(first.pose)
     camera = snapshot.positions @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
     front = camera[:, 2] > 0.1

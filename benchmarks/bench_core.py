@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import os
 import statistics
 import time
@@ -86,7 +87,7 @@ def main() -> None:
         pts = pool[np.sort(rng.choice(len(pool), n, replace=False))] if n < len(pool) else pool[:n]
         reps = args.repeats if n <= 256_000 else max(3, args.repeats // 2)
         ours, theirs = paired_median_times(
-            lambda pts=pts: fusion.analyze(pts), lambda pts=pts: open3d_covariances(pts), reps
+            functools.partial(fusion.analyze, pts), functools.partial(open3d_covariances, pts), reps
         )
         per_point[n] = ours / n
         rows.append(f"| {n:,} | {ours:.3f} | {theirs:.3f} | {ours / theirs:.2f} | {1e6 * ours / n:.2f} |")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import statistics
 import time
 from collections.abc import Callable
@@ -23,7 +24,8 @@ import numpy as np
 from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
 import fusion
-from ingest import frame_to_points, open_source
+from fusion.regions import low_confidence_regions
+from ingest import DepthFrame, PointSet, frame_to_points, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 
 
@@ -37,7 +39,7 @@ def timed(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
-def open3d_integration(frames: list, voxel: float) -> list[float]:
+def open3d_integration(frames: list[DepthFrame], voxel: float) -> list[float]:
     import open3d as o3d
     import open3d.core as o3c
 
@@ -45,31 +47,35 @@ def open3d_integration(frames: list, voxel: float) -> list[float]:
     grid = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"),
         attr_dtypes=(o3c.float32, o3c.float32),
-        attr_channels=((1), (1)),
+        attr_channels=((1), (1)),  # type: ignore[arg-type]  # the stubs want SizeVectors; ints are taken
         voxel_size=voxel,
         block_resolution=16,
         block_count=100_000,
         device=device,
     )
-    intrinsic = o3c.Tensor(frames[0].K, o3c.Dtype.Float64)
+    intrinsic = o3c.Tensor(frames[0].K, o3c.Dtype.Float64)  # type: ignore[call-overload]  # (Open3D's stubs)
     times = []
     for frame in frames:
-        depth = o3d.t.geometry.Image(o3c.Tensor(np.nan_to_num(frame.depth, posinf=0.0).astype(np.float32)))
-        extrinsic = o3c.Tensor(np.linalg.inv(frame.pose), o3c.Dtype.Float64)
+        if frame.pose is None:
+            raise SystemExit("bench_fusion: the shipped recording's frames have poses")
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.nan_to_num(frame.depth, posinf=0.0).astype(np.float32)))  # type: ignore[call-overload]
+        extrinsic = o3c.Tensor(np.linalg.inv(frame.pose), o3c.Dtype.Float64)  # type: ignore[call-overload]
 
         def step(depth: object = depth, extrinsic: object = extrinsic) -> None:
-            blocks = grid.compute_unique_block_coordinates(depth, intrinsic, extrinsic, depth_scale=1.0, depth_max=8.0)
-            grid.integrate(blocks, depth, intrinsic, extrinsic, depth_scale=1.0, depth_max=8.0)
+            blocks = grid.compute_unique_block_coordinates(depth, intrinsic, extrinsic, depth_scale=1.0, depth_max=8.0)  # type: ignore[call-overload]
+            grid.integrate(blocks, depth, intrinsic, extrinsic, depth_scale=1.0, depth_max=8.0)  # type: ignore[call-overload]
 
         times.append(timed(step))
     return times
 
 
-def ours_integration(points: list, voxel: float) -> tuple[list[float], list[float], fusion.FusedCloud]:
+def ours_integration(points: list[PointSet], voxel: float) -> tuple[list[float], list[float], fusion.FusedCloud]:
     cloud = fusion.FusedCloud(voxel)
     integrate_times, refresh_times = [], []
     for p in points:
-        integrate_times.append(timed(lambda p=p: cloud.integrate(p.points, p.covariances, viewpoint=p.viewpoint)))
+        integrate_times.append(
+            timed(functools.partial(cloud.integrate, p.points, p.covariances, viewpoint=p.viewpoint))
+        )
         refresh_times.append(timed(cloud.refresh))
     return integrate_times, refresh_times, cloud
 
@@ -81,7 +87,7 @@ def main() -> None:
     args = parser.parse_args()
     import open3d as o3d
 
-    all_frames = list(open_source("recording", path=sample_path(DEFAULT_RECORDING)))
+    all_frames = [f for f in open_source("recording", path=sample_path(DEFAULT_RECORDING)) if isinstance(f, DepthFrame)]
     frames = all_frames[: args.frames]
     points = [frame_to_points(f, max_depth_m=8.0) for f in frames]
     # warm-up: numba compilation or cache load, Open3D's lazy initialisation
@@ -133,16 +139,9 @@ def main() -> None:
         f"{median_ms(slice_times):.0f} ms (target <= 100 ms); {big.nbytes / big.cells:.0f} bytes per cell "
         "(target <= 200, capacity included).",
     ]
-    try:
-        from fusion.regions import low_confidence_regions
-    except ImportError:
-        low_confidence_regions = None
-    if low_confidence_regions is not None:
-        region_times = [timed(lambda: low_confidence_regions(snap)) for _ in range(max(3, args.repeats))]
-        regions = low_confidence_regions(snap)
-        lines.append(
-            f"Region query on it: {median_ms(region_times):.0f} ms, {len(regions)} regions (target <= 100 ms)."
-        )
+    region_times = [timed(lambda: low_confidence_regions(snap)) for _ in range(max(3, args.repeats))]
+    regions = low_confidence_regions(snap)
+    lines.append(f"Region query on it: {median_ms(region_times):.0f} ms, {len(regions)} regions (target <= 100 ms).")
     print("\n".join(lines))
 
 

@@ -55,7 +55,9 @@ def open3d_points(frame: DepthFrame) -> Callable[[], object]:
     height, width = frame.shape
     K = frame.K
     intrinsic = o3d.camera.PinholeCameraIntrinsic(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    image = o3d.geometry.Image(np.ascontiguousarray(frame.depth))
+    if frame.pose is None:
+        raise SystemExit("bench_ingest: the shipped recording's frames have poses")
+    image = o3d.geometry.Image(np.ascontiguousarray(frame.depth))  # type: ignore[call-overload]  # float32 is taken
     extrinsic = np.linalg.inv(frame.pose)  # Open3D takes world -> camera
     return lambda: o3d.geometry.PointCloud.create_from_depth_image(
         image, intrinsic, extrinsic, depth_scale=1.0, depth_trunc=1000.0

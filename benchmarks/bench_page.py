@@ -32,7 +32,7 @@ from _server import scanfuse_server
 from PIL import Image
 from playwright.sync_api import sync_playwright
 
-from ingest import open_source
+from ingest import DepthFrame, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 
 STRIDE = 8
@@ -50,12 +50,14 @@ def small_frames() -> list[tuple[bytes, str]]:
     """(PNG, query) of the recording's frames at every STRIDE-th pixel, intrinsics scaled to match."""
     out = []
     for frame in open_source("recording", path=sample_path(DEFAULT_RECORDING)):
+        if not isinstance(frame, DepthFrame) or frame.pose is None:
+            raise SystemExit("bench_page: the shipped recording's frames are depth frames with poses")
         depth = frame.depth[::STRIDE, ::STRIDE]
         raw = np.where(np.isfinite(depth), np.round(depth * 1000), 65535).astype(np.uint16)
         buffer = io.BytesIO()
         Image.fromarray(raw).save(buffer, format="PNG")
         K = frame.K / STRIDE
-        pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())  # type: ignore[union-attr]
+        pose = ",".join(f"{v:.9g}" for v in frame.pose.ravel())
         query = f"fx={K[0, 0]}&fy={K[1, 1]}&cx={K[0, 2]}&cy={K[1, 2]}&depth_scale=1000&pose={pose}"
         out.append((buffer.getvalue(), query))
     return out

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 import plyfile  # type: ignore[import-untyped]
-from bench_core import machine  # run as a script: benchmarks/ is on sys.path
+from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
 from ingest.ply import PlyError, read_cloud_ply, read_ply_mesh, read_ply_vertices, write_cloud_ply, write_ply_mesh
 from ingest.sample_data import sample_path
@@ -135,6 +135,7 @@ def speed_table(args: argparse.Namespace, folder: Path) -> list[str]:
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for label, path, what in files:
+        readers: dict[str, Callable[[], Any]]
         if what == "mesh":
             readers = {"ours": partial(read_ply_mesh, path), "plyfile": partial(plyfile_mesh, path)}
             if baseline:

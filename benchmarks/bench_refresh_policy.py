@@ -21,12 +21,12 @@ import time
 from _machine import machine  # run as a script: benchmarks/ is on sys.path
 
 import fusion.fused_cloud as fused_cloud
-from ingest import open_source
+from ingest import Frame, open_source
 from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.pipeline import ScanSession
 
 
-def one_run(frames: list, *, share: float, every: int) -> tuple[float, int, list[float]]:
+def one_run(frames: list[Frame], *, share: float, every: int) -> tuple[float, int, list[float]]:
     fused_cloud._PENDING_SHARE = share
     session = ScanSession()
     cloud = session.cloud

@@ -78,7 +78,7 @@ def rgbd(frame: DepthFrame) -> Any:
 def run_open3d(frames: list[DepthFrame]) -> dict[str, Any]:
     """Frame-to-frame multi-scale point-to-plane odometry, chained: T_world_k = T_world_(k-1) T_(k-1)_k."""
     odometry = o3d.t.pipelines.odometry
-    intrinsics = o3d.core.Tensor(frames[0].K, o3d.core.float64)
+    intrinsics = o3d.core.Tensor(frames[0].K, o3d.core.float64)  # type: ignore[call-overload]  # (Open3D's stubs)
     pose, poses, seconds = np.eye(4), {frames[0].seq: np.eye(4)}, []
     previous = rgbd(frames[0])
     for frame in frames[1:]:
@@ -118,8 +118,9 @@ def recorded_pose_check(data: Path) -> list[tuple[int, float, float, float]]:
     positions, weights = cloud.cell_means()
     rows = []
     for frame in (f for f in frames if f.seq >= 100):
-        assert frame.pose is not None
-        common = {
+        if frame.pose is None:
+            raise SystemExit("bench_tracking: the shipped recording's frames have poses")
+        common: dict[str, Any] = {
             "K": frame.K,
             "sigma_m": depth_sigmas(frame.noise, depth=frame.depth, focal_px=float(frame.K[0, 0])),
             "model_positions": positions,

@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib.metadata
 import multiprocessing as mp
 import os
 import resource
 import tempfile
 import time
 import tracemalloc
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,10 +50,12 @@ SEED = 2004
 
 def load_merged(shared: Path) -> tuple[FloatArray, FloatArray]:
     """(points (N, 3), viewing rays (N, 3)) of all bunny scans in the common frame."""
-    from ingest import frame_to_points, open_source
+    from ingest import PointSetFrame, frame_to_points, open_source
 
     points, rays = [], []
     for frame in open_source("dataset", path=shared / "stanford-bunny-scans" / "data"):
+        if not isinstance(frame, PointSetFrame):
+            raise SystemExit("reconstruct_bunny: the bunny dataset's frames are range scans (point sets)")
         cloud = frame_to_points(frame)
         direction = frame.view_directions
         if frame.pose is not None:
@@ -173,7 +177,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         cloud = os.path.join(folder, "merged.npz")
         np.savez(cloud, points=points, rays=rays)
-        runs = [("scanfuse geodesic active contours", f"{r} cells", _run_scanfuse, r) for r in args.resolution]
+        runs: list[tuple[str, str, Callable[[str, str, int, Any], None], int]] = [
+            ("scanfuse geodesic active contours", f"{r} cells", _run_scanfuse, r) for r in args.resolution
+        ]
         runs += [("Open3D Poisson", f"depth {d}", _run_poisson, d) for d in args.depth]
         for label, setting, target, parameter in runs:
             stats, vertices, faces = run_isolated(target, cloud, parameter)
@@ -190,11 +196,10 @@ def main() -> None:
             )
     import open3d
     import scipy
-    import skimage
 
     print(f"## Bunny reconstruction from the merged scans — {datetime.date.today().isoformat()}\n")
     print(
-        f"Machine: {machine()}, scipy {scipy.__version__}, scikit-image {skimage.__version__}, "
+        f"Machine: {machine()}, scipy {scipy.__version__}, scikit-image {importlib.metadata.version('scikit-image')}, "
         f"Open3D {open3d.__version__}. "
         f"Input: {len(points)} points (10 scans of bun.conf, merged). Distances in mm to bun_zipper.ply.\n"
     )
