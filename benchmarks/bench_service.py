@@ -9,8 +9,9 @@ second.
 
 Each station has its own push session and a WebSocket client on /sessions/{id}/live, and pushes either one POST
 per frame (waiting for each answer) or over one ``WS /sessions/{id}/ingest`` (up to 8 frames unacknowledged;
-``ws-credit``: up to 8 unacknowledged or queued by the last acknowledgement's ``queue_depth``, as ``scanfuse stream``
-keeps them; with both ws transports, their ratios are printed too).
+``ws-credit``: up to 8 unacknowledged or queued by the last acknowledgement's ``queue_depth``, as ``scanfuse stream
+--window 8`` keeps them, ``ws-credit:N`` the same with a window of N (``ws-credit:2``: the client's default); with
+both ws transports, or ``ws-credit`` and a ``ws-credit:N``, their ratios are printed too).
 Reported per run: frames acknowledged per second, refused (429: fusion behind), fused per second, the pixel
 strides the server fused at (load shedding), push -> live-message latency (p50, p99, client clock, accepted
 frames), how many frames the live statistics (the figures each frame message carries) lag that frame, their
@@ -134,9 +135,11 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     acked = refused = other = 0
     start = time.monotonic()
     seq = 0
-    if transport in ("ws", "ws-credit"):
-        credit = transport == "ws-credit"
-        acked, refused, other, seq = stream_frames(base, token, session, frames, seconds, sent, credit=credit)
+    if transport.startswith("ws"):
+        credit, window = transport.startswith("ws-credit"), credit_window(transport)
+        acked, refused, other, seq = stream_frames(
+            base, token, session, frames, seconds, sent, credit=credit, window=window
+        )
     while transport == "post" and time.monotonic() - start < seconds:
         due = start + seq / 30.0
         if due > time.monotonic():
@@ -177,12 +180,20 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
 
 
 def stream_frames(
-    base: str, token: str, session: str, frames: Frames, seconds: float, sent: dict[int, float], *, credit: bool
+    base: str,
+    token: str,
+    session: str,
+    frames: Frames,
+    seconds: float,
+    sent: dict[int, float],
+    *,
+    credit: bool,
+    window: int = 8,
 ) -> tuple[int, int, int, int]:
-    """Offer 30 fps over one ingest WebSocket, at most 8 frames unacknowledged (a frame due while 8 wait is not
-    sent, as a camera drops it: counted in "other"); with ``credit``, at most 8 unacknowledged plus the session's
-    queue depth of the last acknowledgement (frames acknowledged but not fused yet); (acked, refused, other,
-    offered)."""
+    """Offer 30 fps over one ingest WebSocket, at most ``window`` frames unacknowledged (a frame due while they
+    wait is not sent, as a camera drops it: counted in "other"); with ``credit``, at most ``window``
+    unacknowledged plus the session's queue depth of the last acknowledgement (frames acknowledged but not fused
+    yet); (acked, refused, other, offered)."""
     url = f"{base.replace('http', 'ws')}/sessions/{session}/ingest"
     counts = {"ack": 0, "refused": 0, "other": 0, "sent": 0}
     queued = [0]  # the queue depth the last acknowledgement gave
@@ -213,7 +224,7 @@ def stream_frames(
             seq += 1
             waiting = counts["sent"] - counts["ack"] - counts["refused"] - counts["other"]
             # the queue depth is as of the last acknowledgement: with nothing in flight no newer one comes
-            if waiting >= 8 or (credit and waiting and waiting + queued[0] >= 8):
+            if waiting >= window or (credit and waiting and waiting + queued[0] >= window):
                 continue
             body, query, content_type = frames[offered % len(frames)]
             sent[offered] = time.monotonic()
@@ -222,6 +233,21 @@ def stream_frames(
         finished.set()
         reader.join(120)
     return counts["ack"], counts["refused"], counts["other"] + seq - counts["sent"], seq
+
+
+def credit_window(transport: str) -> int:
+    """The window of a ws transport: N for ``ws-credit:N``, else 8."""
+    return int(transport.split(":", 1)[1]) if ":" in transport else 8
+
+
+def transport_name(text: str) -> str:
+    """``--transports``' argument type: post, ws, ws-credit or ws-credit:N (N >= 1)."""
+    if text in ("post", "ws", "ws-credit"):
+        return text
+    name, _, window = text.partition(":")
+    if name == "ws-credit" and window.isdigit() and int(window) >= 1:
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: expected post, ws, ws-credit or ws-credit:N with N >= 1")
 
 
 def cpu_busy() -> tuple[int, int]:
@@ -238,9 +264,10 @@ def main() -> None:
     parser.add_argument(
         "--transports",
         nargs="+",
-        choices=["post", "ws", "ws-credit"],
+        type=transport_name,
         default=["post", "ws"],
-        help="ws-credit: the stream with at most 8 frames unacknowledged or queued (the acks' queue_depth)",
+        help="post, ws, ws-credit (the stream with at most 8 frames unacknowledged or queued: the acks' "
+        "queue_depth) or ws-credit:N (a window of N)",
     )
     parser.add_argument("--encodings", nargs="+", choices=["png", "protobuf"], default=["png", "protobuf"])
     parser.add_argument("--repeats", type=int, default=3, help="runs of each case (medians reported)")
@@ -292,6 +319,13 @@ def main() -> None:
         credit = {(n, "ws", e): r for (n, t, e), r in results.items() if t == "ws-credit"}
         plain = {case: r for case, r in results.items() if case[1] == "ws"}
         lines += ["", *ratios(credit, plain, title="ws-credit / ws")]
+    for results in runs:
+        for narrower in sorted({t for _, t, _ in results if t.startswith("ws-credit:")}):
+            if "ws-credit" not in args.transports:
+                continue
+            chosen = {(n, "ws-credit", e): r for (n, t, e), r in results.items() if t == narrower}
+            default = {case: r for case, r in results.items() if case[1] == "ws-credit"}
+            lines += ["", *ratios(chosen, default, title=f"{narrower} / ws-credit")]
     print("\n".join(lines))
 
 
