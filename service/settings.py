@@ -191,6 +191,14 @@ class ServerSettings(BaseModel):
         "the session's recent frames took, that would take longer than this (its worker is idle, but the cores may "
         "be busy with other sessions): then at the finest coarser stride within it. inf: always its own stride",
     )
+    shed_frame_share: float = Field(
+        1.0,
+        ge=0,
+        description="a pushed frame is fused no finer than the finest stride that the session's recent frames took "
+        "at most this share of its camera's frame interval to fuse at (the interval from the frames' sequence "
+        "numbers and timestamps: a station that drops frames while it waits leaves gaps), so that a session keeps "
+        "up with its camera even when its station keeps few frames in the server's hands. 0: off",
+    )
     gil_switch_interval_s: float = Field(
         0.001,
         gt=0,

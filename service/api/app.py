@@ -62,6 +62,7 @@ def session_limits(settings: Settings) -> SessionLimits:
         max_shed_stride=server.max_shed_stride,
         shed_latency_s=server.shed_latency_s,
         shed_idle_latency_s=server.shed_idle_latency_s,
+        shed_frame_share=server.shed_frame_share,
     )
 
 

@@ -36,6 +36,7 @@ class SessionLimits:
     max_shed_stride: int = 8
     shed_latency_s: float = 0.1
     shed_idle_latency_s: float = 0.2
+    shed_frame_share: float = 1.0
 
     def __post_init__(self) -> None:
         names = ("max_cells_per_session", "station_queued_frame_bytes", "station_disk_bytes", "max_source_passes")
@@ -45,6 +46,8 @@ class SessionLimits:
         for name in ("reconnect_timeout_s", "shed_latency_s", "shed_idle_latency_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.shed_frame_share >= 0:
+            raise ValueError(f"shed_frame_share must be 0 (off) or positive, got {self.shed_frame_share}")
 
 
 def shed_stride(
@@ -58,6 +61,7 @@ def shed_stride(
     seconds: Mapping[int, float] | None = None,
     latency_s: float = math.inf,
     idle_latency_s: float = math.inf,
+    frame_budget_s: float = math.inf,
 ) -> int:
     """The pixel stride a pushed frame is fused at while ``waiting`` frames (of at most ``queue_size``) wait for
     fusion: the session's ``base`` stride while none waits, twice it while fewer than a quarter of the queue wait,
@@ -70,6 +74,9 @@ def shed_stride(
     frame with nothing ahead of it is fused at ``base`` unless that is expected to take longer than
     ``idle_latency_s``: then at the finest stride within it. The worker is idle, but the cores are not (other
     sessions fusing, live views): a frame that takes 0.3-0.4 s at full resolution there holds up the ten after it.
+    Whatever waits, a frame is fused no finer than the finest stride expected to take at most ``frame_budget_s``
+    (the share of the interval its camera's frames come at: a session that fuses slower than its camera falls
+    behind, and a station that keeps few frames in the server's hands drops the rest before the queue shows it).
 
     A frame waits for those ahead of it: at 30 frames/s, one fused at stride 1 (~70 ms on 640x480 at 1 cm alone,
     100-170 ms beside a live view) holds up the next three to five, which the queue alone would fuse at stride 1
@@ -81,7 +88,9 @@ def shed_stride(
     if waiting == 0 and not fusing:
         backlog_s, latency_s = 0.0, idle_latency_s
     factors = [2**i for i in range(max(1, most // base).bit_length() + 1)]  # 1, 2, 4, ... past most // base
-    candidates = [c for c in sorted({max(base, min(base * f, most)) for f in factors}) if c >= stride]
+    strides = sorted({max(base, min(base * f, most)) for f in factors})
+    keeping_up = next((s for s in strides if expected_seconds(s, seconds) <= frame_budget_s), strides[-1])
+    candidates = [c for c in strides if c >= max(stride, keeping_up)]
     for candidate in candidates:
         if backlog_s + expected_seconds(candidate, seconds) <= latency_s:
             return candidate

@@ -12,6 +12,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,7 @@ FUSE_SECONDS_FRESH_S = 2.0
 # a full queue's retry after (s), shortest and longest: said over the ingest stream, whose stations send again at
 # once (a POST's Retry-After header is whole seconds: 1)
 RETRY_S = (0.01, 1.0)
+FRAME_INTERVAL_FRAMES = 16  # the last frames whose sequence numbers and timestamps give the camera's interval
 logger = logging.getLogger("scanfuse.sessions")
 
 
@@ -88,7 +90,9 @@ class Session:
     a coarser pixel stride (``shed_stride``, up to ``limits.max_shed_stride``): by the frames waiting, and by when
     it would be fused (the frames ahead of it at the time this session's recent frames took at their strides,
     ``fuse_seconds``, against ``limits.shed_latency_s``); with none waiting, when the frame alone would take
-    longer than ``limits.shed_idle_latency_s``. Each frame's stride is journaled with it, so that a restart fuses
+    longer than ``limits.shed_idle_latency_s``; and, with ``limits.shed_frame_share``, whenever a finer stride
+    would take longer than that share of the interval the session's camera makes frames at. Each frame's stride
+    is journaled with it, so that a restart fuses
     every frame as it was fused. ``strides`` counts the frames fused at each stride.
     """
 
@@ -140,6 +144,8 @@ class Session:
     _queued_strides: dict[int, int] = field(default_factory=dict, init=False)  # stride -> frames queued at it
     _fusing: tuple[int, float] | None = field(default=None, init=False)  # (stride, time.monotonic() it began)
     _backlog_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+    # (seq, timestamp) of the last frames pushed, for the camera's frame interval (under the push lock)
+    _arrivals: deque[tuple[int, float]] = field(default_factory=lambda: deque(maxlen=FRAME_INTERVAL_FRAMES), init=False)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
@@ -234,7 +240,7 @@ class Session:
                 f"session {self.id} has {self.queue_size} frames waiting", retry_after_s=self._place_free_in()
             )
         self._check_quotas()
-        stride = self._stride_for_push(ahead)
+        stride = self._stride_for_push(ahead, frame_budget_s=self._frame_budget_s(frame.seq, frame.timestamp))
         nbytes = frame_bytes(frame)
         if self.load is not None:
             self.load.reserve(self.station, nbytes)
@@ -255,10 +261,27 @@ class Session:
         """The session's own pixel stride (SCANFUSE_INGEST__STRIDE), which shedding multiplies."""
         return int(self.scan.points_options.get("stride") or 1)
 
-    def _stride_for_push(self, ahead: list[int]) -> int:
+    def _frame_budget_s(self, seq: int, timestamp: float) -> float:
+        """``limits.shed_frame_share`` of the interval this session's camera makes frames at, with frame ``seq``
+        pushed now: the time over the sequence numbers that its last ``FRAME_INTERVAL_FRAMES`` frames span, by
+        their timestamps (the camera's clock; a PNG pushed without one has the time it came). Frames a station
+        dropped while it waited for the server leave gaps in both, and a recording streamed faster than it was
+        made keeps its camera's interval. inf while off or not known (fewer than 4 frames since one came with a
+        number or a timestamp not above the last's: sent again, or another source)."""
+        arrivals = self._arrivals
+        if arrivals and (seq <= arrivals[-1][0] or not timestamp > arrivals[-1][1]):
+            arrivals.clear()
+        arrivals.append((seq, float(timestamp)))
+        share = self.limits.shed_frame_share
+        if not share or len(arrivals) < 4:
+            return math.inf
+        (first_seq, first_at), (last_seq, last_at) = arrivals[0], arrivals[-1]
+        return share * (last_at - first_at) / (last_seq - first_seq)
+
+    def _stride_for_push(self, ahead: list[int], *, frame_budget_s: float = math.inf) -> int:
         """The stride of the next frame, after the frames queued, the one fusing and ``ahead`` (its group's
         frames before it, at their strides): as if they had come one by one, so an idle worker fuses the first
-        of them at once rather than it waiting."""
+        of them at once rather than it waiting. frame_budget_s: ``_frame_budget_s``."""
         seconds = self._recent_fuse_seconds()
         with self._backlog_lock:  # the frames ahead: waiting, and the one being fused (handed over under this lock)
             queued, fusing = dict(self._queued_strides), self._fusing
@@ -280,6 +303,7 @@ class Session:
             seconds=seconds,
             latency_s=self.limits.shed_latency_s,
             idle_latency_s=self.limits.shed_idle_latency_s,
+            frame_budget_s=frame_budget_s,
         )
 
     def _recent_fuse_seconds(self) -> dict[int, float]:

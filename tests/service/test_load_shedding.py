@@ -3,6 +3,7 @@ any, journals each frame's stride, and a restart fuses every frame as it was fus
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -177,5 +178,62 @@ def test_an_idle_session_sheds_a_frame_too_slow_alone_and_comes_back_to_full_res
     assert session.push(frames[1]) == 1
     _wait_until(lambda: session.status()["frames_integrated"] == 2)
     assert session.status()["strides"] == {"1": 1, "4": 1} and session.fuse_seconds[1] < 20.0
+    session.stop()
+    session.wait(60)
+
+
+def test_whatever_waits_a_frame_is_fused_no_finer_than_its_cameras_interval_allows() -> None:
+    """frame_budget_s: the finest stride whose recent time fits it, as a floor under the queue's and the latency
+    rules (the coarsest when none fits)."""
+    seconds = {1: 0.07, 2: 0.02, 4: 0.006}
+
+    def stride(budget: float, waiting: int = 0, **rules: Any) -> int:
+        return shed_stride(waiting, 8, base=1, most=4, seconds=seconds, frame_budget_s=budget, **rules)
+
+    assert [stride(b) for b in (math.inf, 0.1, 0.07, 0.05, 0.02, 0.01, 0.001)] == [1, 1, 1, 2, 2, 4, 4]
+    assert stride(0.05, waiting=3) == 4  # the queue's rule above it (a quarter of the queue waiting)
+    assert stride(0.1, fusing=True, backlog_s=0.14, latency_s=0.15) == 4  # the latency rule above it
+    assert stride(0.05, idle_latency_s=0.01) == 4 and stride(0.01, idle_latency_s=1.0) == 4
+    assert shed_stride(0, 8, base=1, most=4, seconds={}, frame_budget_s=0.001) == 1  # no times yet: no floor
+    with pytest.raises(ValueError, match="shed_frame_share"):
+        SessionLimits(shed_frame_share=-0.5)
+
+
+def test_a_sessions_frame_budget_is_its_cameras_interval_with_the_frames_its_station_dropped() -> None:
+    """With shed_frame_share, the budget is that share of the camera's frame interval: the time over the sequence
+    numbers its last frames spanned, by their timestamps, so frames a station dropped (gaps) count as the
+    camera's; a number or timestamp not above the last's (another source, a frame sent again) starts over."""
+    limits = SessionLimits(shed_frame_share=0.5)
+    manager = SessionManager(queue_size=8, region_options={}, points_options={}, limits=limits)
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+
+    def budget(seqs: list[int], first_s: float, every_s: float) -> float:
+        """The budget the session gives the last of frames ``seqs`` stamped from ``first_s``, ``every_s`` apart."""
+        return [session._frame_budget_s(seq, first_s + k * every_s) for k, seq in enumerate(seqs)][-1]
+
+    assert budget(list(range(1000, 1008)), 100.0, 0.04) == pytest.approx(0.5 * 0.04)  # every camera frame came
+    assert budget(list(range(500, 516, 2)), 200.0, 0.04) == pytest.approx(0.5 * 0.02)  # every other one
+    assert budget(list(range(600, 616)), 150.0, 0.04) == pytest.approx(0.5 * 0.04)  # a clock that went back
+    assert budget(list(range(1, 4)), 900.0, 0.04) == math.inf  # too few frames to tell
+    session.stop()
+    session.wait(60)
+
+
+@pytest.mark.parametrize("share", [0.0, 1.0])
+def test_frames_from_a_camera_faster_than_the_session_fuses_are_fused_at_the_coarsest_stride(share: float) -> None:
+    """Frames pushed with sequence numbers 100 apart as fast as they can be (a camera ~100 times faster than the
+    session's recent times allow at any stride): with shed_frame_share 1 each is fused at the coarsest stride once
+    four have come; off (0), the queue's rule alone keeps them finer. The latency and idle rules are off."""
+    frames = [as_the_server_sees_it(f) for f in open_source("recording", path=sample_path(DEFAULT_RECORDING))][:6]
+    limits = SessionLimits(max_shed_stride=4, shed_latency_s=1e9, shed_idle_latency_s=math.inf, shed_frame_share=share)
+    manager = SessionManager(queue_size=64, region_options={}, points_options={}, limits=limits)
+    session = manager.create(station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True)
+    session.fuse_seconds.update({1: 0.2, 2: 0.05, 4: 0.0125})
+    strides = [session.push(dataclasses.replace(frame, seq=100 * k)) for k, frame in enumerate(frames)]
+    if share:
+        assert strides[3:] == [4, 4, 4]
+    else:
+        assert max(strides) <= 2
+    _wait_until(lambda: session.status()["frames_integrated"] == len(frames))
     session.stop()
     session.wait(60)
