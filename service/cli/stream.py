@@ -74,9 +74,10 @@ def add_parser(commands: Commands) -> None:
     parser.add_argument(
         "--window",
         type=int,
-        default=8,
-        help="ws: frames at most in the server's hands, unacknowledged or queued (default 8; the session's queue "
-        "size caps it)",
+        default=2,
+        help="ws: frames at most in the server's hands, unacknowledged or queued (default 2; the session's queue "
+        "size caps it). Fewer in the server's hands is less latency; a network whose round trip passes ~25 ms "
+        "needs more to keep up with 30 frames/s (twice 30 x (round trip + 20 ms) frames)",
     )
     parser.add_argument(
         "--reconnect-timeout", type=float, default=60.0, help="seconds to wait for a server that went away"

@@ -66,7 +66,19 @@ def test_a_stream_resumes_after_the_server_is_killed_and_every_frame_is_fused_on
     with (tmp_path / "serve.log").open("w") as log:
         server = start_server(data, port, log)
         client = subprocess.Popen(
-            stream_command("--server", base, "--token", ALPHA, "--reconnect-timeout", "120", "--transport", transport),
+            # a wide window: the most frames in flight when the server is killed (post ignores it)
+            stream_command(
+                "--server",
+                base,
+                "--token",
+                ALPHA,
+                "--reconnect-timeout",
+                "120",
+                "--transport",
+                transport,
+                "--window",
+                "8",
+            ),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
