@@ -92,8 +92,8 @@ class Session:
     ``fuse_seconds``, against ``limits.shed_latency_s``); with none waiting, when the frame alone would take
     longer than ``limits.shed_idle_latency_s``; and, with ``limits.shed_frame_share``, whenever a finer stride
     would take longer than that share of the interval the session's camera makes frames at. Each frame's stride
-    is journaled with it, so that a restart fuses
-    every frame as it was fused. ``strides`` counts the frames fused at each stride.
+    is journaled with it, so that a restart fuses every frame as it was fused. ``strides`` counts the frames fused
+    at each stride.
     """
 
     id: str
