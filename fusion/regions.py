@@ -652,21 +652,22 @@ def _matches(
     """
     old_keys = np.concatenate([np.asarray(region.keys, dtype=np.int64) for region in old])
     old_label = np.repeat(np.arange(len(old), dtype=np.int32), [len(region.keys) for region in old])
-    new_keys = np.concatenate([region.keys for region in new])
     new_offsets = np.zeros(len(new) + 1, np.int64)
     np.cumsum([len(region.keys) for region in new], out=new_offsets[1:])
     old_cells = np.concatenate([np.asarray(region.cells, dtype=np.int64) for region in old])
-    if (
+    # the old regions' cells hold their keys in this snapshot too (an earlier snapshot of its cloud): a cell has
+    # one key, so keys are shared where cells are, and an array of the cells finds them without a hash
+    dense = (
         keys is not None
         and len(old_cells) == len(old_keys)
         and (len(old_cells) == 0 or 0 <= old_cells.min() <= old_cells.max() < len(keys))
         and np.array_equal(keys[old_cells], old_keys)
-    ):  # the old regions' cells hold their keys in this snapshot too (an earlier snapshot of its cloud): a cell
-        # has one key, so keys are shared where cells are, and an array of the cells finds them without a hash
-        old_keys, new_keys, dense = old_cells, np.concatenate([region.cells for region in new]), len(keys)
+    )
+    if dense and keys is not None:
+        old_ids, new_ids, size = old_cells, np.concatenate([region.cells for region in new]), len(keys)
     else:
-        dense = 0
-    n_idx, o_idx, shared = _shared_keys(old_keys, old_label, new_keys, new_offsets, dense)
+        old_ids, new_ids, size = old_keys, np.concatenate([region.keys for region in new]), 0
+    n_idx, o_idx, shared = _shared_keys(old_ids, old_label, new_ids, new_offsets, size)
     sizes_new = np.array([region.cell_count for region in new])
     sizes_old = np.array([max(len(region.keys), 1) for region in old])
     enough = shared >= overlap * np.minimum(sizes_new[n_idx], sizes_old[o_idx])
