@@ -319,10 +319,8 @@ def main() -> None:
         credit = {(n, "ws", e): r for (n, t, e), r in results.items() if t == "ws-credit"}
         plain = {case: r for case, r in results.items() if case[1] == "ws"}
         lines += ["", *ratios(credit, plain, title="ws-credit / ws")]
-    for results in runs:
+    for results in runs if "ws-credit" in args.transports else []:
         for narrower in sorted({t for _, t, _ in results if t.startswith("ws-credit:")}):
-            if "ws-credit" not in args.transports:
-                continue
             chosen = {(n, "ws-credit", e): r for (n, t, e), r in results.items() if t == narrower}
             default = {case: r for case, r in results.items() if case[1] == "ws-credit"}
             lines += ["", *ratios(chosen, default, title=f"{narrower} / ws-credit")]
