@@ -21,6 +21,7 @@ from ingest.sample_data import DEFAULT_RECORDING, sample_path
 from service.live import LiveHubs, LiveOptions, stream
 from service.live.hub import BEST_VIEW_MOVE_M, BEST_VIEW_TURN_DEG
 from service.sessions import SessionManager
+from service.sessions.limits import SessionLimits
 from tests.utils.server import ALPHA, BETA, call, frame_query, png16, running_server
 
 pytestmark = pytest.mark.timeout(120)
@@ -357,7 +358,10 @@ def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(fram
     reference.cloud.refresh()
     exact_mean, exact_share, exact_cells, _ = reference.cloud.confidence_summary(0.7)
 
-    session = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=None).create(
+    # shedding off: the reference fuses every frame at full resolution, and on a loaded machine the idle rule
+    # would fuse a frame coarser (this test is about the live statistics, not the stride)
+    limits = SessionLimits(shed_idle_latency_s=math.inf, shed_frame_share=0.0)
+    session = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=None, limits=limits).create(
         station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True
     )
     loop = asyncio.new_event_loop()
