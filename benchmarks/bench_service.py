@@ -16,7 +16,8 @@ Reported per run: frames acknowledged per second, refused (429: fusion behind), 
 strides the server fused at (load shedding), push -> live-message latency (p50, p99, client clock, accepted
 frames), how many frames the live statistics (the figures each frame message carries) lag that frame, their
 age (the time since the frame they are as of was told, both ends on the client's clock), how many frames
-the cells' own statistics lag (``refresh_stale_frames`` of the stats messages), the server's CPU, and
+the cells' own statistics lag (``refresh_stale_frames`` of the frame messages; of the stats messages where the
+frame messages do not carry it, as before 2026-12-25), the server's CPU, and
 acknowledged frames lost (acknowledged but never integrated; must be 0).
 Frames: the shipped 7-Scenes recording as 16-bit PNG with its poses, cycled.
 """
@@ -106,7 +107,10 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     behind: list[int] = []  # stale_frames of each frame message: frames its statistics lag that frame
     ages: list[float] = []  # seconds since the frame its statistics are as of was told (client clock)
     told_at: dict[int, float] = {}  # frames_integrated -> when the first frame message with that count came
-    cells_behind: list[int] = []  # refresh_stale_frames of each stats message: frames the cells' own lag
+    # refresh_stale_frames of each frame message (of each stats message from a server whose frame messages do not
+    # carry it, before 2026-12-25): frames the cells' own statistics lag
+    cells_behind: list[int] = []
+    from_stats: list[int] = []
     done = threading.Event()
 
     def listen() -> None:
@@ -121,13 +125,15 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
                     told_at.setdefault(int(message["frames_integrated"]), now)
                 if message.get("type") == "frame" and message.get("accepted") and message["seq"] in sent:
                     latencies.append(now - sent[message["seq"]])
+                    if message.get("refresh_stale_frames") is not None:
+                        cells_behind.append(int(message["refresh_stale_frames"]))
                     if message["stale_frames"] is not None:
                         behind.append(int(message["stale_frames"]))
                         as_of = told_at.get(int(message["frames_integrated"]) - int(message["stale_frames"]))
                         if as_of is not None:
                             ages.append(now - as_of)
                 elif message.get("type") == "stats" and not done.is_set():
-                    cells_behind.append(int(message["refresh_stale_frames"]))
+                    from_stats.append(int(message["refresh_stale_frames"]))
 
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
@@ -175,7 +181,7 @@ def station_run(base: str, token: str, frames: Frames, seconds: float, result: d
     result.update(
         offered=seq, acked=acked, refused=refused, other=other, elapsed=elapsed, latencies=latencies,
         integrated=info["frames_integrated"], rejected=info["frames_rejected"], strides=info["strides"], behind=behind,
-        ages=ages, cells_behind=cells_behind,
+        ages=ages, cells_behind=cells_behind or from_stats,
     )  # fmt: skip
 
 

@@ -8,15 +8,17 @@ still accepted). The server sends JSON text messages:
   "tracking", "ack", "regions_limit"}`` once, when subscribed: frames fused from then on are reported.
 - ``{"type": "frame", "seq", "accepted", "reason", "latency_s", "frames_integrated", "frames_rejected",
   "points", "queue_depth", "stride", "tracking", "pose_sigma_m", "pose_sigma_deg", "mean_confidence", "coverage",
-  "cells", "mean_confidence_se", "stale_frames"}`` after a frame is fused (or rejected). stride: the pixel stride
-  it was fused at (coarser than the session's while fusion falls behind: shedding resolution before refusing
-  frames). tracking:
-  for frames without poses, "tracking", "lost" or "relocalizing" after this frame (the session status's ``tracking``),
-  else null; pose_sigma_m / _deg: the largest translation (m) and rotation (degrees) sigma of a tracked
-  frame's pose covariance, else null.
-  mean_confidence, coverage and cells are the latest statistics (the "stats" message's), computed at most every
-  0.15 s (``stats_interval_s``; null before the first computation); mean_confidence_se: its standard error while
-  it is an estimate (the stats' ``estimate``), else null; stale_frames: how many frames they lag this one.
+  "cells", "mean_confidence_se", "stale_frames", "refresh_stale_frames"}`` after a frame is fused (or
+  rejected). stride: the pixel stride it was fused at (coarser than the session's while fusion falls behind:
+  shedding resolution before refusing frames). tracking: for frames without poses, "tracking", "lost" or
+  "relocalizing" after this frame (the session status's ``tracking``), else null; pose_sigma_m / _deg: the
+  largest translation (m) and rotation (degrees) sigma of a tracked frame's pose covariance, else null.
+  mean_confidence, coverage and cells are the latest statistics (the "stats" message's; null before the first
+  computation). While frames come they are computed after a frame is fused and before its message, at most every
+  0.15 s (``stats_interval_s``), so they are never older than that. mean_confidence_se: its standard error while
+  it is an estimate (the stats' ``estimate``), else null; stale_frames: how many frames they lag this one (0 in
+  the message of a frame they were computed after); refresh_stale_frames: how many frames the cells' own
+  statistics lag this one (the "stats" message's, below).
 - ``{"type": "stats", "mean_confidence", "coverage", "cells", "frames_integrated", "stale_frames",
   "refresh_stale_frames", "estimate"}`` when fresh statistics were computed after the last frame message (so the
   final values arrive too). coverage: the share of cells at or above the regions' confidence threshold. cells:

@@ -7,8 +7,9 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from service.planning import NoViewYet, view_to_dict
 from service.sessions import Session
 
 logger = logging.getLogger("scanfuse.live")
+T = TypeVar("T")
 
 
 class Subscriber:
@@ -52,9 +54,11 @@ def view_changed(before: dict[str, Any] | None, after: dict[str, Any]) -> bool:
 
 class LiveHub:
     """A session's live state shared by its subscribers: the latest frame event, plus statistics and regions
-    recomputed on two threads of their own, each at most once per interval and only after new frames (the regions
-    at least three times their own query time apart while frames come, and only once a refresh of the statistics
-    has finished since the last; once none came for an interval, at once).
+    recomputed at most once per interval and only after new frames. While frames come, the statistics are computed
+    on the session's worker, after a frame is fused and before it is told, so that the frame's message carries them
+    as of itself (``_on_frame``); the regions on a thread of their own, at least three times their own query time
+    apart, and only once a refresh of the statistics has finished since the last. Once no frame came for the
+    regions' interval, both are computed at once, on threads of their own.
     While frames came within that interval, both are read as of the session's last live refresh (``Session.snapshot(
     live=True)``; the mean confidence and coverage then estimated for the cloud as it is, ``Session.
     estimate_confidence``), and computed once more, up to date, once they stop. With the regions, the best next
@@ -94,6 +98,9 @@ class LiveHub:
         self._stats_stale = True  # compute once for the first subscriber
         self._regions_stale = True
         self._last_frame_at = -math.inf
+        self._next_stats = 0.0  # no statistics computed before this (monotonic clock), on either thread
+        self._accepted = 0  # frames fused since the hub started
+        self._stats_accepted = 0  # of those, the ones fused when the last statistics were computed
         self._regions_refreshes = -1  # the cloud's refreshes when the last regions were computed
         self._thread = threading.Thread(target=self._run, name=f"live-{session.id}", daemon=True)
         self._stats_thread = threading.Thread(target=self._run_stats, name=f"live-stats-{session.id}", daemon=True)
@@ -151,8 +158,21 @@ class LiveHub:
             )  # fmt: skip
 
     def _on_frame(self, event: dict[str, Any]) -> None:
-        """Called on the session's worker thread: store and wake, nothing costly."""
+        """Called on the session's worker thread after each frame: store and wake. When the statistics are due (an
+        accepted frame at least ``stats_interval_s`` after the last computation), they are computed here first (an
+        estimate, ~13 ms), so that this frame's message carries them as of itself and a client's figures are never
+        older than the interval. A thread of their own waited behind the session's worker and those of the other
+        sessions: with four stations on 2 cores their age reached 0.64-0.74 s (docs/BENCHMARKS.md)."""
+        accepted = bool(event.get("accepted", True))
+        now = time.monotonic()
         with self._lock:
+            self._accepted += accepted
+            due = accepted and not self._closed and now >= self._next_stats
+        stats = self._computing(self._read_stats, live=True) if due else None
+        with self._lock:  # both at once: no client is told these statistics before the frame they are as of
+            if stats is not None:
+                self._stats = stats
+                self._stats_version += 1
             self._frame = dict(event)
             self._frame_version += 1
             self._last_frame_at = time.monotonic()
@@ -178,31 +198,41 @@ class LiveHub:
             quiet_at = self._last_frame_at + self.regions_interval_s
         return time.monotonic() < quiet_at and self.session.state not in ENDED_STATES
 
-    def _computing(self, compute: Any) -> None:
-        """Run ``compute(live)``, counted as busy: the end is told only once neither thread is computing."""
+    def _computing(self, compute: Callable[[bool], T], *, live: bool | None = None) -> T:
+        """Run ``compute(live)`` (None: ``_live()``), counted as busy: the end is told only once nothing computes."""
         with self._lock:
             self._busy += 1
         try:
-            compute(self._live())
+            return compute(self._live() if live is None else live)
         finally:
             with self._lock:
                 self._busy -= 1
 
     def _run_stats(self) -> None:
-        """The statistics, on a thread of their own: a regions computation (up to seconds) never holds them up."""
-        next_stats = 0.0
+        """The statistics between frames, on a thread of their own (a regions computation, up to seconds, never
+        holds them up): the first subscriber's; an estimate for frames fused since the last computation once no
+        frame came for ``stats_interval_s`` (the last ones of a burst, which came too soon after a computation for
+        the worker to make one); and up to date once none came for ``regions_interval_s``. While frames come, the
+        session's worker computes them (``_on_frame``)."""
         while True:
             with self._lock:
                 if self._closed:
                     return
-                due = self._stats_stale
+                owed = self._stats_stale  # an up-to-date computation is owed once frames stop
+                newer = self._accepted > self._stats_accepted
+                last_frame, next_stats = self._last_frame_at, self._next_stats
             now = time.monotonic()
+            if self.session.state in ENDED_STATES or now >= last_frame + self.regions_interval_s:
+                due_at = next_stats if owed else math.inf
+            elif newer:
+                due_at = max(next_stats, last_frame + self.stats_interval_s)
+            else:
+                due_at = last_frame + self.regions_interval_s if owed else math.inf
             wait = self.poll_s
-            if due and now >= next_stats:
+            if now >= due_at:
                 self._computing(self._compute_stats)
-                next_stats = time.monotonic() + self.stats_interval_s
-            elif due:
-                wait = min(wait, next_stats - now)
+            else:
+                wait = min(wait, due_at - now)
             self._check_end()
             self._stats_wake.wait(max(0.0, wait))
             self._stats_wake.clear()
@@ -239,11 +269,22 @@ class LiveHub:
             self._wake.clear()
 
     def _compute_stats(self, live: bool) -> None:
-        """live: the mean confidence and coverage estimated from the cloud as it is now, while the cells' own
-        statistics are as of the last live refresh (``refresh_stale_frames`` behind); computed again, exactly, once
-        frames stop."""
+        """``_read_stats``, told to the subscribers."""
+        stats = self._read_stats(live)
+        if stats is None:
+            return
+        with self._lock:
+            self._stats = stats
+            self._stats_version += 1
+        self._notify()
+
+    def _read_stats(self, live: bool) -> dict[str, Any] | None:
+        """The statistics message's figures (None: nothing to tell). live: the mean confidence and coverage
+        estimated from the cloud as it is now, while the cells' own statistics are as of the last live refresh
+        (``refresh_stale_frames`` behind); computed again, exactly, once frames stop."""
         with self._lock:
             self._stats_stale = live  # frames fused from now on make it stale again
+            self._stats_accepted = self._accepted
         summary = self.session.scan.summary
         cloud = self.session.scan.cloud
         frames, integrated = summary.frames - summary.frames_rejected, cloud.frames
@@ -252,10 +293,11 @@ class LiveHub:
             estimate = self.session.estimate_confidence(self.coverage_threshold) if live and stale > 0 else None
         except Exception:  # a failing read must not end the live view
             logger.exception("session %s: live statistics failed", self.session.id)
-            return
+            self._computed_stats()
+            return None
         cells = cloud.cells
         if not cells and self._stats is None:
-            return  # nothing fused yet: nothing to tell
+            return None  # nothing fused yet: nothing to tell (the first frame computes them)
         stats: dict[str, Any] = {
             "mean_confidence": None if mean is None else round(mean, 6),
             "coverage": None if coverage is None else round(coverage, 6),
@@ -277,10 +319,13 @@ class LiveHub:
                     "coverage_se": round(estimate.coverage_se, 6),
                 },
             )
+        self._computed_stats()
+        return stats
+
+    def _computed_stats(self) -> None:
+        """The next statistics no sooner than an interval from now (on either thread)."""
         with self._lock:
-            self._stats = stats
-            self._stats_version += 1
-        self._notify()
+            self._next_stats = max(self._next_stats, time.monotonic() + self.stats_interval_s)
 
     def _compute_regions(self, live: bool) -> None:
         """live: from the statistics as of the last live refresh, and computed again once frames stop."""
@@ -340,8 +385,8 @@ class LiveHub:
 class LiveHubs:
     """The hubs of one app, one per session with subscribers; a hub stops when its last subscriber leaves."""
 
-    # the live statistics at most this often: a client's figure is never older than this plus one computation (an
-    # estimate while the refresh lags, ~13 ms: LIVE_SAMPLE_BLOCKS)
+    # the live statistics at most this often, computed before the frame whose message carries them: a client's
+    # figure is never older than this (each computation an estimate while the refresh lags, ~13 ms: LIVE_SAMPLE_BLOCKS)
     stats_interval_s: float = 0.15
     regions_interval_s: float = 1.0
     coverage_threshold: float = 0.7

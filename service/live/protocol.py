@@ -136,7 +136,12 @@ def frame_message(event: Mapping[str, Any], stats: Mapping[str, Any] | None) -> 
         if not (stats and stats.get("estimate"))
         else stats["estimate"]["mean_confidence_se"],
         # how many frames those figures lag this one: they are current as of the stats' frames less their stale ones
-        "stale_frames": None
-        if stats is None
-        else max(0, int(event["frames_integrated"]) - int(stats["frames_integrated"]) + int(stats["stale_frames"])),
+        "stale_frames": None if stats is None else _behind(event, stats, "stale_frames"),
+        # how many frames the cells' own statistics (cloud, maps, regions) lag this one
+        "refresh_stale_frames": None if stats is None else _behind(event, stats, "refresh_stale_frames"),
     }
+
+
+def _behind(event: Mapping[str, Any], stats: Mapping[str, Any], key: str) -> int:
+    """How many frames ``stats[key]`` (frames behind the stats' own ``frames_integrated``) is behind ``event``."""
+    return max(0, int(event["frames_integrated"]) - int(stats["frames_integrated"]) + int(stats[key]))

@@ -358,9 +358,10 @@ def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(fram
     reference.cloud.refresh()
     exact_mean, exact_share, exact_cells, _ = reference.cloud.confidence_summary(0.7)
 
-    # shedding off: the reference fuses every frame at full resolution, and on a loaded machine the idle rule
-    # would fuse a frame coarser (this test is about the live statistics, not the stride)
-    limits = SessionLimits(shed_idle_latency_s=math.inf, shed_frame_share=0.0)
+    # shedding off: the reference fuses every frame at full resolution. A frame is pushed once the one before is
+    # counted, which can be before the worker is done with it (its listeners), and on a loaded machine the rules
+    # would fuse it coarser (this test is about the live statistics, not the stride)
+    limits = SessionLimits(shed_latency_s=math.inf, shed_idle_latency_s=math.inf, shed_frame_share=0.0)
     session = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=None, limits=limits).create(
         station="s", source={"kind": "push"}, voxel_size=0.01, fidelity=True
     )
@@ -397,6 +398,57 @@ def test_live_statistics_estimate_the_cloud_as_it_is_while_the_refresh_lags(fram
         assert final["mean_confidence"] == pytest.approx(exact_mean, abs=1e-6)
         assert final["coverage"] == pytest.approx(exact_share, abs=1e-6) and final["refresh_stale_frames"] == 0
         assert frame_message(last_frame, final)["mean_confidence_se"] is None  # exact: no error to tell
+    finally:
+        hub.close()
+        hub.join(5)
+        session.stop()
+        loop.close()
+
+
+def test_a_frame_due_for_statistics_carries_them_as_of_itself(frames: list[Any]) -> None:
+    """While frames come, the statistics are computed after a frame is fused and before it is told, at most once per
+    interval: the message of the first frame an interval after the last computation carries them as of that frame
+    (0 frames behind), those of the frames within the interval lag by the frames since; the frames fused after the
+    last computation of a burst are caught up between frames, and the figures once frames stop are the exact ones."""
+    from service.live.hub import LiveHub, Subscriber
+    from service.live.protocol import frame_message
+    from tests.utils.server import as_the_server_sees_it
+
+    pushed = [as_the_server_sees_it(f) for f in frames[:6]]
+    interval = 4.0  # the frames pushed back to back fit in it many times over
+    session = SessionManager(queue_size=8, region_options={}, points_options={}, data_dir=None).create(
+        station="s", source={"kind": "push"}, voxel_size=0.02, fidelity=True
+    )
+    loop = asyncio.new_event_loop()
+    hub = LiveHub(session, stats_interval_s=interval, regions_interval_s=30.0, coverage_threshold=0.7)
+    hub.start(Subscriber(loop, LiveOptions(regions_limit=0)))
+    told: list[tuple[int, dict[str, Any]]] = []  # (frames fused, the message) as each frame is told
+    session.listeners.append(lambda e: told.append((e["frames_integrated"], frame_message(e, hub.state().stats))))
+
+    def push_fused(frame: Any) -> float:
+        """Push a frame and wait until it was told (the listeners run after the frame is counted)."""
+        count = len(told)
+        session.push(frame)
+        while len(told) == count:
+            time.sleep(0.002)
+        return time.monotonic()
+
+    try:
+        started = time.monotonic()
+        for frame in pushed[:4]:  # back to back: the first is due, the others come within the interval
+            last = push_fused(frame)
+        assert last - started < interval, "the machine fused 4 frames slower than the test assumes"
+        assert [m["stale_frames"] for _, m in told] == [0, 1, 2, 3]
+        assert all(m["mean_confidence"] is not None and m["cells"] for _, m in told)
+        # the three frames after the computation are caught up once a frame interval passes without a frame
+        deadline = time.monotonic() + 30
+        while (stats := hub.state().stats) is None or stats["frames_integrated"] < 4:
+            assert time.monotonic() < deadline, stats
+            time.sleep(0.01)
+        assert time.monotonic() - last >= interval - 0.5 and stats["stale_frames"] == 0
+        time.sleep(max(0.0, hub._next_stats - time.monotonic()))
+        push_fused(pushed[4])  # an interval after that computation: due again, told as of itself
+        assert told[-1][0] == 5 and told[-1][1]["stale_frames"] == 0 and told[-1][1]["refresh_stale_frames"] >= 0
     finally:
         hub.close()
         hub.join(5)
