@@ -98,7 +98,7 @@ class LiveHub:
         self._stats_stale = True  # compute once for the first subscriber
         self._regions_stale = True
         self._last_frame_at = -math.inf
-        self._next_stats = 0.0  # no statistics computed before this (monotonic clock), on either thread
+        self._next_stats = 0.0  # the worker computes no statistics before this (monotonic clock)
         self._accepted = 0  # frames fused since the hub started
         self._stats_accepted = 0  # of those, the ones fused when the last statistics were computed
         self._regions_refreshes = -1  # the cloud's refreshes when the last regions were computed
@@ -170,6 +170,8 @@ class LiveHub:
             due = accepted and not self._closed and now >= self._next_stats
         stats = self._computing(self._read_stats, live=True) if due else None
         with self._lock:  # both at once: no client is told these statistics before the frame they are as of
+            if due:  # only the worker's computations set the pace: one between frames must not put this one off
+                self._next_stats = time.monotonic() + self.stats_interval_s
             if stats is not None:
                 self._stats = stats
                 self._stats_version += 1
@@ -293,7 +295,6 @@ class LiveHub:
             estimate = self.session.estimate_confidence(self.coverage_threshold) if live and stale > 0 else None
         except Exception:  # a failing read must not end the live view
             logger.exception("session %s: live statistics failed", self.session.id)
-            self._computed_stats()
             return None
         cells = cloud.cells
         if not cells and self._stats is None:
@@ -319,13 +320,7 @@ class LiveHub:
                     "coverage_se": round(estimate.coverage_se, 6),
                 },
             )
-        self._computed_stats()
         return stats
-
-    def _computed_stats(self) -> None:
-        """The next statistics no sooner than an interval from now (on either thread)."""
-        with self._lock:
-            self._next_stats = max(self._next_stats, time.monotonic() + self.stats_interval_s)
 
     def _compute_regions(self, live: bool) -> None:
         """live: from the statistics as of the last live refresh, and computed again once frames stop."""

@@ -409,7 +409,7 @@ def test_a_frame_due_for_statistics_carries_them_as_of_itself(frames: list[Any])
     """While frames come, the statistics are computed after a frame is fused and before it is told, at most once per
     interval: the message of the first frame an interval after the last computation carries them as of that frame
     (0 frames behind), those of the frames within the interval lag by the frames since; the frames fused after the
-    last computation of a burst are caught up between frames, and the figures once frames stop are the exact ones."""
+    last computation of a burst are caught up between frames, without putting off the worker's next."""
     from service.live.hub import LiveHub, Subscriber
     from service.live.protocol import frame_message
     from tests.utils.server import as_the_server_sees_it
@@ -446,8 +446,9 @@ def test_a_frame_due_for_statistics_carries_them_as_of_itself(frames: list[Any])
             assert time.monotonic() < deadline, stats
             time.sleep(0.01)
         assert time.monotonic() - last >= interval - 0.5 and stats["stale_frames"] == 0
-        time.sleep(max(0.0, hub._next_stats - time.monotonic()))
-        push_fused(pushed[4])  # an interval after that computation: due again, told as of itself
+        # over an interval after the worker's last computation: due again, told as of itself (the computation
+        # between frames, just now, does not put it off)
+        push_fused(pushed[4])
         assert told[-1][0] == 5 and told[-1][1]["stale_frames"] == 0 and told[-1][1]["refresh_stale_frames"] >= 0
     finally:
         hub.close()
