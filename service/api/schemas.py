@@ -229,6 +229,12 @@ class SessionStatus(BaseModel):
         description="a moving average of how long this session's frames took to fuse at each pixel stride, ms (what "
         "shedding goes by: SCANFUSE_SERVER__SHED_LATENCY_S)",
     )
+    camera_interval_ms: float | None = Field(
+        None,
+        description="pushed frames: the interval their camera makes frames at, ms, from the last 16 frames' "
+        "timestamps over their sequence numbers (frames a station dropped count); a frame is fused no finer than "
+        "the finest stride whose fuse_ms fits SCANFUSE_SERVER__SHED_FRAME_SHARE of it. null before 4 frames",
+    )
     journal_damage: JournalDamage | None = Field(
         None, description="what a restart found damaged in the session's journal (null: nothing)"
     )

@@ -146,6 +146,7 @@ class Session:
     _backlog_lock: threading.Lock = field(default_factory=threading.Lock, init=False)
     # (seq, timestamp) of the last frames pushed, for the camera's frame interval (under the push lock)
     _arrivals: deque[tuple[int, float]] = field(default_factory=lambda: deque(maxlen=FRAME_INTERVAL_FRAMES), init=False)
+    camera_interval_s: float | None = field(default=None, init=False)  # of pushed frames (``_frame_budget_s``)
 
     def __post_init__(self) -> None:
         self._queue = queue.Queue(maxsize=self.queue_size)
@@ -272,11 +273,13 @@ class Session:
         if arrivals and (seq <= arrivals[-1][0] or not timestamp > arrivals[-1][1]):
             arrivals.clear()
         arrivals.append((seq, float(timestamp)))
+        interval = None
+        if len(arrivals) >= 4:
+            (first_seq, first_at), (last_seq, last_at) = arrivals[0], arrivals[-1]
+            interval = (last_at - first_at) / (last_seq - first_seq)
+        self.camera_interval_s = interval  # what the status tells (read without the push lock: one assignment)
         share = self.limits.shed_frame_share
-        if not share or len(arrivals) < 4:
-            return math.inf
-        (first_seq, first_at), (last_seq, last_at) = arrivals[0], arrivals[-1]
-        return share * (last_at - first_at) / (last_seq - first_seq)
+        return math.inf if not share or interval is None else share * interval
 
     def _stride_for_push(self, ahead: list[int], *, frame_budget_s: float = math.inf) -> int:
         """The stride of the next frame, after the frames queued, the one fusing and ``ahead`` (its group's
@@ -666,6 +669,7 @@ class Session:
             "stride": self.last_stride,
             "strides": {str(k): v for k, v in sorted(dict(self.strides).items())},
             "fuse_ms": {str(k): round(v * 1000, 1) for k, v in sorted(dict(self.fuse_seconds).items())},
+            "camera_interval_ms": None if (interval := self.camera_interval_s) is None else round(interval * 1000, 2),
             "journal_damage": self.journal_damage,
             "passes": self.passes if loops(self.source) else None,
             "max_passes": self.limits.max_source_passes if loops(self.source) else None,

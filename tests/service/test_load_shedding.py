@@ -215,6 +215,7 @@ def test_a_sessions_frame_budget_is_its_cameras_interval_with_the_frames_its_sta
     assert budget(list(range(500, 516, 2)), 200.0, 0.04) == pytest.approx(0.5 * 0.02)  # every other one
     assert budget(list(range(600, 616)), 150.0, 0.04) == pytest.approx(0.5 * 0.04)  # a clock that went back
     assert budget(list(range(1, 4)), 900.0, 0.04) == math.inf  # too few frames to tell
+    assert session.status()["camera_interval_ms"] is None  # and the status says nothing of it
     session.stop()
     session.wait(60)
 
@@ -234,6 +235,9 @@ def test_frames_from_a_camera_faster_than_the_session_fuses_are_fused_at_the_coa
         assert strides[3:] == [4, 4, 4]
     else:
         assert max(strides) <= 2
+    # the status tells the camera's interval either way: the frames' time over their sequence numbers
+    expected_ms = 1000 * (frames[-1].timestamp - frames[0].timestamp) / (100 * (len(frames) - 1))
+    assert session.status()["camera_interval_ms"] == pytest.approx(expected_ms, abs=0.01)
     _wait_until(lambda: session.status()["frames_integrated"] == len(frames))
     session.stop()
     session.wait(60)
