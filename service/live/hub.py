@@ -159,10 +159,11 @@ class LiveHub:
 
     def _on_frame(self, event: dict[str, Any]) -> None:
         """Called on the session's worker thread after each frame: store and wake. When the statistics are due (an
-        accepted frame at least ``stats_interval_s`` after the last computation), they are computed here first (an
-        estimate, ~13 ms), so that this frame's message carries them as of itself and a client's figures are never
-        older than the interval. A thread of their own waited behind the session's worker and those of the other
-        sessions: with four stations on 2 cores their age reached 0.64-0.74 s (docs/BENCHMARKS.md)."""
+        accepted frame at least ``stats_interval_s`` after the worker's last computation), they are computed here
+        first (an estimate, 13-16 ms), so that this frame's message carries them as of itself, and no frame's message
+        carries them as of a frame told more than the interval (and one computation) before it. A thread of their
+        own waited behind the session's worker and those of the other sessions: with four stations on 2 cores their
+        age reached 0.64-0.74 s (docs/BENCHMARKS.md)."""
         accepted = bool(event.get("accepted", True))
         now = time.monotonic()
         with self._lock:
