@@ -15,7 +15,8 @@ still accepted). The server sends JSON text messages:
   largest translation (m) and rotation (degrees) sigma of a tracked frame's pose covariance, else null.
   mean_confidence, coverage and cells are the latest statistics (the "stats" message's; null before the first
   computation). While frames come they are computed after a frame is fused and before its message, at most every
-  0.15 s (``stats_interval_s``), so they are never older than that. mean_confidence_se: its standard error while
+  0.15 s (``stats_interval_s``), so no frame's message carries them as of a frame told more than that (and one
+  computation) before it, on the server's clock. mean_confidence_se: its standard error while
   it is an estimate (the stats' ``estimate``), else null; stale_frames: how many frames they lag this one (0 in
   the message of a frame they were computed after); refresh_stale_frames: how many frames the cells' own
   statistics lag this one (the "stats" message's, below).

@@ -381,8 +381,9 @@ class LiveHub:
 class LiveHubs:
     """The hubs of one app, one per session with subscribers; a hub stops when its last subscriber leaves."""
 
-    # the live statistics at most this often, computed before the frame whose message carries them: a client's
-    # figure is never older than this (each computation an estimate while the refresh lags, ~13 ms: LIVE_SAMPLE_BLOCKS)
+    # the live statistics at most this often, computed before the frame whose message carries them: no frame's
+    # message carries them as of a frame told more than this (and one computation) before it (each computation an
+    # estimate while the refresh lags, 13-16 ms: LIVE_SAMPLE_BLOCKS)
     stats_interval_s: float = 0.15
     regions_interval_s: float = 1.0
     coverage_threshold: float = 0.7
