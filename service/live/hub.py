@@ -179,7 +179,7 @@ class LiveHub:
             self._frame = dict(event)
             self._frame_version += 1
             self._last_frame_at = time.monotonic()
-            if event.get("accepted", True):
+            if accepted:
                 self._stats_stale = self._regions_stale = True
             subscribers = list(self._subscribers)
         self._wake.set()
